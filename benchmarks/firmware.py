@@ -7,7 +7,7 @@ Setup, all in a scratch directory (nothing in the repo is written except ``firmw
   the streams then use its channels, full scales, ``k_ch``, sampling and tick), otherwise a
   ``QNetwork`` with seeded random initialisation, every channel present (absent channels skip their
   magnitude: the worst case) and ``ObsNormalizer.fit_normal`` on the streams' normal-operation samples
-  with the config's ``obs_clip`` / ``norm_std_floor_pu``. Exported with ``export.pipeline.export_policy``
+  with the config's ``obs_clip`` and spread floors. Exported with ``export.pipeline.export_policy``
   (float ONNX, int8 QDQ, C tables), calibrated on the streams' observations.
 - Sample streams: ``episodes`` episodes of ``episode_cycles`` cycles (``configs/quick.toml`` unless
   ``config``), each with its pre-fault cycle: load currents 0.5-1.3 pu, voltages ~1 pu, then (90% of
@@ -166,7 +166,7 @@ def trained_policy():
     return (net, norm, cal, meta) if ok else None
 
 
-def random_policy(seed: int, obs, normal, clip: float, floor: float):
+def random_policy(seed: int, obs, normal, clip: float, floor):
     """A QNetwork with seeded random initialisation and ObsNormalizer.fit_normal on the streams."""
     import torch
 
@@ -424,7 +424,7 @@ def run(quick: bool = False, config=None, seed=None) -> dict:
     raw, normal = stream_observations(k_ch, spc, prefill, codes, np.ones(codes.shape[:2], bool), fault_step,
                                       rng)
     if trained is None:
-        net, normalizer = random_policy(seed, raw, normal, agent.obs_clip, agent.norm_std_floor_pu)
+        net, normalizer = random_policy(seed, raw, normal, agent.obs_clip, agent.std_floors())
     t0 = time.perf_counter()
     previous = logging.root.manager.disable
     logging.disable(logging.WARNING)  # onnxruntime's quantizer suggests pre-processing on the root logger

@@ -101,6 +101,8 @@ def learning_curves(results: list, relays: list[str]) -> dict:
             "failure_rate_std": fail_ma.std(0).round(4).tolist(),
             "episodes_to_converge": [r.curves[relay].episodes_to_converge() for r in results],
             "final_failure_rate": float(failed[:, -max(1, failed.shape[1] // 10):].mean()),
+            "validation_failure_rate": [None if np.isnan(r.validation[relay]) else round(r.validation[relay], 4)
+                                        for r in results],
         }
     return out
 
@@ -135,7 +137,8 @@ def run_training(config, out: Path, seeds: int | None = None, progress: bool = T
         "config_sha256": config.sha256, "stages": results[0].stages,
         "relays": {r: {"episodes_to_converge": int(np.median(c["episodes_to_converge"])),
                        "episodes_to_converge_per_seed": c["episodes_to_converge"],
-                       "final_failure_rate": round(c["final_failure_rate"], 4)} for r, c in curves.items()},
+                       "final_failure_rate": round(c["final_failure_rate"], 4),
+                       "validation_failure_rate": c["validation_failure_rate"][0]} for r, c in curves.items()},
     }
     write_json(out / "training.json", training)
     return training

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from trainer.buffers import ReplayBatch, ReplayBuffer
+from trainer.buffers import NStepAccumulator, ReplayBatch, ReplayBuffer
 from trainer.dqn import DQNAgent, DQNConfig
 from trainer.networks import ObsNormalizer, QNetwork, load_checkpoint, save_checkpoint
 
@@ -196,6 +196,37 @@ def test_buffer_wraparound():
     assert buf.obs[buf.pos - 1, 0] == 7.0 and buf.dones[buf.pos - 1] == 1.0
 
 
+def test_nstep_accumulator_by_hand():
+    """Two environments, n = 3, gamma 0.5: env 0 runs 4 steps to a truncation, env 1 terminates at
+    its third step; every n-step return, next observation, done flag and length by hand."""
+    acc = NStepAccumulator(3, 0.5, 2)
+    o = lambda e, t: np.array([10 * e + t], np.float32)  # noqa: E731  observation of env e at step t
+    r = {0: [1.0, 2.0, 4.0, 8.0], 1: [1.0, 1.0, 16.0]}
+    got = []
+    for t in range(4):
+        env = [0] + ([1] if t < 3 else [])
+        done = [False] + ([t == 2] if t < 3 else [])
+        out = acc.push(np.array(env), np.stack([o(e, t) for e in env]), np.array([t] * len(env)),
+                       np.array([r[e][t] for e in env]), np.stack([o(e, t + 1) for e in env]), np.array(done))
+        if out:
+            got += list(zip(*out, strict=True))
+    assert acc.push(np.array([], int), [], [], [], [], []) == ()
+    got += list(zip(*acc.flush([o(0, 4), o(1, 3)]), strict=True))
+    rows = sorted((float(x[0][0]), int(x[1]), float(x[2]), float(x[3][0]), bool(x[4]), int(x[5])) for x in got)
+    assert rows == [
+        (0.0, 0, 1 + 0.5 * 2 + 0.25 * 4, 3.0, False, 3),
+        (1.0, 1, 2 + 0.5 * 4 + 0.25 * 8, 4.0, False, 3),
+        (2.0, 2, 4 + 0.5 * 8, 4.0, False, 2),          # flushed at the truncation
+        (3.0, 3, 8.0, 4.0, False, 1),
+        (10.0, 0, 1 + 0.5 * 1 + 0.25 * 16, 13.0, True, 3),   # terminal at env 1's third step
+        (11.0, 1, 1 + 0.5 * 16, 13.0, True, 2),
+        (12.0, 2, 16.0, 13.0, True, 1),
+    ]
+    one = NStepAccumulator(1, 0.9, 1).push(np.array([0]), o(0, 0)[None], np.array([4]), np.array([2.5]),
+                                           o(0, 1)[None], np.array([False]))
+    assert float(one[2][0]) == 2.5 and int(one[5][0]) == 1 and float(one[3][0][0]) == 1.0
+
+
 def test_buffer_sampling():
     buf = ReplayBuffer(50, 3)
     buf.add(*_rows(0, 20))
@@ -268,6 +299,7 @@ def _batch(rng, b=4, n_obs=26):
         torch.from_numpy(rng.normal(size=b).astype(np.float32)),
         torch.from_numpy(rng.normal(size=(b, n_obs)).astype(np.float32)),
         torch.from_numpy(np.array([0, 1, 0, 0][:b], dtype=np.float32)),
+        torch.from_numpy(np.array([1, 1, 3, 2][:b], dtype=np.float32)),
     )
 
 
@@ -286,7 +318,8 @@ def test_td_target_by_hand(backend, double):
         qo, qt = q0(batch.next_obs).numpy(), t0(batch.next_obs).numpy()
     for i in range(4):
         v = qt[i, int(np.argmax(qo[i]))] if double else qt[i].max()
-        y_hand.append(float(batch.rewards[i]) + (0.9 * v if batch.dones[i] == 0 else 0.0))
+        k = float(batch.steps[i])   # n-step transitions bootstrap with gamma^k
+        y_hand.append(float(batch.rewards[i]) + (0.9 ** k * v if batch.dones[i] == 0 else 0.0))
     assert any(np.argmax(qo[i]) != np.argmax(qt[i]) for i in range(4))
     loss = agent.train_step(batch)
     assert np.allclose(agent.last_target.numpy(), y_hand, rtol=1e-5, atol=1e-5)  # float32 paths
@@ -405,3 +438,22 @@ def test_deepcopy_keeps_parameters_linked():
     with torch.no_grad():  # the clone's torch module follows its numpy training
         assert np.allclose(clone.q(torch.from_numpy(obs)).numpy(), clone.q_values(obs), atol=1e-6)
     assert not np.allclose(clone.q_values(obs), before)
+
+
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_snapshot_restore(backend):
+    """A snapshot taken before training puts the online network back exactly (the numpy backend's
+    parameter views keep working after the restore)."""
+    agent = DQNAgent(DQNConfig(learning_starts=32, batch_size=32), seed=3, backend=backend)
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(64, 26)).astype(np.float32)
+    q0 = agent.q_values(obs).copy()
+    snap = agent.snapshot()
+    agent.observe(obs, rng.integers(0, 11, 64), rng.normal(size=64), obs, np.zeros(64, bool))
+    for _ in range(20):
+        agent.update()
+    assert not np.array_equal(agent.q_values(obs), q0)
+    agent.restore(snap)
+    assert np.array_equal(agent.q_values(obs), q0)
+    agent.update()   # training continues from the restored parameters
+    assert not np.array_equal(agent.q_values(obs), q0)

@@ -381,10 +381,12 @@ def test_configs_match_paper_toml():
     assert a.n_obs == 26 and a.n_actions == 11 and a.op_steps(16) == 0
     assert AgentConfig(breaker_op_cycles=3.0).op_steps(16) == 48
     assert AgentConfig(breaker_op_cycles=0.1).op_steps(16) == 2  # rounded up, never early
-    assert a.obs_clip == 24.0 and a.norm_std_floor_pu == 0.05
     quick = tomllib.loads((ROOT / "configs" / "quick.toml").read_text())
-    assert {"obs_clip", "norm_std_floor_pu"} <= set(quick["agent"]) and set(cfg["agent"]) == set(quick["agent"])
-    assert AgentConfig.from_mapping({"obs_clip": 12, "norm_std_floor_pu": 0.1}).obs_clip == 12
+    keys = {"obs_clip", "norm_std_floor_i_pu", "norm_std_floor_v_pu"}
+    assert keys <= set(quick["agent"]) and set(cfg["agent"]) == set(quick["agent"])
+    assert AgentConfig.from_mapping({"obs_clip": 12, "norm_std_floor_i_pu": 0.1}).obs_clip == 12
+    floors = AgentConfig(norm_std_floor_i_pu=2.0, norm_std_floor_v_pu=0.5, history=2).std_floors()
+    assert floors.tolist() == [2.0, 2.0, 2.0, 0.5, 0.5, 0.5] * 2
 
 
 @pytest.mark.parametrize("kw,key", [
@@ -394,8 +396,8 @@ def test_configs_match_paper_toml():
     ({"obs_clip": 0.0}, "obs_clip"), ({"obs_clip": -1.0}, "obs_clip"),
     ({"obs_clip": float("inf")}, "obs_clip"), ({"obs_clip": float("nan")}, "obs_clip"),
     ({"obs_clip": True}, "obs_clip"), ({"obs_clip": "24"}, "obs_clip"),
-    ({"norm_std_floor_pu": 0.0}, "norm_std_floor_pu"), ({"norm_std_floor_pu": -0.05}, "norm_std_floor_pu"),
-    ({"norm_std_floor_pu": float("inf")}, "norm_std_floor_pu"),
+    ({"norm_std_floor_i_pu": 0.0}, "norm_std_floor_i_pu"), ({"norm_std_floor_v_pu": -0.05}, "norm_std_floor_v_pu"),
+    ({"norm_std_floor_i_pu": float("inf")}, "norm_std_floor_i_pu"),
 ])
 def test_agent_config_validation(kw, key):
     with pytest.raises(ValueError, match=key):

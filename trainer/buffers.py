@@ -1,7 +1,9 @@
-"""Replay buffer: a numpy ring of transitions, sampled uniformly with replacement."""
+"""Replay buffer (a numpy ring of transitions, sampled uniformly with replacement) and the n-step
+accumulator that turns each environment's one-step transitions into n-step ones."""
 
 from __future__ import annotations
 
+from collections import deque
 from typing import NamedTuple
 
 import numpy as np
@@ -10,13 +12,15 @@ import torch
 
 class ReplayBatch(NamedTuple):
     """A sampled minibatch: obs (b, n_obs) float32, actions (b,) int64, rewards (b,) float32,
-    next_obs (b, n_obs) float32, dones (b,) float32 (1.0 for terminal transitions)."""
+    next_obs (b, n_obs) float32, dones (b,) float32 (1.0 for terminal transitions), steps (b,) float32:
+    the transitions' length k (``rewards`` is the discounted sum of k rewards; bootstrap with gamma^k)."""
 
     obs: torch.Tensor
     actions: torch.Tensor
     rewards: torch.Tensor
     next_obs: torch.Tensor
     dones: torch.Tensor
+    steps: torch.Tensor
 
 
 class ReplayBuffer:
@@ -35,23 +39,26 @@ class ReplayBuffer:
         self.actions = np.zeros(self.capacity, dtype=np.int64)
         self.rewards = np.zeros(self.capacity, dtype=np.float32)
         self.dones = np.zeros(self.capacity, dtype=np.float32)
+        self.steps = np.ones(self.capacity, dtype=np.float32)
         self.pos = 0  # next slot to write
         self.size = 0
 
     def __len__(self) -> int:
         return self.size
 
-    def add(self, obs, act, rew, next_obs, done) -> None:
+    def add(self, obs, act, rew, next_obs, done, steps=1) -> None:
         obs = np.asarray(obs, dtype=np.float32).reshape(-1, self.n_obs)
         next_obs = np.asarray(next_obs, dtype=np.float32).reshape(-1, self.n_obs)
         k = obs.shape[0]
         act = np.broadcast_to(np.asarray(act, dtype=np.int64).reshape(-1), (k,))
         rew = np.broadcast_to(np.asarray(rew, dtype=np.float32).reshape(-1), (k,))
         done = np.broadcast_to(np.asarray(done, dtype=np.float32).reshape(-1), (k,))
+        steps = np.broadcast_to(np.asarray(steps, dtype=np.float32).reshape(-1), (k,))
         if next_obs.shape[0] != k:
             raise ValueError(f"obs has {k} rows but next_obs has {next_obs.shape[0]}")
         if k > self.capacity:  # only the newest `capacity` survive
-            obs, act, rew, next_obs, done = (a[-self.capacity:] for a in (obs, act, rew, next_obs, done))
+            obs, act, rew, next_obs, done, steps = (a[-self.capacity:] for a in (obs, act, rew, next_obs, done,
+                                                                                   steps))
             k = self.capacity
         idx = (self.pos + np.arange(k)) % self.capacity
         self.obs[idx] = obs
@@ -59,6 +66,7 @@ class ReplayBuffer:
         self.rewards[idx] = rew
         self.next_obs[idx] = next_obs
         self.dones[idx] = done
+        self.steps[idx] = steps
         self.pos = int((self.pos + k) % self.capacity)
         self.size = min(self.size + k, self.capacity)
 
@@ -72,4 +80,59 @@ class ReplayBuffer:
             torch.from_numpy(self.rewards[idx]),
             torch.from_numpy(self.next_obs[idx]),
             torch.from_numpy(self.dones[idx]),
+            torch.from_numpy(self.steps[idx]),
         )
+
+
+class NStepAccumulator:
+    """Per-environment n-step returns (Sutton and Barto 7.1) for ``n_envs`` environments.
+
+    ``push`` takes one-step transitions of some environments (``env`` their indices, each environment
+    at most once per call, in time order across calls) and returns the n-step transitions completed by
+    them as ``(obs, act, ret, next_obs, done, steps)`` arrays: a transition started at step t covers
+    ``k = min(n, steps to its episode's end)`` rewards, ``ret = sum_j gamma^j r_{t+j}``, ``next_obs``
+    the observation after step ``t + k - 1`` and ``done`` whether that step was terminal. A terminal
+    transition completes every pending one of its environment; ``flush`` completes the rest at a
+    truncation (bootstrapped from the last observation, k < n). ``n = 1`` passes transitions through.
+    """
+
+    def __init__(self, n: int, gamma: float, n_envs: int):
+        if n < 1 or n_envs < 1:
+            raise ValueError(f"n and n_envs must be >= 1, got {n}, {n_envs}")
+        self.n, self.gamma = int(n), float(gamma)
+        self.pending: list[deque] = [deque() for _ in range(int(n_envs))]
+
+    def push(self, env, obs, act, rew, next_obs, done) -> tuple:
+        out = []
+        for i, e in enumerate(np.asarray(env).reshape(-1)):
+            q = self.pending[e]
+            q.append((obs[i], act[i], float(rew[i])))
+            if done[i]:
+                while q:
+                    out.append(self._complete(q, next_obs[i], True))
+            elif len(q) == self.n:
+                out.append(self._complete(q, next_obs[i], False))
+        return self._stack(out)
+
+    def flush(self, last_obs) -> tuple:
+        """Complete every pending transition, bootstrapping from ``last_obs[e]`` (truncation)."""
+        out = []
+        for e, q in enumerate(self.pending):
+            while q:
+                out.append(self._complete(q, last_obs[e], False))
+        return self._stack(out)
+
+    def _complete(self, q: deque, next_obs, done: bool) -> tuple:
+        ret = 0.0
+        for j, (_, _, r) in enumerate(q):
+            ret += self.gamma ** j * r
+        o, a, _ = q.popleft()
+        return o, a, ret, next_obs, done, len(q) + 1
+
+    @staticmethod
+    def _stack(out: list) -> tuple:
+        if not out:
+            return ()
+        o, a, r, no, d, k = zip(*out, strict=True)
+        return (np.stack(o), np.asarray(a, np.int64), np.asarray(r, np.float32), np.stack(no),
+                np.asarray(d, bool), np.asarray(k, np.float32))

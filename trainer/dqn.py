@@ -10,8 +10,10 @@ numpy generator for minibatch sampling. The trainer drives it::
 
 Update (one gradient step, repeated ``gradient_steps`` times every ``train_every`` calls):
 
-- target ``y = r + gamma * (1 - done) * Q_target(s', argmax_a Q_online(s', a))`` (double DQN; with
-  ``double_dqn = False``: ``max_a Q_target(s', a)``), computed without gradient;
+- target ``y = r + gamma^k * (1 - done) * Q_target(s', argmax_a Q_online(s', a))`` (double DQN; with
+  ``double_dqn = False``: ``max_a Q_target(s', a)``), computed without gradient; ``k`` is the
+  transition's length (1, or up to ``n_step`` with n-step returns, where ``r`` is the discounted sum
+  of k rewards: ``trainer.buffers.NStepAccumulator``);
 - loss ``mean((Q_online(s, a) - y)^2)`` (MSE); one Adam step;
 - soft target update after every gradient step: ``theta_target <- theta_target + tau (theta - theta_target)``.
 
@@ -69,6 +71,9 @@ class DQNConfig:
     """Gradient steps per training call (the paper does not state its update rate; two per
     transition gives the bootstrapped fault-state values time to settle within a few hundred
     episodes)."""
+    n_step: int = 1
+    """Length of the returns stored in the buffer (1: the paper's one-step DQN). Longer returns
+    carry a trip's reward back through the counter's countdown in fewer updates."""
 
     def __post_init__(self):
         if isinstance(self.hidden, list):
@@ -78,7 +83,7 @@ class DQNConfig:
                 or any(isinstance(x, bool) or not isinstance(x, int) or x < 1 for x in h)):
             raise ValueError(f"[dqn] hidden must be a non-empty list of positive integers, got {h!r}")
         for key, lo in (("buffer_size", 1), ("batch_size", 1), ("eps_decay_episodes", 0),
-                        ("learning_starts", 0), ("train_every", 1), ("gradient_steps", 1)):
+                        ("learning_starts", 0), ("train_every", 1), ("gradient_steps", 1), ("n_step", 1)):
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ValueError(f"[dqn] {key} must be an integer >= {lo}, got {v!r}")
@@ -194,6 +199,16 @@ class DQNAgent:
         with torch.inference_mode():
             return self.q(torch.from_numpy(x)).numpy()
 
+    def snapshot(self) -> dict:
+        """A copy of the online network's parameters (``restore`` puts them back)."""
+        return {k: v.detach().clone() for k, v in self.q.state_dict().items()}
+
+    def restore(self, snap: dict) -> None:
+        """Load a ``snapshot`` into the online network in place (the numpy backend's views stay)."""
+        with torch.no_grad():
+            for k, p in self.q.state_dict().items():
+                p.copy_(snap[k])
+
     def greedy(self, obs) -> np.ndarray:
         """Greedy actions (B,) int64 (lowest index on ties)."""
         return self.q_values(obs).argmax(axis=1)
@@ -206,10 +221,11 @@ class DQNAgent:
         return np.where(explore, rand, a)
 
     # ---------------------------------------------------------------- learning
-    def observe(self, obs, act, rew, next_obs, done) -> None:
-        """Store a transition or a batch of them (``done``: terminal, no bootstrap)."""
+    def observe(self, obs, act, rew, next_obs, done, steps=1) -> None:
+        """Store a transition or a batch of them (``done``: terminal, no bootstrap; ``steps``: the
+        transitions' length k, bootstrapped with gamma^k)."""
         o = self.normalizer.apply(obs).reshape(-1, self.n_obs)
-        self.buffer.add(o, act, rew, self.normalizer.apply(next_obs), done)
+        self.buffer.add(o, act, rew, self.normalizer.apply(next_obs), done, steps)
         self.n_transitions += o.shape[0]
 
     def td_target(self, batch: ReplayBatch) -> torch.Tensor:
@@ -221,7 +237,7 @@ class DQNAgent:
                 v_next = q_next_t.gather(1, a_star).squeeze(1)
             else:
                 v_next = q_next_t.max(dim=1).values
-            return batch.rewards + self.cfg.gamma * (1.0 - batch.dones) * v_next
+            return batch.rewards + self.cfg.gamma ** batch.steps * (1.0 - batch.dones) * v_next
 
     def train_step(self, batch: ReplayBatch) -> float:
         """One gradient step on ``batch`` and a soft target update; returns the loss.
@@ -233,7 +249,8 @@ class DQNAgent:
             x = self._x if b == self.cfg.batch_size else np.empty((2 * b, self.n_obs), np.float32)
             x[:b] = batch.obs.numpy()
             x[b:] = batch.next_obs.numpy()
-            return self._np_step(x, batch.actions.numpy(), batch.rewards.numpy(), batch.dones.numpy())
+            return self._np_step(x, batch.actions.numpy(), batch.rewards.numpy(), batch.dones.numpy(),
+                                 batch.steps.numpy())
         y = self.td_target(batch)
         q = self.q(batch.obs).gather(1, batch.actions.unsqueeze(1)).squeeze(1)
         loss = F.mse_loss(q, y)
@@ -260,13 +277,14 @@ class DQNAgent:
                 x = self._x
                 np.take(buf.obs, idx, axis=0, out=x[: c.batch_size])
                 np.take(buf.next_obs, idx, axis=0, out=x[c.batch_size:])
-                loss = self._np_step(x, buf.actions[idx], buf.rewards[idx], buf.dones[idx])
+                loss = self._np_step(x, buf.actions[idx], buf.rewards[idx], buf.dones[idx], buf.steps[idx])
             else:
                 loss = self.train_step(self.buffer.sample(self.rng, c.batch_size))
         return loss
 
     # ---------------------------------------------------------------- numpy backend
-    def _np_step(self, x: np.ndarray, actions: np.ndarray, rewards: np.ndarray, dones: np.ndarray) -> float:
+    def _np_step(self, x: np.ndarray, actions: np.ndarray, rewards: np.ndarray, dones: np.ndarray,
+                 steps: np.ndarray) -> float:
         """x: (2b, n_obs) = [obs; next_obs] (normalized)."""
         c = self.cfg
         b = x.shape[0] // 2
@@ -280,7 +298,7 @@ class DQNAgent:
             v_next = q_next_t[rows, _mlp(self._layers, x[b:])[-1].argmax(axis=1)]
         else:
             v_next = q_next_t.max(axis=1)
-        y = rewards + np.float32(c.gamma) * (np.float32(1.0) - dones) * v_next
+        y = rewards + np.float32(c.gamma) ** steps * (np.float32(1.0) - dones) * v_next
         diff = q_all[rows, actions] - y
         loss = float(diff @ diff) / b
         # backward of mean((q - y)^2) through the online network (first b rows only)

@@ -29,6 +29,7 @@ import torch
 from tqdm.auto import tqdm
 
 from emulator.plant.scenarios import EvalClass, Scenarios
+from trainer.buffers import NStepAccumulator
 from trainer.dqn import DQNAgent, DQNConfig
 from trainer.failures import Failure, classify
 from trainer.networks import ObsNormalizer
@@ -54,6 +55,12 @@ class NestedConfig:
     mix_backup_fail: float = 0.5
     mix_remote: float = 0.20
     mix_none: float = 0.15
+    # model selection (beyond the paper; 0 / 1 = off): train ``candidates`` independent learners per
+    # stage, validate each every ``select_every`` episodes on ``select_episodes`` fixed episodes of the
+    # stage's mix, keep the best network seen (lowest failure rate of the stage's learners)
+    candidates: int = 1
+    select_every: int = 0
+    select_episodes: int = 256
 
     @classmethod
     def from_dict(cls, d: dict) -> NestedConfig:
@@ -62,9 +69,12 @@ class NestedConfig:
         if bad:
             raise ValueError(f"unknown nested key {sorted(bad)[0]!r}")
         cfg = cls(**d)
-        for name in ("episodes_per_relay", "parallel_envs", "seeds", "normalizer_episodes"):
+        for name in ("episodes_per_relay", "parallel_envs", "seeds", "normalizer_episodes", "candidates",
+                     "select_episodes"):
             if getattr(cfg, name) < 1:
                 raise ValueError(f"nested.{name} must be >= 1, got {getattr(cfg, name)}")
+        if cfg.select_every < 0:
+            raise ValueError(f"nested.select_every must be >= 0, got {cfg.select_every}")
         if cfg.seed < 0:
             raise ValueError(f"nested.seed must be >= 0, got {cfg.seed}")
         mix = (cfg.mix_local, cfg.mix_backup, cfg.mix_remote, cfg.mix_none)
@@ -98,12 +108,14 @@ class NestedResult:
     stages: list[list[str]]
     wall_s: float
     seed: int
+    validation: dict[str, float]   # per relay: the kept network's validation failure rate (nan: none)
 
 
 def fit_normalizer(plant: Plant, rng: np.random.Generator, episodes: int, relay_index: int) -> ObsNormalizer:
     """Normalization of one relay's observation from null-action episodes of the training mix: the
     mean and spread of normal operation (samples before any fault), the magnitudes' spread floored
-    at ``norm_std_floor_pu``, and a clip at ``obs_clip`` (docs/relay_agent.md, network input)."""
+    at ``norm_std_floor_i_pu`` (currents) and ``norm_std_floor_v_pu`` (voltages), and a clip at
+    ``obs_clip`` (docs/relay_agent.md, network input)."""
     sim = FeederSim(plant, plant.episode_steps, rng)
     scen = plant.sampler.sample(rng, episodes)
     obs = [sim.reset(scen)[:, relay_index]]
@@ -112,7 +124,7 @@ def fit_normalizer(plant: Plant, rng: np.random.Generator, episodes: int, relay_
         obs.append(sim.step().obs[:, relay_index])
         normal.append(~sim.faulted)
     return ObsNormalizer.fit_normal(np.concatenate(obs), np.concatenate(normal), 6 * plant.agent.history,
-                                    plant.agent.norm_std_floor_pu, plant.agent.obs_clip)
+                                    plant.agent.std_floors(), plant.agent.obs_clip)
 
 
 def training_scenarios(plant: Plant, rng: np.random.Generator, n: int, learners: list[str],
@@ -146,6 +158,23 @@ def stages_for(plant: Plant, together: bool) -> list[list[str]]:
     return [list(g) for g in plant.section.groups] if together else [[r] for r in plant.section.order]
 
 
+def validation_failure(plant: Plant, agents: dict[str, DQNAgent], learners: list[int], scen: Scenarios,
+                       rng: np.random.Generator) -> float:
+    """Fraction of the validation episodes ``scen`` in which a learner fails, every trained relay
+    acting greedily (untrained ones take the null action), over the training episode length."""
+    names = plant.section.names
+    sim = FeederSim(plant, plant.episode_steps, rng)
+    obs = sim.reset(scen)
+    acting = [names.index(r) for r in agents]
+    for _n in range(plant.episode_steps):
+        actions = np.zeros((len(scen), len(names)), dtype=np.int64)
+        for r in acting:
+            actions[:, r] = agents[names[r]].greedy(obs[:, r])
+        obs = sim.step(actions).obs
+    kinds = classify(sim.record())
+    return float((kinds[:, learners] != Failure.OK).any(axis=1).mean())
+
+
 def train_nested(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, seed: int,
                  progress: bool = True, only: list[str] | None = None) -> NestedResult:
     """Run the nested schedule; ``only`` restricts it to the stages holding these relays (a leaf
@@ -153,61 +182,113 @@ def train_nested(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, seed: int,
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
-    names = plant.section.names
-    R = len(names)
-    T = plant.episode_steps
-    P = cfg.parallel_envs
     stages = stages_for(plant, cfg.train_equal_height_together)
     if only is not None:
         stages = [s for s in stages if set(s) & set(only)]
     agents: dict[str, DQNAgent] = {}
     curves: dict[str, RelayCurve] = {}
+    validation: dict[str, float] = {}
 
     for stage in stages:
-        learners = [names.index(r) for r in stage]
+        val_scen, val_seed = None, 0
+        if cfg.select_every:
+            val_scen = training_scenarios(plant, rng, cfg.select_episodes, stage, cfg)
+            val_seed = int(rng.integers(2**31))
+        best = None
+        for cand in range(cfg.candidates):
+            trained, cand_curves, score = _train_stage(plant, dqn, cfg, rng, stage, agents, val_scen, val_seed,
+                                                       progress, f"{'+'.join(stage)}" + (
+                                                           f" #{cand + 1}" if cfg.candidates > 1 else ""))
+            if best is None or score < best[2]:
+                best = (trained, cand_curves, score)
+        agents.update(best[0])
+        curves.update(best[1])
+        for r in stage:
+            validation[r] = best[2]
+    return NestedResult(agents, curves, stages, time.perf_counter() - t0, seed, validation)
+
+
+def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random.Generator, stage: list[str],
+                 trained: dict[str, DQNAgent], val_scen: Scenarios | None, val_seed: int, progress: bool,
+                 label: str) -> tuple[dict, dict, float]:
+    """Train one candidate of a stage's learners with the relays of earlier stages in ``trained``.
+    With ``select_every``, the learners' networks are validated every ``select_every`` episodes (and
+    at the end) and the best snapshot is kept. Returns (learner agents, curves, validation score)."""
+    names = plant.section.names
+    R = len(names)
+    T = plant.episode_steps
+    P = cfg.parallel_envs
+    agents = dict(trained)
+    learners = [names.index(r) for r in stage]
+    curves: dict[str, RelayCurve] = {}
+    for r in learners:
+        norm = fit_normalizer(plant, rng, cfg.normalizer_episodes, r)
+        agents[names[r]] = DQNAgent(dqn, plant.agent.n_obs, plant.agent.n_actions,
+                                    seed=int(rng.integers(2**31)), normalizer=norm)
+        curves[names[r]] = RelayCurve([], [])
+    frozen = [names.index(r) for r in agents if names.index(r) not in learners and cfg.freeze_trained]
+    updating = learners + ([] if cfg.freeze_trained else
+                           [names.index(r) for r in agents if names.index(r) not in learners])
+    best_score, best_snap = float("inf"), None
+
+    def validate() -> None:
+        nonlocal best_score, best_snap
+        if val_scen is None:
+            return
+        score = validation_failure(plant, agents, learners, val_scen, np.random.default_rng(val_seed))
+        if score < best_score:
+            best_score, best_snap = score, {r: agents[names[r]].snapshot() for r in learners}
+
+    sim = FeederSim(plant, T, rng)
+    bar = tqdm(total=cfg.episodes_per_relay, desc=f"train {label}", unit="ep", disable=not progress, leave=True)
+    done_eps = 0
+    next_check = cfg.select_every
+    while done_eps < cfg.episodes_per_relay:
+        b = min(P, cfg.episodes_per_relay - done_eps)
+        obs = sim.reset(training_scenarios(plant, rng, b, stage, cfg))
+        ep_reward = np.zeros((b, R))
+        eps = {r: agents[names[r]].epsilon(done_eps) for r in updating}
+        nstep = {r: NStepAccumulator(dqn.n_step, dqn.gamma, b) for r in updating}
+        for _n in range(T):
+            actions = np.zeros((b, R), dtype=np.int64)
+            for r in frozen:
+                actions[:, r] = agents[names[r]].greedy(obs[:, r])
+            for r in updating:
+                actions[:, r] = agents[names[r]].act(obs[:, r], eps[r], rng)
+            res = sim.step(actions)
+            for r in updating:
+                live = res.live[:, r]
+                if live.any():
+                    done_tr = nstep[r].push(np.flatnonzero(live), obs[live, r], actions[live, r],
+                                            res.reward[live, r], res.obs[live, r], res.done[live, r])
+                    if done_tr:
+                        agents[names[r]].observe(*done_tr)
+                for _ in range(int(live.sum())):   # one call per env transition (train_every inside)
+                    agents[names[r]].update()
+            ep_reward += res.reward
+            obs = res.obs
+            if res.done[:, learners].all():
+                break
+        for r in updating:   # truncation at the horizon: bootstrap the pending n-step transitions
+            done_tr = nstep[r].flush(obs[:, r])
+            if done_tr:
+                agents[names[r]].observe(*done_tr)
+        kinds = classify(sim.record())
         for r in learners:
-            norm = fit_normalizer(plant, rng, cfg.normalizer_episodes, r)
-            agents[names[r]] = DQNAgent(dqn, plant.agent.n_obs, plant.agent.n_actions,
-                                        seed=int(rng.integers(2**31)), normalizer=norm)
-            curves[names[r]] = RelayCurve([], [])
-        frozen = [names.index(r) for r in agents if names.index(r) not in learners and cfg.freeze_trained]
-        updating = learners + ([] if cfg.freeze_trained else
-                               [names.index(r) for r in agents if names.index(r) not in learners])
-        sim = FeederSim(plant, T, rng)
-        bar = tqdm(total=cfg.episodes_per_relay, desc=f"train {'+'.join(stage)}", unit="ep",
-                   disable=not progress, leave=True)
-        done_eps = 0
-        while done_eps < cfg.episodes_per_relay:
-            b = min(P, cfg.episodes_per_relay - done_eps)
-            obs = sim.reset(training_scenarios(plant, rng, b, stage, cfg))
-            ep_reward = np.zeros((b, R))
-            eps = {r: agents[names[r]].epsilon(done_eps) for r in updating}
-            for _n in range(T):
-                actions = np.zeros((b, R), dtype=np.int64)
-                for r in frozen:
-                    actions[:, r] = agents[names[r]].greedy(obs[:, r])
-                for r in updating:
-                    actions[:, r] = agents[names[r]].act(obs[:, r], eps[r], rng)
-                res = sim.step(actions)
-                for r in updating:
-                    live = res.live[:, r]
-                    if live.any():
-                        agents[names[r]].observe(obs[live, r], actions[live, r], res.reward[live, r],
-                                                 res.obs[live, r], res.done[live, r])
-                    for _ in range(int(live.sum())):   # one call per env transition (train_every inside)
-                        agents[names[r]].update()
-                ep_reward += res.reward
-                obs = res.obs
-                if res.done[:, learners].all():
-                    break
-            kinds = classify(sim.record())
-            for r in learners:
-                curves[names[r]].reward.extend(ep_reward[:, r].tolist())
-                curves[names[r]].failed.extend((kinds[:, r] != Failure.OK).tolist())
-            done_eps += b
-            bar.update(b)
-            last = curves[names[learners[0]]]
-            bar.set_postfix(reward=f"{np.mean(last.reward[-50:]):.0f}",
-                            fail=f"{np.mean(last.failed[-50:]):.2f}")
-        bar.close()
-    return NestedResult(agents, curves, stages, time.perf_counter() - t0, seed)
+            curves[names[r]].reward.extend(ep_reward[:, r].tolist())
+            curves[names[r]].failed.extend((kinds[:, r] != Failure.OK).tolist())
+        done_eps += b
+        bar.update(b)
+        last = curves[names[learners[0]]]
+        bar.set_postfix(reward=f"{np.mean(last.reward[-50:]):.0f}", fail=f"{np.mean(last.failed[-50:]):.2f}")
+        if cfg.select_every and done_eps >= next_check:
+            validate()
+            next_check += cfg.select_every
+    bar.close()
+    if val_scen is not None:
+        validate()
+        for r in learners:
+            agents[names[r]].restore(best_snap[r])
+    else:
+        best_score = float("nan")
+    return {names[r]: agents[names[r]] for r in learners}, curves, best_score

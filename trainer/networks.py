@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -86,13 +85,14 @@ class ObsNormalizer:
         return cls(mean.astype(np.float32), inv.astype(np.float32), clip)
 
     @classmethod
-    def fit_normal(cls, obs, normal_mask, n_magnitudes: int, std_floor: float, clip: float) -> ObsNormalizer:
+    def fit_normal(cls, obs, normal_mask, n_magnitudes: int, std_floor, clip: float) -> ObsNormalizer:
         """The network-input normalization of docs/relay_agent.md section 3a.
 
         ``obs`` (n, n_obs), ``normal_mask`` (n,) bool: the rows of normal operation (before any fault).
         Over those rows, in float64: ``mean`` and ``std`` per feature; for the first ``n_magnitudes``
-        features ``std = max(std, std_floor)``; the remaining features (breaker status, counter) get
-        mean 0 and inv_std 1; ``inv_std = 1 / std`` (1 where ``std`` is 0); both rounded to float32.
+        features ``std = max(std, std_floor)`` (``std_floor``: one number, or one per magnitude); the
+        remaining features (breaker status, counter) get mean 0 and inv_std 1; ``inv_std = 1 / std``
+        (1 where ``std`` is 0); both rounded to float32.
         """
         x = np.asarray(obs, dtype=np.float64)
         m = np.asarray(normal_mask)
@@ -103,9 +103,9 @@ class ObsNormalizer:
         k = int(n_magnitudes)
         if not 0 <= k <= x.shape[1]:
             raise ValueError(f"n_magnitudes {n_magnitudes} outside 0..{x.shape[1]}")
-        floor = float(std_floor)
-        if not (math.isfinite(floor) and floor >= 0):
-            raise ValueError(f"std_floor must be a finite number >= 0, got {std_floor!r}")
+        floor = np.broadcast_to(np.asarray(std_floor, dtype=np.float64), (k,)) if k else np.zeros(0)
+        if not (np.all(np.isfinite(floor)) and np.all(floor >= 0)):
+            raise ValueError(f"std_floor must be finite numbers >= 0, got {std_floor!r}")
         rows = x[m]
         if rows.shape[0] < 1:
             raise ValueError("normalizer: no normal-operation samples to fit on")

@@ -14,7 +14,7 @@ document and parity-tested bit for bit against these functions). Summary:
   oldest first; the history is pre-filled with the magnitude of the pre-filled ring.
 - **Network input** (section 3a): ``trainer.networks.ObsNormalizer``: ``(obs - mean) * inv_std`` then a
   clip to ``[-obs_clip, obs_clip]``, fitted on normal operation with the magnitudes' spread floored at
-  ``norm_std_floor_pu`` (both ``AgentConfig``).
+  ``norm_std_floor_i_pu`` (currents) and ``norm_std_floor_v_pu`` (voltages) (all ``AgentConfig``).
 - **Counter machine** (section 4): actions 0 countdown, 1..9 set, 10 reset; a trip is issued when an
   active counter counts down to 0; the trip latches and later actions are ignored.
 - **Breaker** (section 5): a trip at step ``n`` to a closed, non-stuck breaker opens it at step
@@ -412,15 +412,17 @@ def reward(cfg: RewardConfig, zone, fault_present, primary_failed, trip) -> np.n
 @dataclass(frozen=True)
 class AgentConfig:
     """``configs/paper.toml`` [agent]: observation history ``m``, counter range, tick, breaker time, and
-    the network-input normalization (doc section 3a): the clip ``obs_clip`` and the floor of the
-    magnitudes' normal-operation spread ``norm_std_floor_pu``."""
+    the network-input normalization (doc section 3a): the clip ``obs_clip`` and the floors of the
+    normal-operation spread of the current and voltage magnitudes, ``norm_std_floor_i_pu`` and
+    ``norm_std_floor_v_pu``."""
 
     history: int = 4
     counter_max: int = 9
     tick: int = 1
     breaker_op_cycles: float = 0.0
     obs_clip: float = 24.0
-    norm_std_floor_pu: float = 0.05
+    norm_std_floor_i_pu: float = 0.05
+    norm_std_floor_v_pu: float = 0.05
 
     def __post_init__(self):
         for key in ("history", "counter_max", "tick"):
@@ -430,7 +432,7 @@ class AgentConfig:
         v = self.breaker_op_cycles
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
             raise ValueError(f"[agent] breaker_op_cycles must be a finite number >= 0, got {v!r}")
-        for key in ("obs_clip", "norm_std_floor_pu"):
+        for key in ("obs_clip", "norm_std_floor_i_pu", "norm_std_floor_v_pu"):
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
                 raise ValueError(f"[agent] {key} must be a finite number > 0, got {v!r}")
@@ -446,6 +448,12 @@ class AgentConfig:
     @property
     def n_actions(self) -> int:
         return self.counter_max + 2
+
+    def std_floors(self) -> np.ndarray:
+        """(6 * history,) float64: the spread floor of each magnitude feature (``i_a, i_b, i_c`` get
+        the current floor, ``v_a, v_b, v_c`` the voltage floor, in every history step)."""
+        step = [self.norm_std_floor_i_pu] * 3 + [self.norm_std_floor_v_pu] * 3
+        return np.tile(np.asarray(step, dtype=np.float64), self.history)
 
     def op_steps(self, samples_per_cycle: int) -> int:
         """Breaker operating time in samples: ``breaker_op_cycles * N`` rounded up (never early)."""
