@@ -3,7 +3,7 @@ module ``emulator.plant._kernel``.
 
 Used by the package install (``setup.py``: ``cffi_modules=[..., "emulator/plant/build_kernel.py:ffibuilder"]``)
 and lazily on first use by ``emulator/plant/solver.py`` (:func:`build_inplace`) when the compiled module is missing
-or older than the C sources. Portable flags: ``-std=c99 -O2``, no ``-march``, no fast-math.
+or older than the C sources. Portable flags: ``-std=c99 -O3`` (the lane loops vectorise), no ``-march``, no fast-math.
 """
 
 from __future__ import annotations
@@ -16,7 +16,9 @@ import cffi
 HERE = os.path.dirname(os.path.abspath(__file__))
 KDIR = os.path.join(HERE, "kernel")
 HEADERS = ("nrk.h",)
-CFLAGS = ["-std=c99", "-O2", "-ffp-contract=fast", "-fno-fast-math", "-Wall", "-Wextra", "-Wno-unused-parameter"]
+# -O3: the lane loops (one SIMD vector of episodes) vectorise; -fno-math-errno lets sqrt vectorise
+CFLAGS = ["-std=c99", "-O3", "-ffp-contract=fast", "-fno-fast-math", "-fno-math-errno", "-Wall", "-Wextra",
+          "-Wno-unused-parameter", "-g"]
 _INT_DEFINE = re.compile(r"^#define\s+(NRK_\w+)\s+(\d+)\b")
 
 

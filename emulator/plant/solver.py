@@ -97,6 +97,33 @@ def _openblas():
 _NT = len(FaultType)
 
 
+def _min_degree_order(struct: np.ndarray) -> np.ndarray:
+    """Greedy minimum-degree elimination order of a symmetric structure (ties: lowest index)."""
+    n = len(struct)
+    adj = [set(np.flatnonzero(struct[i]).tolist()) - {i} for i in range(n)]
+    left = set(range(n))
+    order = []
+    while left:
+        k = min(left, key=lambda i: (len(adj[i]), i))
+        for a in adj[k]:
+            adj[a] |= adj[k] - {a}
+            adj[a].discard(k)
+        left.discard(k)
+        adj[k] = set()
+        order.append(k)
+    return np.asarray(order, dtype=int)
+
+
+def _symbolic_fill(struct: np.ndarray) -> np.ndarray:
+    """Structure of L + U when ``struct`` (already in elimination order) is factored in order."""
+    fill = struct.copy()
+    np.fill_diagonal(fill, True)
+    for k in range(len(fill)):
+        nb = k + 1 + np.flatnonzero(fill[k, k + 1:])
+        fill[np.ix_(nb, nb)] = True
+    return fill
+
+
 @dataclass
 class RelayPhasors:
     """Phasors of one network state per episode.
@@ -185,8 +212,10 @@ class PlantSolver:
         self._ZA = np.zeros((0, n, p), dtype=complex)
         self._AZ = np.zeros((0, p, n), dtype=complex)
         self._ZT = np.zeros((0, p, p), dtype=self._it_dtype)
-        self._pp = -(-p // 16) * 16   # ZT rows padded for the kernel (NRK_CW)
-        self._ZTp = np.zeros((0, p, 2, self._pp), dtype=np.float32 if self.single else np.float64)
+        self._build_sparse()
+        nl, nu = len(self._lcol), len(self._ucol)
+        self._LV, self._UV, self._DV = (np.zeros((0, m), dtype=complex) for m in (nl, nu, n))
+        self._LV32, self._UV32, self._DV32 = (np.zeros((0, m), dtype=np.complex64) for m in (nl, nu, n))
         self._VS = np.zeros((0, n), dtype=complex)
         self._US = np.zeros((0, p), dtype=complex)
         self._US64 = np.zeros((0, p), dtype=self._it_dtype)
@@ -381,10 +410,10 @@ class PlantSolver:
         z = np.zeros((self.n, self.n), dtype=complex)
         z[np.ix_(alive, alive)] = np.linalg.inv(y[np.ix_(alive, alive)])
         gi = len(self._groups)
-        p = self.n_br
         if gi >= len(self._Z):
             cap = max(16, 2 * len(self._Z))
-            for name in ("_Z", "_ZA", "_AZ", "_ZT", "_ZTp", "_VS", "_US", "_US64", "_gscale"):
+            for name in ("_Z", "_ZA", "_AZ", "_ZT", "_VS", "_US", "_US64", "_gscale", "_LV", "_UV", "_DV",
+                         "_LV32", "_UV32", "_DV32"):
                 old = getattr(self, name)
                 new = np.zeros((cap,) + old.shape[1:], dtype=old.dtype)
                 new[:len(old)] = old
@@ -397,14 +426,59 @@ class PlantSolver:
         self._Z[gi], self._ZA[gi], self._AZ[gi] = z, za, az
         self._sym &= bool(np.abs(z - z.T).max() <= 1e-9 * np.abs(z).max())
         self._ZT[gi] = self._times_a(az).T / vb[None, :]
-        if self.backend == "c":
-            self._ZTp[gi, :, 0, :p] = self._ZT[gi].real
-            self._ZTp[gi, :, 1, :p] = self._ZT[gi].imag
+        self._LV[gi], self._UV[gi], self._DV[gi] = self._factor(y, alive)
+        self._LV32[gi], self._UV32[gi], self._DV32[gi] = self._LV[gi], self._UV[gi], self._DV[gi]
         self._VS[gi], self._US[gi] = vs, self._times_a(vs[None, :])[0] / vb
         self._US64[gi] = self._US[gi]
         self._gscale[gi] = s
         self._groups[key] = gi
         return gi
+
+    def _build_sparse(self):
+        """One elimination order and LU pattern for every network (tap combination, open set).
+
+        Every network's Y has the structure of the closed feeder or less (an open breaker only removes
+        couplings, de-energised nodes drop out), so one minimum-degree order of that structure, and its
+        symbolic fill, serves them all. The feeder is radial: the order eliminates from the leaves,
+        and the factors keep about as many entries as Y (where the dense Kron reduction has P^2)."""
+        f, n = self.feeder, self.n
+        struct = np.abs(self.y_fixed) > 0
+        for reg in f.regulators:
+            nd = np.asarray(reg.nodes)[np.asarray(reg.nodes) != GROUND]
+            struct[np.ix_(nd, nd)] = True
+        struct |= struct.T
+        perm = _min_degree_order(struct)
+        iperm = np.empty(n, dtype=int)
+        iperm[perm] = np.arange(n)
+        fill = _symbolic_fill(struct[np.ix_(perm, perm)])
+        low, up = np.tril(fill, -1), np.triu(fill, 1)
+        self._perm, self._iperm, self._fill = perm, iperm, fill
+        self._lptr = np.concatenate([[0], np.cumsum(low.sum(axis=1))]).astype(np.int32)
+        self._lcol = np.nonzero(low)[1].astype(np.int32)
+        self._uptr = np.concatenate([[0], np.cumsum(up.sum(axis=1))]).astype(np.int32)
+        self._ucol = np.nonzero(up)[1].astype(np.int32)
+        self._low, self._up = low, up
+
+    def _factor(self, y: np.ndarray, alive: np.ndarray):
+        """LU (no pivoting, in the shared elimination order) of the energised part of y: the values of
+        the strict lower factor (unit diagonal), the strict upper factor, and the inverse pivots (0 on
+        de-energised nodes, whose voltages are then exactly 0)."""
+        perm, n = self._perm, self.n
+        live = np.zeros(n, dtype=bool)
+        live[alive] = True
+        live = live[perm]
+        a = y[np.ix_(perm, perm)] * (live[:, None] & live[None, :])
+        for k in range(n):
+            if live[k]:
+                a[k + 1:, k] /= a[k, k]
+                a[k + 1:, k + 1:] -= np.outer(a[k + 1:, k], a[k, k + 1:])
+        scale = np.abs(a).max()
+        if np.abs(a[~self._fill]).max(initial=0.0) > 1e-9 * scale:
+            raise PlantError("network admittance matrix has fill outside the shared LU pattern")
+        d = np.diag(a)
+        dinv = np.zeros(n, dtype=complex)
+        dinv[live] = 1.0 / d[live]
+        return a[self._low], a[self._up], dinv
 
     def _times_a(self, m: np.ndarray) -> np.ndarray:
         """``m @ A`` for the load incidence matrix A (each column: +1 at br_a, -1 at br_b)."""
@@ -660,6 +734,8 @@ class PlantSolver:
         # episodes sorted by network, then cut into chunks
         order = np.argsort(gid_ep, kind="stable")
         slices = [order[s:s + self.chunk] for s in range(0, B, self.chunk)]
+        if self.backend == "c" and self.fast_loads:
+            return self._solve_c(slices, gid_ep, lm, K, dY, fline, om, jw, i_a, v_v, v_nodes, j_all)
 
         def run(sl):
             return self._solve_chunk(gid_ep[sl], lm[sl], K[sl], dY[sl], fline[sl], om[sl],
@@ -721,7 +797,6 @@ class PlantSolver:
         starts = np.concatenate([[0], cut]).astype(int)
         ends = np.concatenate([cut, [b]]).astype(int)
         ranges = [(int(gid[s]), int(s), int(e)) for s, e in zip(starts, ends, strict=True)]
-        ck = self.backend == "c" and self.fast_loads
         fe = np.flatnonzero(np.any(dY != 0, axis=(1, 2)))
         faulted = len(fe) > 0
         allf = len(fe) == b
@@ -743,79 +818,108 @@ class PlantSolver:
             # u = us - Qt^T (vsk + W x), Qt = M^T aK / vb (f, k, P): load voltage (pu) per fault current
             mv = np.matmul(M, vsk[:, :, None]).transpose(0, 2, 1)          # (f, 1, k)
             us[fe] -= np.matmul(mv, aK)[:, 0, :] * self._ivb
-            if ck:
-                Qt = np.matmul(M.transpose(0, 2, 1), aK)
-                Qt *= self._ivb
-            else:
-                Qt = np.matmul(np.ascontiguousarray(M.transpose(0, 2, 1), dtype=dt), aK.astype(dt))
-                Qt *= self._ivb.astype(rt)
-                Wc = W.astype(dt)
-                us = us.astype(dt)
+            Qt = np.matmul(np.ascontiguousarray(M.transpose(0, 2, 1), dtype=dt), aK.astype(dt))
+            Qt *= self._ivb.astype(rt)
+            Wc = W.astype(dt)
+            us = us.astype(dt)
         else:
-            us = self._US[gid] if ck else self._US64[gid]
-        if ck:
-            x, it = self._iterate_c(gid, lm, us, fe, W if faulted else None, Qt if faulted else None, jw)
-        else:
-            x, it = self._iterate_numpy(ranges, gid, lm, us, fe, faulted, allf, Wc if faulted else None,
-                                        Qt if faulted else None, jw)
+            us = self._US64[gid]
+        x, it = self._iterate_numpy(ranges, gid, lm, us, fe, faulted, allf, Wc if faulted else None,
+                                    Qt if faulted else None, jw)
         return self._outputs(x, it, gid, ranges, fe, faulted, vsk if faulted else None,
                              W if faulted else None, M if faulted else None, zrows if faulted else None,
                              gf if faulted else None, Kf if faulted else None, dY, fline, om, keep_nodes)
 
-    def _iterate_c(self, gid, lm, us, fe, W, Qt, jw):
-        """The fixed point by the compiled kernel: (x (b, P) complex128, largest iteration count)."""
+    def _solve_c(self, slices, gid, lm, K, dY, fline, om, jw, i_a, v_v, v_nodes, j_all) -> RelayPhasors:
+        """Every state by the compiled kernel, one call per chunk (writing the outputs in place)."""
         ffi, lib = _kernel()
-        b, P = lm.shape[0], self.n_br
-        k = self._kp
-        pr = ffi.new("nrk_problem *")
-        keep = []
+        B = lm.shape[0]
+        keep = [self._kp["_arrays"]]
 
-        def ptr(a, t="double *"):
-            a = np.ascontiguousarray(a)
+        def buf(a, dtype, t="double *"):
+            a = np.ascontiguousarray(a, dtype=dtype)
             keep.append(a)
             return ffi.cast(t, ffi.from_buffer(a))
 
-        pr.P, pr.PP, pr.nz, pr.ni0 = P, self._pp, self._sl_z.stop, self._sl_i.start
+        pr = ffi.new("nrk_problem *")
+        for name, val in self._kp.items():
+            if name != "_arrays":
+                setattr(pr, name, val)
         pr.max_iter, pr.tol = self.max_iter, self.tol
-        pr.zt = ffi.cast("void *", ffi.from_buffer(self._ZTp))
-        pr.yv, pr.ks, pr.lo, pr.hi = k["yv"], k["ks"], k["lo"], k["hi"]
-        pr.gscale = ffi.cast("double *", ffi.from_buffer(self._gscale))
-        pr.b = b
-        pr.gid = ptr(gid.astype(np.int64, copy=False), "long long *")
-        lm = np.ascontiguousarray(lm, dtype=float)
-        pr.lm, pr.n_loads = ptr(lm), lm.shape[1]
-        pr.br_load = k["br_load"]
-        pr.us = ptr(us.astype(complex, copy=False))
-        if W is not None:
-            fidx = np.full(b, -1, dtype=np.int64)
-            fidx[fe] = np.arange(len(fe))
-            pr.fidx, pr.k = ptr(fidx, "long long *"), W.shape[1]
-            pr.W, pr.Qt = ptr(W.astype(complex, copy=False)), ptr(Qt.astype(complex, copy=False))
+        pr.lv, pr.uv, pr.dv = (ffi.cast("void *", ffi.from_buffer(a)) for a in
+                               ((self._LV32, self._UV32, self._DV32) if self.single else
+                                (self._LV, self._UV, self._DV)))
+        pr.lvd, pr.uvd, pr.dvd = (ffi.cast("double *", ffi.from_buffer(a)) for a in (self._LV, self._UV, self._DV))
+        pr.gscale, pr.us, pr.vs, pr.z = (ffi.cast("double *", ffi.from_buffer(a))
+                                         for a in (self._gscale, self._US, self._VS, self._Z))
+        n, P = self.n, self.n_br
+        if self._sym:   # (A^T Z)[p, node] = (Z A)[node, p]: rows of ZA, contiguous
+            pr.za, pr.za_g, pr.za_k, pr.za_p = ffi.cast("double *", ffi.from_buffer(self._ZA)), n * P, P, 1
+        else:
+            pr.za, pr.za_g, pr.za_k, pr.za_p = ffi.cast("double *", ffi.from_buffer(self._AZ)), n * P, 1, n
+        pr.gid = buf(gid, np.int64, "long long *")
+        pr.lm, pr.n_loads = buf(lm, float), lm.shape[1]
+        faulted = bool(np.any(dY != 0))
+        pr.k = K.shape[1] if faulted else 0
+        if faulted:
+            pr.K, pr.dY = buf(K, np.int64, "long long *"), buf(dY, complex)
+            pr.fline = buf(fline, np.int64, "long long *")
         if jw is not None:
-            pr.warm = ptr(jw.astype(complex, copy=False))
-        x = np.empty((b, P), dtype=complex)
-        iters = np.empty(b, dtype=np.int32)
-        pr.x = ffi.cast("double *", ffi.from_buffer(x))
-        pr.iters = ffi.cast("int *", ffi.from_buffer(iters))
-        it = lib.nrk_iterate(pr, int(self.single))
-        if it < 0:
-            raise PlantError("plant kernel: bad arguments or out of memory")
-        return x, int(it)
+            pr.warm = buf(jw, complex)
+        pr.open = buf(om, np.uint8, "unsigned char *")
+        iters = np.zeros(B, dtype=np.int32)
+        pr.x, pr.iters = ffi.cast("double *", ffi.from_buffer(j_all)), ffi.cast("int *", ffi.from_buffer(iters))
+        pr.ia, pr.vv = ffi.cast("double *", ffi.from_buffer(i_a)), ffi.cast("double *", ffi.from_buffer(v_v))
+        if v_nodes is not None:
+            pr.vn = ffi.cast("double *", ffi.from_buffer(v_nodes))
+
+        def run(sl):
+            q = ffi.new("nrk_problem *", pr[0])
+            order = np.ascontiguousarray(sl, dtype=np.int64)
+            q.order, q.b = ffi.cast("long long *", ffi.from_buffer(order)), len(order)
+            return lib.nrk_solve(q, int(self.single))
+
+        if self.threads > 1 and len(slices) > 1:
+            with ThreadPoolExecutor(self.threads) as pool:
+                its = list(pool.map(run, slices))
+        else:
+            its = [run(sl) for sl in slices]
+        if min(its, default=0) < 0:
+            raise PlantError("plant kernel: bad arguments, out of memory or a singular fault system")
+        return RelayPhasors(list(self.relays), i_a, v_v, v_nodes, j_all, int(max(its, default=0)))
 
     @property
     def _kp(self):
-        """Per-phase constants handed to the kernel (built once)."""
+        """Constants of the feeder handed to the kernel (built once): name -> cffi pointer, plus the
+        arrays behind them under "_arrays"."""
         kp = getattr(self, "_kp_cache", None)
         if kp is None:
             ffi, _lib = _kernel()
             nz, P = self._sl_z.stop, self.n_br
             lo, hi = np.zeros(P), np.zeros(P)
             lo[nz:], hi[nz:] = self._r_lo, self._r_hi
+            ip = self._iperm
+            R = self.R
+            r_nodes = np.zeros((R, 6), dtype=np.int32)
+            r_slot = np.zeros((R, 3), dtype=np.int32)
+            r_y = np.zeros((R, 3, 6), dtype=complex)
+            r_nph = np.zeros(R, dtype=np.int32)
+            r_line = np.zeros(R, dtype=np.int32)
+            for r, (ln, nph, nodes, yrow, slots) in enumerate(self.relay_info):
+                r_line[r], r_nph[r] = self.line_names.index(ln), nph
+                r_nodes[r, :2 * nph], r_slot[r, :nph], r_y[r, :nph, :2 * nph] = nodes, slots, yrow
             arrs = {"yv": np.ascontiguousarray(self.br_yv, dtype=complex),
                     "ks": np.ascontiguousarray(self.br_ks, dtype=complex), "lo": lo, "hi": hi,
-                    "br_load": np.ascontiguousarray(self.br_load, dtype=np.int64)}
-            kp = {n: ffi.cast("long long *" if n == "br_load" else "double *", ffi.from_buffer(a))
-                  for n, a in arrs.items()}
+                    "ivb": np.ascontiguousarray(self._ivb, dtype=float), "r_y": r_y,
+                    "br_load": np.ascontiguousarray(self.br_load, dtype=np.int64),
+                    "perm": self._perm.astype(np.int32), "iperm": ip.astype(np.int32),
+                    "lptr": self._lptr, "lcol": self._lcol, "uptr": self._uptr, "ucol": self._ucol,
+                    "pa": np.where(self.br_a != GROUND, ip[self.br_a], -1).astype(np.int32),
+                    "pb": np.where(self.br_b != GROUND, ip[self.br_b], -1).astype(np.int32),
+                    "r_line": r_line, "r_nph": r_nph, "r_nodes": r_nodes, "r_slot": r_slot}
+            types = {np.dtype(np.int64): "long long *", np.dtype(np.int32): "int *"}
+            kp = {k: ffi.cast(types.get(a.dtype, "double *"), ffi.from_buffer(a)) for k, a in arrs.items()}
+            kp.update(n=self.n, P=P, nz=nz, ni0=self._sl_i.start, R=R)
             kp["_arrays"] = arrs
             self._kp_cache = kp
         return kp
@@ -870,20 +974,9 @@ class PlantSolver:
         b = x.shape[0]
         # outputs at the relay nodes (or all nodes)
         rn = np.arange(self.n) if keep_nodes else self._relay_nodes
-        if self.backend == "c":
-            ffi, lib = _kernel()
-            vn = np.empty((b, len(rn)), dtype=complex)
-            rn64 = np.ascontiguousarray(rn, dtype=np.int64)
-            g64 = np.ascontiguousarray(gid, dtype=np.int64)
-            lib.nrk_outputs(b, self.n, self.n_br, len(rn), ffi.cast("long long *", ffi.from_buffer(rn64)),
-                            ffi.cast("long long *", ffi.from_buffer(g64)),
-                            ffi.cast("double *", ffi.from_buffer(self._VS)),
-                            ffi.cast("double *", ffi.from_buffer(self._ZA)),
-                            ffi.cast("double *", ffi.from_buffer(x)), ffi.cast("double *", ffi.from_buffer(vn)))
-        else:
-            vn = self._VS[gid[:, None], rn[None, :]]
-            for g, s, e in ranges:
-                vn[s:e] += x[s:e] @ self._ZA[g][rn].T
+        vn = self._VS[gid[:, None], rn[None, :]]
+        for g, s, e in ranges:
+            vn[s:e] += x[s:e] @ self._ZA[g][rn].T
         if faulted:
             vk = vsk + np.matmul(W, x[fe][:, :, None])[:, :, 0]
             corr = np.matmul(M, vk[:, :, None])                            # (f, k, 1)

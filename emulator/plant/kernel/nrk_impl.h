@@ -1,240 +1,445 @@
-/* One precision and instruction set of the iteration kernel: included by nrk.c with REAL, SFX (name
- * suffix), CWI (columns per register block: divides NRK_CW) and NRK_TARGET (function attribute,
- * possibly empty) defined. */
+/* One precision and instruction set of the solver: included by nrk.c with REAL (iteration element
+ * type), SFX (name suffix) and NRK_TARGET (function attribute, possibly empty) defined. */
 
 #define CAT_(a, b) a##b
 #define CAT(a, b) CAT_(a, b)
+#define ROW (2 * NRK_L)
 
+/* native SIMD vectors (NRK_VB bytes, unaligned) of REAL and of double; NH, NHD: vectors per NRK_L lanes */
+typedef REAL CAT(vraw_, SFX) __attribute__((vector_size(NRK_VB)));
+typedef CAT(vraw_, SFX) CAT(vec_, SFX) __attribute__((aligned(sizeof(REAL)), may_alias));
+typedef double CAT(vrawd_, SFX) __attribute__((vector_size(NRK_VB)));
+typedef CAT(vrawd_, SFX) CAT(vecd_, SFX) __attribute__((aligned(sizeof(double)), may_alias));
+#define VEC CAT(vec_, SFX)
+#define NH ((int)(NRK_L * sizeof(REAL) / NRK_VB))
+#define NHD ((int)(NRK_L * sizeof(double) / NRK_VB))
+
+#define NRK_T REAL
+#define NRK_V CAT(vec_, SFX)
+#define NRK_NH NH
+#define NRK_LU CAT(lu_, SFX)
+#define NRK_INJ CAT(inject_, SFX)
+#include "nrk_lu.h"
+#undef NRK_T
+#undef NRK_V
+#undef NRK_NH
+#undef NRK_LU
+#undef NRK_INJ
+#define NRK_T double
+#define NRK_V CAT(vecd_, SFX)
+#define NRK_NH NHD
+#define NRK_LU CAT(lud_, SFX)
+#define NRK_INJ CAT(injectd_, SFX)
+#include "nrk_lu.h"
+#undef NRK_T
+#undef NRK_V
+#undef NRK_NH
+#undef NRK_LU
+#undef NRK_INJ
+
+/* Working set of one block of lanes; every array is rows of ROW (lane vectors). */
 typedef struct {
-    long long e;        /* episode */
-    int it;
-    int cur;            /* which of u[0], u[1] holds this iteration's voltages */
-    REAL *x;            /* (2, PP) planar deviation currents */
-    REAL *u[2];         /* (2, PP) planar voltages: this and the previous iteration */
-    REAL *w, *q;        /* (k, 2, PP) planar W and Qt rows (faulted episodes) */
-    int faulted;
-} CAT(slot_, SFX);
+    REAL *x;            /* (P) deviation currents */
+    REAL *u[2];         /* (P) load-phase voltages: this and the previous iteration */
+    REAL *us;           /* (P) source (and fault) part of u */
+    REAL *v;            /* (n) node voltages of the deviation currents, by elimination position */
+    REAL *cz;           /* (nz) constant Z phases: (s - m) * Yeq * vbase */
+    REAL *km;           /* (P - nz) PQ / constant |I| phases: m * S* / vbase */
+    REAL *ak;           /* (P, k) fault: (A^T Z[:, K]) / vbase */
+    REAL *mm;           /* (k, k) fault: M = (I + dY Z[K, K])^-1 dY */
+    double *xd, *vd, *bd, *md; /* (P), (n), (n), (k, k): the same in double for the outputs */
+    REAL act[NRK_L];    /* 1 while the lane iterates */
+    int kpos[NRK_KMAX][NRK_L]; /* fault nodes by elimination position */
+    long long ep[NRK_L];
+    int it[NRK_L];
+} CAT(ws_, SFX);
 
-/* u_s = us_s + sum_i x_s[i] * ZT[i, :] for NS slots (complex, planar), in column blocks of CWI.
- * Accumulators stay in registers (NS is a constant after inlining); the four real products of a
- * complex product go to four accumulators (independent chains), combined once per block. */
-static NRK_INLINE void CAT(mvbody_, SFX)(const int NS, int P, int PP, const REAL *zt, REAL *const *xs,
-                                          REAL *const *uo, REAL *const *us)
+/* Lane l of block w starts episode e: load coefficients, start point, fault set-up (double). Returns
+ * whether the lane is faulted. */
+NRK_TARGET static int CAT(fill_, SFX)(const nrk_problem *p, CAT(ws_, SFX) *w, int l, long long e, long long g)
 {
-    int j0, i, s, jj;
-    for (j0 = 0; j0 < PP; j0 += CWI) {
-        REAL arr[NRK_EB][CWI], aii[NRK_EB][CWI], ari[NRK_EB][CWI], air[NRK_EB][CWI];
-        NRK_UNROLL
-        for (s = 0; s < NS; s++)
-            for (jj = 0; jj < CWI; jj++) {
-                arr[s][jj] = us[s][j0 + jj];
-                air[s][jj] = us[s][PP + j0 + jj];
-                aii[s][jj] = 0;
-                ari[s][jj] = 0;
+    const int P = p->P, nz = p->nz, k = p->k;
+    const double sg = p->gscale[g];
+    const double *us = p->us + 2 * (size_t)g * P;
+    double m[NRK_KMAX * NRK_KMAX * 2], t0[2 * NRK_KMAX];
+    int i, r, c, faulted = 0;
+    w->ep[l] = e;
+    w->act[l] = 1;
+    w->it[l] = 0;
+    for (i = 0; i < P; i++) {
+        const double mu = p->lm[(size_t)e * p->n_loads + p->br_load[i]];
+        REAL *x = w->x + (size_t)i * ROW;
+        if (i < nz) {
+            w->cz[(size_t)i * ROW + l] = (REAL)((sg - mu) * p->yv[2 * i]);
+            w->cz[(size_t)i * ROW + NRK_L + l] = (REAL)((sg - mu) * p->yv[2 * i + 1]);
+        } else {
+            w->km[(size_t)(i - nz) * ROW + l] = (REAL)(mu * p->ks[2 * i]);
+            w->km[(size_t)(i - nz) * ROW + NRK_L + l] = (REAL)(mu * p->ks[2 * i + 1]);
+        }
+        x[l] = p->warm ? (REAL)p->warm[2 * ((size_t)e * P + i)] : 0;
+        x[NRK_L + l] = p->warm ? (REAL)p->warm[2 * ((size_t)e * P + i) + 1] : 0;
+        w->us[(size_t)i * ROW + l] = (REAL)us[2 * i];
+        w->us[(size_t)i * ROW + NRK_L + l] = (REAL)us[2 * i + 1];
+    }
+    if (k == 0)
+        return 0;
+    {
+        const double *dy = p->dY + 2 * (size_t)e * k * k;
+        for (i = 0; i < 2 * k * k; i++)
+            faulted |= dy[i] != 0.0;
+        for (r = 0; r < k; r++)
+            w->kpos[r][l] = p->iperm[p->K[(size_t)e * k + r]];
+        if (!faulted) {
+            /* M = 0: the block's fault correction leaves this lane alone */
+            for (r = 0; r < k * k; r++) {
+                w->mm[(size_t)r * ROW + l] = w->mm[(size_t)r * ROW + NRK_L + l] = 0;
+                w->md[(size_t)r * ROW + l] = w->md[(size_t)r * ROW + NRK_L + l] = 0;
             }
-        for (i = 0; i < P; i++) {
-            const REAL *zr = zt + (size_t)i * 2 * PP + j0;
-            const REAL *zi = zr + PP;
-            NRK_UNROLL
-            for (s = 0; s < NS; s++) {
-                const REAL xr = xs[s][i], xi = xs[s][PP + i];
-                for (jj = 0; jj < CWI; jj++) {
-                    arr[s][jj] += xr * zr[jj];
-                    aii[s][jj] += xi * zi[jj];
-                    ari[s][jj] += xr * zi[jj];
-                    air[s][jj] += xi * zr[jj];
+            return 0;
+        }
+        if (nrk_fault_m(k, dy, p->z + 2 * (size_t)g * p->n * p->n, p->n, p->K + (size_t)e * k, m) != 0)
+            return -1;
+    }
+    /* t0 = M vs[K]: the fault's current from the source alone; us -= aK^T t0 / vb */
+    for (r = 0; r < k; r++) {
+        double tr = 0, ti = 0;
+        for (c = 0; c < k; c++) {
+            const double *vk = p->vs + 2 * ((size_t)g * p->n + p->K[(size_t)e * k + c]);
+            const double mr = m[2 * (r * k + c)], mi = m[2 * (r * k + c) + 1];
+            tr += mr * vk[0] - mi * vk[1];
+            ti += mr * vk[1] + mi * vk[0];
+            w->mm[(size_t)(r * k + c) * ROW + l] = (REAL)mr;
+            w->mm[(size_t)(r * k + c) * ROW + NRK_L + l] = (REAL)mi;
+            w->md[(size_t)(r * k + c) * ROW + l] = mr;
+            w->md[(size_t)(r * k + c) * ROW + NRK_L + l] = mi;
+        }
+        t0[2 * r] = tr;
+        t0[2 * r + 1] = ti;
+    }
+    for (i = 0; i < P; i++) {
+        double sr = 0, si = 0;
+        for (r = 0; r < k; r++) {
+            const double *a = p->za + 2 * (g * p->za_g + p->K[(size_t)e * k + r] * p->za_k + i * p->za_p);
+            const double ar = a[0] * p->ivb[i], ai = a[1] * p->ivb[i];
+            w->ak[(size_t)(i * k + r) * ROW + l] = (REAL)ar;
+            w->ak[(size_t)(i * k + r) * ROW + NRK_L + l] = (REAL)ai;
+            sr += ar * t0[2 * r] - ai * t0[2 * r + 1];
+            si += ar * t0[2 * r + 1] + ai * t0[2 * r];
+        }
+        w->us[(size_t)i * ROW + l] = (REAL)(us[2 * i] - sr);
+        w->us[(size_t)i * ROW + NRK_L + l] = (REAL)(us[2 * i + 1] - si);
+    }
+    return 1;
+}
+
+/* u = us + A^T v / vb, minus the fault's correction aK^T (M v[K]) when the block has a fault */
+static NRK_INLINE void CAT(voltages_, SFX)(const nrk_problem *p, CAT(ws_, SFX) *w, int anyf, REAL *restrict u)
+{
+    const int P = p->P, k = p->k;
+    REAL tr[NRK_KMAX][NRK_L], ti[NRK_KMAX][NRK_L];
+    int i, r, c, l;
+    for (i = 0; i < P; i++) {
+        const REAL s = (REAL)p->ivb[i];
+        const VEC *us = (const VEC *)(w->us + (size_t)i * ROW);
+        const VEC *va = p->pa[i] >= 0 ? (const VEC *)(w->v + (size_t)p->pa[i] * ROW) : NULL;
+        const VEC *vb = p->pb[i] >= 0 ? (const VEC *)(w->v + (size_t)p->pb[i] * ROW) : NULL;
+        VEC *ui = (VEC *)(u + (size_t)i * ROW);
+        int h;
+        for (h = 0; h < 2 * NH; h++) {
+            VEC dd = us[h] - us[h];
+            if (va)
+                dd = va[h];
+            if (vb)
+                dd -= vb[h];
+            ui[h] = dd * s + us[h];
+        }
+    }
+    if (!anyf)
+        return;
+    for (r = 0; r < k; r++)
+        for (l = 0; l < NRK_L; l++) {
+            const REAL *vk = w->v + (size_t)w->kpos[r][l] * ROW;
+            tr[r][l] = vk[l];
+            ti[r][l] = vk[NRK_L + l];
+        }
+    {
+        REAL sr[NRK_KMAX][NRK_L], si[NRK_KMAX][NRK_L];
+        for (r = 0; r < k; r++) {
+            for (l = 0; l < NRK_L; l++)
+                sr[r][l] = si[r][l] = 0;
+            for (c = 0; c < k; c++) {
+                const REAL *m = w->mm + (size_t)(r * k + c) * ROW;
+                for (l = 0; l < NRK_L; l++) {
+                    sr[r][l] += m[l] * tr[c][l] - m[NRK_L + l] * ti[c][l];
+                    si[r][l] += m[l] * ti[c][l] + m[NRK_L + l] * tr[c][l];
                 }
             }
         }
-        NRK_UNROLL
-        for (s = 0; s < NS; s++)
-            for (jj = 0; jj < CWI; jj++) {
-                uo[s][j0 + jj] = arr[s][jj] - aii[s][jj];
-                uo[s][PP + j0 + jj] = ari[s][jj] + air[s][jj];
+        for (i = 0; i < P; i++) {
+            VEC *ui = (VEC *)(u + (size_t)i * ROW);
+            int h;
+            for (h = 0; h < NH; h++) {
+                VEC ur = ui[h], uim = ui[NH + h];
+                for (r = 0; r < k; r++) {
+                    const VEC *a = (const VEC *)(w->ak + (size_t)(i * k + r) * ROW);
+                    const VEC tr_ = ((const VEC *)sr[r])[h], ti_ = ((const VEC *)si[r])[h];
+                    ur -= a[h] * tr_ - a[NH + h] * ti_;
+                    uim -= a[h] * ti_ + a[NH + h] * tr_;
+                }
+                ui[h] = ur;
+                ui[NH + h] = uim;
             }
-    }
-}
-
-static NRK_INLINE void CAT(matvec_, SFX)(int ns, int P, int PP, const REAL *zt, REAL *const *xs,
-                                         REAL *const *uo, REAL *const *us)
-{
-    switch (ns) {
-    case 4: CAT(mvbody_, SFX)(4, P, PP, zt, xs, uo, us); break;
-    case 3: CAT(mvbody_, SFX)(3, P, PP, zt, xs, uo, us); break;
-    case 2: CAT(mvbody_, SFX)(2, P, PP, zt, xs, uo, us); break;
-    default: CAT(mvbody_, SFX)(1, P, PP, zt, xs, uo, us); break;
-    }
-}
-
-/* u -= Qt^T (W x) (the fault's Woodbury correction) */
-static NRK_INLINE void CAT(fault_, SFX)(int k, int P, int PP, const REAL *w, const REAL *q, const REAL *x, REAL *u)
-{
-    int r, i;
-    for (r = 0; r < k; r++) {
-        const REAL *wr = w + (size_t)r * 2 * PP, *wi = wr + PP;
-        const REAL *qr = q + (size_t)r * 2 * PP, *qi = qr + PP;
-        REAL tr = 0, ti = 0;
-        for (i = 0; i < P; i++) {
-            tr += wr[i] * x[i] - wi[i] * x[PP + i];
-            ti += wr[i] * x[PP + i] + wi[i] * x[i];
-        }
-        for (i = 0; i < P; i++) {
-            u[i] -= tr * qr[i] - ti * qi[i];
-            u[PP + i] -= tr * qi[i] + ti * qr[i];
         }
     }
 }
 
-/* x = loads(u) (closed-form models, vlowpu = 0); returns max |u - u_old| over re and im parts
- * (or 0 when u_old is NULL) */
-static NRK_INLINE double CAT(loads_, SFX)(const nrk_problem *p, const double *m, double sg, const REAL *u,
-                               const REAL *uo, REAL *x)
+/* x = loads(u) on the iterating lanes (closed-form models, vlowpu = 0); d: per lane the largest change
+ * of a real or imaginary part of u from uo (NaN if any is NaN) */
+static NRK_INLINE void CAT(loads_, SFX)(const nrk_problem *p, CAT(ws_, SFX) *w, double sg, const REAL *restrict u,
+                                        const REAL *restrict uo, double *d)
 {
-    const int PP = p->PP, P = p->P, nz = p->nz, ni0 = p->ni0;
-    int i;
-    double d = 0.0;
+    const int P = p->P, nz = p->nz, ni0 = p->ni0;
+    const REAL *act = w->act;
+    REAL dm[NRK_L], nan[NRK_L];
+    int i, l;
     for (i = 0; i < nz; i++) {
-        const double a = sg - m[i];
-        const REAL cr = (REAL)(a * p->yv[2 * i]), ci = (REAL)(a * p->yv[2 * i + 1]);
-        const REAL ur = u[i], ui = u[PP + i];
-        x[i] = cr * ur - ci * ui;
-        x[PP + i] = cr * ui + ci * ur;
+        const REAL *c = w->cz + (size_t)i * ROW, *ui = u + (size_t)i * ROW;
+        REAL *x = w->x + (size_t)i * ROW;
+        for (l = 0; l < NRK_L; l++) {
+            const REAL xr = c[l] * ui[l] - c[NRK_L + l] * ui[NRK_L + l];
+            const REAL xi = c[l] * ui[NRK_L + l] + c[NRK_L + l] * ui[l];
+            x[l] = act[l] != 0 ? xr : x[l];
+            x[NRK_L + l] = act[l] != 0 ? xi : x[NRK_L + l];
+        }
     }
     for (i = nz; i < P; i++) {
-        const REAL ur = u[i], ui = u[PP + i];
-        REAL r = ur * ur + ui * ui, rc, wr, wi;
+        const REAL *c = w->km + (size_t)(i - nz) * ROW, *ui = u + (size_t)i * ROW;
+        const REAL c0r = (REAL)(sg * p->yv[2 * i]), c0i = (REAL)(sg * p->yv[2 * i + 1]);
+        const REAL lo = (REAL)p->lo[i], hi = (REAL)p->hi[i];
+        REAL *x = w->x + (size_t)i * ROW;
+        REAL rr[NRK_L];
+        for (l = 0; l < NRK_L; l++)
+            rr[l] = ui[l] * ui[l] + ui[NRK_L + l] * ui[NRK_L + l];
         if (i >= ni0)
-            r = (REAL)sqrt((double)r);
-        if (r < (REAL)p->lo[i]) r = (REAL)p->lo[i];
-        if (r > (REAL)p->hi[i]) r = (REAL)p->hi[i];
-        rc = (REAL)1 / r;
-        wr = (REAL)(sg * p->yv[2 * i]) - (REAL)(m[i] * p->ks[2 * i]) * rc;
-        wi = (REAL)(sg * p->yv[2 * i + 1]) - (REAL)(m[i] * p->ks[2 * i + 1]) * rc;
-        x[i] = wr * ur - wi * ui;
-        x[PP + i] = wr * ui + wi * ur;
-    }
-    if (uo) {
-        int nan = 0;
-        for (i = 0; i < P; i++) {
-            const double a = fabs((double)(uo[i] - u[i])), c = fabs((double)(uo[PP + i] - u[PP + i]));
-            nan |= (a != a) | (c != c);
-            if (a > d) d = a;
-            if (c > d) d = c;
+            for (l = 0; l < NRK_L; l++)
+                rr[l] = NRK_SQRT(rr[l]);
+        for (l = 0; l < NRK_L; l++) {
+            REAL r = rr[l] < lo ? lo : rr[l];
+            r = r > hi ? hi : r;
+            {
+                const REAL rc = (REAL)1 / r;
+                const REAL wr = c0r - c[l] * rc, wi = c0i - c[NRK_L + l] * rc;
+                const REAL xr = wr * ui[l] - wi * ui[NRK_L + l], xi = wr * ui[NRK_L + l] + wi * ui[l];
+                x[l] = act[l] != 0 ? xr : x[l];
+                x[NRK_L + l] = act[l] != 0 ? xi : x[NRK_L + l];
+            }
         }
-        if (nan)
-            d = NAN;  /* as numpy's max: a NaN ends the iteration (not > tol) */
     }
-    return d;
-}
-
-static NRK_INLINE void CAT(to_planar_, SFX)(const double *z, int P, int PP, REAL *out)
-{
-    int i;
+    if (!uo)
+        return;
+    for (l = 0; l < NRK_L; l++)
+        dm[l] = nan[l] = 0;
     for (i = 0; i < P; i++) {
-        out[i] = (REAL)z[2 * i];
-        out[PP + i] = (REAL)z[2 * i + 1];
+        const REAL *a = u + (size_t)i * ROW, *b = uo + (size_t)i * ROW;
+        for (l = 0; l < NRK_L; l++) {
+            const REAL er = a[l] - b[l], ei = a[NRK_L + l] - b[NRK_L + l];
+            const REAL fr = er < 0 ? -er : er, fi = ei < 0 ? -ei : ei;
+            const REAL f = fr > fi ? fr : fi;
+            dm[l] = f > dm[l] ? f : dm[l];
+            nan[l] += (REAL)((er != er) | (ei != ei));
+        }
     }
-    for (i = P; i < PP; i++)
-        out[i] = out[PP + i] = 0;
+    for (l = 0; l < NRK_L; l++)
+        d[l] = nan[l] != 0 ? NAN : (double)dm[l];
 }
 
-NRK_TARGET static int CAT(iterate_, SFX)(const nrk_problem *p)
+/* Outputs of the block in double from its converged deviation currents */
+NRK_TARGET static void CAT(outputs_, SFX)(const nrk_problem *p, CAT(ws_, SFX) *w, int nl, int anyf, long long g)
 {
-    const int P = p->P, PP = p->PP, k = p->fidx ? p->k : 0;
-    const size_t row = 2 * (size_t)PP;
-    const size_t per = row * (3 + 2 * (size_t)k);
-    REAL *mem = (REAL *)calloc(NRK_EB * per + NRK_EB * row, sizeof(REAL));
-    REAL *usb = mem + NRK_EB * per;
-    REAL *usp[NRK_EB], *xs[NRK_EB], *uo[NRK_EB];
-    CAT(slot_, SFX) sl[NRK_EB];
-    double mbuf[NRK_EB][NRK_MAXP];
-    long long nxt = 0;
-    int ns = 0, s, worst = 0;
-    if (!mem)
-        return -1;
-    for (s = 0; s < NRK_EB; s++) {
-        REAL *base = mem + s * per;
-        sl[s].x = base;
-        sl[s].u[0] = base + row;
-        sl[s].u[1] = base + 2 * row;
-        sl[s].w = base + 3 * row;
-        sl[s].q = base + (3 + (size_t)k) * row;
-        usp[s] = usb + s * row;
+    const int n = p->n, P = p->P, k = p->k;
+    const size_t nnzl = (size_t)p->lptr[n], nnzu = (size_t)p->uptr[n];
+    const double *lv = p->lvd + 2 * g * nnzl, *uv = p->uvd + 2 * g * nnzu, *dv = p->dvd + 2 * (size_t)g * n;
+    const double *vs = p->vs + 2 * (size_t)g * n;
+    double *v = w->vd;
+    int i, l, r, c, a, j;
+    for (i = 0; i < P * ROW; i++)
+        w->xd[i] = (double)w->x[i];
+    CAT(injectd_, SFX)(p, w->xd, v);
+    CAT(lud_, SFX)(p, lv, uv, dv, v);
+    for (i = 0; i < n; i++) {
+        const double *s = vs + 2 * (size_t)p->perm[i];
+        for (l = 0; l < NRK_L; l++) {
+            v[(size_t)i * ROW + l] += s[0];
+            v[(size_t)i * ROW + NRK_L + l] += s[1];
+        }
     }
-    while (nxt < p->b || ns > 0) {
-        long long g;
-        /* fill free slots with the next episodes of the current network */
-        g = ns > 0 ? p->gid[sl[0].e] : p->gid[nxt];
-        while (ns < NRK_EB && nxt < p->b && p->gid[nxt] == g) {
-            CAT(slot_, SFX) *t = &sl[ns];
-            const long long e = nxt++;
-            int i;
-            t->e = e;
-            t->it = 0;
-            t->cur = 0;
-            if (p->warm)
-                CAT(to_planar_, SFX)(p->warm + 2 * (size_t)e * P, P, PP, t->x);
-            else
-                memset(t->x, 0, row * sizeof(REAL));
-            CAT(to_planar_, SFX)(p->us + 2 * (size_t)e * P, P, PP, usp[ns]);
-            t->faulted = k > 0 && p->fidx[e] >= 0;
-            if (t->faulted) {
-                const size_t f = (size_t)p->fidx[e];
-                int r;
-                for (r = 0; r < k; r++) {
-                    CAT(to_planar_, SFX)(p->W + 2 * (f * k + r) * P, P, PP, t->w + r * row);
-                    CAT(to_planar_, SFX)(p->Qt + 2 * (f * k + r) * P, P, PP, t->q + r * row);
+    if (anyf) {
+        /* v -= Z K (M v[K]): the fault's currents, through one more solve */
+        double tr[NRK_KMAX][NRK_L], ti[NRK_KMAX][NRK_L];
+        memset(w->bd, 0, (size_t)n * ROW * sizeof(double));
+        for (r = 0; r < k; r++)
+            for (l = 0; l < NRK_L; l++) {
+                double sr = 0, si = 0;
+                for (c = 0; c < k; c++) {
+                    const double *m = w->md + (size_t)(r * k + c) * ROW;
+                    const double *vk = v + (size_t)w->kpos[c][l] * ROW;
+                    sr += m[l] * vk[l] - m[NRK_L + l] * vk[NRK_L + l];
+                    si += m[l] * vk[NRK_L + l] + m[NRK_L + l] * vk[l];
+                }
+                tr[r][l] = sr;
+                ti[r][l] = si;
+            }
+        for (r = 0; r < k; r++)
+            for (l = 0; l < NRK_L; l++) {
+                double *b = w->bd + (size_t)w->kpos[r][l] * ROW;
+                b[l] += tr[r][l];
+                b[NRK_L + l] += ti[r][l];
+            }
+        CAT(lud_, SFX)(p, lv, uv, dv, w->bd);
+        for (i = 0; i < n * ROW; i++)
+            v[i] -= w->bd[i];
+    }
+    for (l = 0; l < nl; l++) {
+        const long long e = w->ep[l];
+        double *xo = p->x + 2 * (size_t)e * P;
+        for (i = 0; i < P; i++) {
+            xo[2 * i] = w->xd[(size_t)i * ROW + l];
+            xo[2 * i + 1] = w->xd[(size_t)i * ROW + NRK_L + l];
+        }
+        p->iters[e] = w->it[l];
+        if (p->vn) {
+            double *o = p->vn + 2 * (size_t)e * n;
+            for (i = 0; i < n; i++) {
+                o[2 * i] = v[(size_t)p->iperm[i] * ROW + l];
+                o[2 * i + 1] = v[(size_t)p->iperm[i] * ROW + NRK_L + l];
+            }
+        }
+    }
+    /* relay currents: the line's sending-end YPrim rows times its node voltages, for all lanes at
+     * once; the fault's change of a faulted relay line and open breakers per lane */
+    for (r = 0; r < p->R; r++) {
+        const int nph = p->r_nph[r];
+        for (a = 0; a < nph; a++) {
+            const double *y = p->r_y + 2 * (size_t)(18 * r + 6 * a);
+            const int s = p->r_slot[3 * r + a];
+            const double *va = v + (size_t)p->iperm[p->r_nodes[6 * r + a]] * ROW;
+            CAT(vecd_, SFX) cv[2 * NHD];
+            double cur[2 * NRK_L];
+            int h;
+            memset(cv, 0, sizeof cv);
+            for (j = 0; j < 2 * nph; j++) {
+                const CAT(vecd_, SFX) *sv = (const CAT(vecd_, SFX) *)(v + (size_t)p->iperm[p->r_nodes[6 * r + j]] * ROW);
+                const double yr = y[2 * j], yi = y[2 * j + 1];
+                for (h = 0; h < NHD; h++) {
+                    cv[h] += yr * sv[h] - yi * sv[NHD + h];
+                    cv[NHD + h] += yr * sv[NHD + h] + yi * sv[h];
                 }
             }
-            for (i = 0; i < P; i++)
-                mbuf[ns][i] = p->lm[(size_t)e * p->n_loads + p->br_load[i]];
-            ns++;
-        }
-        for (s = 0; s < ns; s++) {
-            xs[s] = sl[s].x;
-            uo[s] = sl[s].u[sl[s].cur];
-        }
-        CAT(matvec_, SFX)(ns, P, PP, (const REAL *)p->zt + (size_t)g * P * row, xs, uo, usp);
-        for (s = 0; s < ns;) {
-            CAT(slot_, SFX) *t = &sl[s];
-            REAL *u = t->u[t->cur];
-            double d;
-            t->it++;
-            if (t->faulted)
-                CAT(fault_, SFX)(k, P, PP, t->w, t->q, t->x, u);
-            d = CAT(loads_, SFX)(p, mbuf[s], p->gscale[g], u, t->it > 1 ? t->u[1 - t->cur] : NULL, t->x);
-            if ((t->it > 1 && !(d > p->tol)) || t->it >= p->max_iter) {
-                /* done: write out, move the last slot here */
-                double *xo = p->x + 2 * (size_t)t->e * P;
-                int i;
-                for (i = 0; i < P; i++) {
-                    xo[2 * i] = (double)t->x[i];
-                    xo[2 * i + 1] = (double)t->x[PP + i];
+            memcpy(cur, cv, sizeof cur);
+            for (l = 0; l < nl; l++) {
+                const long long e = w->ep[l];
+                double *ia = p->ia + 2 * (((size_t)e * p->R + r) * 3 + s);
+                double *vv = p->vv + 2 * (((size_t)e * p->R + r) * 3 + s);
+                double cr = cur[l], ci = cur[NRK_L + l];
+                if (k > 0 && p->fline[e] == p->r_line[r]) {
+                    const double *dy = p->dY + 2 * ((size_t)e * k + a) * k;
+                    for (j = 0; j < 2 * nph; j++) {
+                        const double *sv = v + (size_t)p->iperm[p->r_nodes[6 * r + j]] * ROW;
+                        cr += dy[2 * j] * sv[l] - dy[2 * j + 1] * sv[NRK_L + l];
+                        ci += dy[2 * j] * sv[NRK_L + l] + dy[2 * j + 1] * sv[l];
+                    }
                 }
-                p->iters[t->e] = t->it;
-                if (t->it > worst)
-                    worst = t->it;
-                ns--;
-                if (s != ns) {
-                    CAT(slot_, SFX) tmp = sl[s];
-                    REAL *tu = usp[s];
-                    int i2;
-                    sl[s] = sl[ns];
-                    sl[ns] = tmp;
-                    usp[s] = usp[ns];
-                    usp[ns] = tu;
-                    for (i2 = 0; i2 < P; i2++)
-                        mbuf[s][i2] = mbuf[ns][i2];
-                }
-                continue;
+                if (p->open[(size_t)e * p->R + r])
+                    cr = ci = 0.0;
+                ia[0] = cr;
+                ia[1] = ci;
+                vv[0] = va[l];
+                vv[1] = va[NRK_L + l];
             }
-            t->cur = 1 - t->cur;
-            s++;
         }
+    }
+}
+
+NRK_TARGET static int CAT(solve_, SFX)(const nrk_problem *p)
+{
+    const int n = p->n, P = p->P, nz = p->nz, k = p->k;
+    const size_t nnzl = (size_t)p->lptr[n], nnzu = (size_t)p->uptr[n];
+    const size_t nreal = (size_t)ROW * (4 * (size_t)P + n + (size_t)nz + (P - nz) + (size_t)P * k + (size_t)k * k);
+    const size_t ndbl = (size_t)ROW * ((size_t)P + 2 * (size_t)n + (size_t)k * k);
+    REAL *mem = (REAL *)calloc(nreal, sizeof(REAL));
+    double *memd = (double *)calloc(ndbl, sizeof(double));
+    CAT(ws_, SFX) w;
+    long long s0 = 0;
+    int worst = 0, err = 0;
+    if (!mem || !memd) {
+        free(mem);
+        free(memd);
+        return -1;
+    }
+    w.x = mem;
+    w.u[0] = w.x + (size_t)P * ROW;
+    w.u[1] = w.u[0] + (size_t)P * ROW;
+    w.us = w.u[1] + (size_t)P * ROW;
+    w.v = w.us + (size_t)P * ROW;
+    w.cz = w.v + (size_t)n * ROW;
+    w.km = w.cz + (size_t)nz * ROW;
+    w.ak = w.km + (size_t)(P - nz) * ROW;
+    w.mm = w.ak + (size_t)P * k * ROW;
+    w.xd = memd;
+    w.vd = w.xd + (size_t)P * ROW;
+    w.bd = w.vd + (size_t)n * ROW;
+    w.md = w.bd + (size_t)n * ROW;
+    while (s0 < p->b && !err) {
+        const long long g = p->gid[p->order[s0]];
+        const REAL *lv = (const REAL *)p->lv + 2 * g * nnzl, *uv = (const REAL *)p->uv + 2 * g * nnzu;
+        const REAL *dv = (const REAL *)p->dv + 2 * (size_t)g * n;
+        const double sg = p->gscale[g];
+        double d[NRK_L];
+        int nl = 0, anyf = 0, live, it, l, cur = 0;
+        /* a block: the next episodes of this network, up to NRK_L; spare lanes idle at zero */
+        /* no clearing: idle lanes keep the previous block's (finite) values and are never written out */
+        memset(w.kpos, 0, sizeof w.kpos);
+        for (l = 0; l < NRK_L; l++)
+            w.act[l] = 0;
+        while (nl < NRK_L && s0 + nl < p->b && p->gid[p->order[s0 + nl]] == g) {
+            const int f = CAT(fill_, SFX)(p, &w, nl, p->order[s0 + nl], g);
+            if (f < 0)
+                err = 1;
+            anyf |= f > 0;
+            nl++;
+        }
+        live = nl;
+        for (it = 1; live > 0 && !err; it++) {
+            REAL *u = w.u[cur];
+            CAT(inject_, SFX)(p, w.x, w.v);
+            CAT(lu_, SFX)(p, lv, uv, dv, w.v);
+            CAT(voltages_, SFX)(p, &w, anyf, u);
+            CAT(loads_, SFX)(p, &w, sg, u, it > 1 ? w.u[1 - cur] : NULL, d);
+            for (l = 0; l < nl; l++) {
+                if (w.act[l] == 0)
+                    continue;
+                w.it[l] = it;
+                if ((it > 1 && !(d[l] > p->tol)) || it >= p->max_iter) {
+                    w.act[l] = 0;
+                    live--;
+                    if (it > worst)
+                        worst = it;
+                }
+            }
+            cur = 1 - cur;
+        }
+        if (!err)
+            CAT(outputs_, SFX)(p, &w, nl, anyf, g);
+        s0 += nl;
     }
     free(mem);
-    return worst;
+    free(memd);
+    return err ? -1 : worst;
 }
 
+#undef ROW
+#undef VEC
+#undef NH
+#undef NHD
 #undef CAT
 #undef CAT_
