@@ -54,6 +54,21 @@ typedef struct {
     int it[NRK_L];
 } CAT(ws_, SFX);
 
+/* Start fetching episode e's input rows: episodes come in network order, scattered through memory,
+ * and each row is a cache miss that the lane set-up would otherwise wait for */
+static NRK_INLINE void CAT(prefetch_, SFX)(const nrk_problem *p, long long e)
+{
+    size_t i;
+    const size_t nw = 16 * (size_t)p->P, nl = 8 * (size_t)p->n_loads, ny = 16 * (size_t)p->k * p->k;
+    if (p->warm)
+        for (i = 0; i < nw; i += 64)
+            __builtin_prefetch((const char *)(p->warm + 2 * (size_t)e * p->P) + i);
+    for (i = 0; i < nl; i += 64)
+        __builtin_prefetch((const char *)(p->lm + (size_t)e * p->n_loads) + i);
+    for (i = 0; i < ny; i += 64)
+        __builtin_prefetch((const char *)(p->dY + 2 * (size_t)e * p->k * p->k) + i);
+}
+
 /* Lane l of block w starts episode e: load coefficients, start point, fault set-up (double). Returns
  * whether the lane is faulted. */
 NRK_TARGET static int CAT(fill_, SFX)(const nrk_problem *p, CAT(ws_, SFX) *w, int l, long long e, long long g)
@@ -66,20 +81,33 @@ NRK_TARGET static int CAT(fill_, SFX)(const nrk_problem *p, CAT(ws_, SFX) *w, in
     w->ep[l] = e;
     w->act[l] = 1;
     w->it[l] = 0;
-    for (i = 0; i < P; i++) {
-        const double mu = p->lm[(size_t)e * p->n_loads + p->br_load[i]];
-        REAL *x = w->x + (size_t)i * ROW;
-        if (i < nz) {
-            w->cz[(size_t)i * ROW + l] = (REAL)((sg - mu) * p->yv[2 * i]);
-            w->cz[(size_t)i * ROW + NRK_L + l] = (REAL)((sg - mu) * p->yv[2 * i + 1]);
-        } else {
-            w->km[(size_t)(i - nz) * ROW + l] = (REAL)(mu * p->ks[2 * i]);
-            w->km[(size_t)(i - nz) * ROW + NRK_L + l] = (REAL)(mu * p->ks[2 * i + 1]);
+    {
+        const double *lm = p->lm + (size_t)e * p->n_loads;
+        REAL *cz = w->cz + l, *km = w->km + l, *x = w->x + l, *u = w->us + l;
+        for (i = 0; i < nz; i++) {
+            const double a = sg - lm[p->br_load[i]];
+            cz[(size_t)i * ROW] = (REAL)(a * p->yv[2 * i]);
+            cz[(size_t)i * ROW + NRK_L] = (REAL)(a * p->yv[2 * i + 1]);
         }
-        x[l] = p->warm ? (REAL)p->warm[2 * ((size_t)e * P + i)] : 0;
-        x[NRK_L + l] = p->warm ? (REAL)p->warm[2 * ((size_t)e * P + i) + 1] : 0;
-        w->us[(size_t)i * ROW + l] = (REAL)us[2 * i];
-        w->us[(size_t)i * ROW + NRK_L + l] = (REAL)us[2 * i + 1];
+        for (i = nz; i < P; i++) {
+            const double mu = lm[p->br_load[i]];
+            km[(size_t)(i - nz) * ROW] = (REAL)(mu * p->ks[2 * i]);
+            km[(size_t)(i - nz) * ROW + NRK_L] = (REAL)(mu * p->ks[2 * i + 1]);
+        }
+        if (p->warm) {
+            const double *wm = p->warm + 2 * (size_t)e * P;
+            for (i = 0; i < P; i++) {
+                x[(size_t)i * ROW] = (REAL)wm[2 * i];
+                x[(size_t)i * ROW + NRK_L] = (REAL)wm[2 * i + 1];
+            }
+        } else {
+            for (i = 0; i < P; i++)
+                x[(size_t)i * ROW] = x[(size_t)i * ROW + NRK_L] = 0;
+        }
+        for (i = 0; i < P; i++) {
+            u[(size_t)i * ROW] = (REAL)us[2 * i];
+            u[(size_t)i * ROW + NRK_L] = (REAL)us[2 * i + 1];
+        }
     }
     if (k == 0)
         return 0;
@@ -402,7 +430,10 @@ NRK_TARGET static int CAT(solve_, SFX)(const nrk_problem *p)
         for (l = 0; l < NRK_L; l++)
             w.act[l] = 0;
         while (nl < NRK_L && s0 + nl < p->b && p->gid[p->order[s0 + nl]] == g) {
-            const int f = CAT(fill_, SFX)(p, &w, nl, p->order[s0 + nl], g);
+            int f;
+            if (s0 + nl + 1 < p->b)
+                CAT(prefetch_, SFX)(p, p->order[s0 + nl + 1]);
+            f = CAT(fill_, SFX)(p, &w, nl, p->order[s0 + nl], g);
             if (f < 0)
                 err = 1;
             anyf |= f > 0;
