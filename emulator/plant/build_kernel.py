@@ -18,7 +18,7 @@ KDIR = os.path.join(HERE, "kernel")
 HEADERS = ("nrk.h",)
 # -O3: the lane loops (one SIMD vector of episodes) vectorise; -fno-math-errno lets sqrt vectorise
 CFLAGS = ["-std=c99", "-O3", "-ffp-contract=fast", "-fno-fast-math", "-fno-math-errno", "-Wall", "-Wextra",
-          "-Wno-unused-parameter", "-g"]
+          "-Wno-unused-parameter"]
 _INT_DEFINE = re.compile(r"^#define\s+(NRK_\w+)\s+(\d+)\b")
 
 
