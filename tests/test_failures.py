@@ -9,12 +9,14 @@ from trainer.failures import EpisodeRecord, Failure, classify, episode_failed, w
 M, B, O = Zone.MAIN, Zone.BACKUP, Zone.OUTSIDE
 
 
-def record(has_fault, fault_step, zone, trip_step, primary_fail_step=None, cleared_step=-1, cleared_by=-1):
+def record(has_fault, fault_step, zone, trip_step, primary_fail_step=None, cleared_step=-1, cleared_by=-1,
+           deadline_step=None):
     zone = np.array([zone])
     trip = np.array([trip_step])
     pfs = np.full_like(trip, -1) if primary_fail_step is None else np.array([primary_fail_step])
+    deadline = None if deadline_step is None else np.array([deadline_step])
     return EpisodeRecord(np.array([has_fault]), np.array([fault_step]), np.array([cleared_step]),
-                         np.array([cleared_by]), zone, trip, pfs)
+                         np.array([cleared_by]), zone, trip, pfs, deadline)
 
 
 # relays: 0 = downstream primary, 1 = its upstream backup
@@ -37,6 +39,16 @@ CASES = [
      [Failure.OK, Failure.FP_OUTSIDE]),
     ("trip after another breaker cleared", record(True, 50, [M, B], [55, 70], cleared_step=55, cleared_by=0),
      [Failure.OK, Failure.FP_NO_FAULT]),
+    # primary deadline 82 (inception 50 + 32): a primary that has not tripped by then has failed
+    ("primary misses, backup clears after the deadline",
+     record(True, 50, [M, B], [-1, 90], [-1, 82], 90, 1, deadline_step=82), [Failure.FN_PRIMARY, Failure.OK]),
+    ("primary misses, backup misses", record(True, 50, [M, B], [-1, -1], [-1, 82], deadline_step=82),
+     [Failure.FN_PRIMARY, Failure.FN_BACKUP]),
+    ("backup trips before the deadline of a silent primary",
+     record(True, 50, [M, B], [-1, 70], cleared_step=70, cleared_by=1, deadline_step=82),
+     [Failure.OK, Failure.FP_EARLY_BACKUP]),
+    ("late primary clears after the deadline, backup holds",
+     record(True, 50, [M, B], [95, -1], [-1, 82], 95, 0, deadline_step=82), [Failure.OK, Failure.OK]),
 ]
 
 

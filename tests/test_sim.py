@@ -45,3 +45,31 @@ def test_breaker_failure_leaves_the_fault_for_the_backup(quick_plant):
     assert np.all(sim.cleared_by == names.index("R4")) and np.all(sim.cleared_step == 40)
     assert np.all(rec.primary_fail_step[:, names.index("R4")] == 22)
     assert np.all(classify(rec) == Failure.OK)
+
+
+def test_silent_primary_fails_at_the_deadline(quick_plant):
+    """A primary that never trips has failed ``primary_deadline_cycles`` after inception: from then
+    on its backup is rewarded as a backup (trip +100, hold -2) and must trip; the primary's miss
+    counts even though the backup cleared the fault."""
+    scen = quick_plant.sampler.sample(np.random.default_rng(6), 4, cls=EvalClass.BACKUP, relay="R4")
+    scen.breaker_fail[:] = False
+    scen.fault_step[:] = 20
+    names = quick_plant.section.names
+    r4, r5 = names.index("R4"), names.index("R5")
+    deadline = 20 + quick_plant.agent.deadline_steps(quick_plant.samples_per_cycle)
+    sim = FeederSim(quick_plant, deadline + 10, np.random.default_rng(0))
+    sim.reset(scen)
+    rewards = []
+    for n in range(deadline + 10):
+        trips = np.zeros((4, len(names)), bool)
+        trips[:, r4] = n == deadline + 3
+        rewards.append(sim.step(None, trips).reward[:, r4])
+    rewards = np.array(rewards)
+    rw = quick_plant.reward
+    assert np.all(rewards[deadline - 1] == rw.outside_hold)      # primary not yet failed
+    assert np.all(rewards[deadline] == rw.backup_hold)           # failed from the deadline on
+    assert np.all(rewards[deadline + 3] == rw.backup_trip)
+    rec = sim.record()
+    assert np.all(rec.primary_fail_step[:, r4] == deadline)
+    kinds = classify(rec)
+    assert np.all(kinds[:, r5] == Failure.FN_PRIMARY) and np.all(kinds[:, r4] == Failure.OK)

@@ -7,8 +7,9 @@ known (for backup-zone faults); plus the inception step and the step the fault w
 False positives: a trip with no fault present (no fault in the episode, before inception, or after the
 fault was cleared by another breaker); a trip for a fault outside the relay's regions; a backup trip
 before the primary failed. False negatives: no trip by the horizon for a primary-zone fault that no
-other breaker cleared first; no trip by the horizon as backup after the primary failed (and no other
-breaker cleared the fault). An episode fails if any relay fails.
+other breaker cleared before the primary deadline; no trip by the horizon as backup after the primary
+failed (breaker failure, or no trip by the primary deadline) and no other breaker cleared the fault.
+An episode fails if any relay fails.
 """
 
 from __future__ import annotations
@@ -45,7 +46,9 @@ class EpisodeRecord:
     has_fault (B,) bool; fault_step (B,) int; cleared_step (B,) int: first step at which an open
     breaker isolated the fault; zone (B, R) int (Zone); trip_step (B, R) int; cleared_by (B,) int:
     index of the relay whose breaker cleared the fault (-1 none); primary_fail_step (B, R) int: for a
-    backup-zone fault, the step the owning downstream relay's breaker failure became known.
+    backup-zone fault, the step the owning downstream relay failed: its breaker failure became known,
+    or it had not tripped by the primary deadline; deadline_step (B,) int: inception plus the primary
+    deadline (-1 without a fault; absent: no deadline).
     """
 
     has_fault: np.ndarray
@@ -55,6 +58,7 @@ class EpisodeRecord:
     zone: np.ndarray
     trip_step: np.ndarray
     primary_fail_step: np.ndarray
+    deadline_step: np.ndarray | None = None
 
 
 def classify(rec: EpisodeRecord) -> np.ndarray:
@@ -77,7 +81,13 @@ def classify(rec: EpisodeRecord) -> np.ndarray:
     outside_trip = tripped & present & (rec.zone == Zone.OUTSIDE)
     backup_trip = tripped & present & (rec.zone == Zone.BACKUP)
     early_backup = backup_trip & ((rec.primary_fail_step < 0) | (t < rec.primary_fail_step))
-    main_missed = fault & (rec.zone == Zone.MAIN) & ~tripped & ~cleared_by_other
+    # a primary is excused only when another breaker cleared its fault before the primary deadline
+    # (an upstream false trip); a backup clearing after the deadline does not hide the primary's miss
+    if rec.deadline_step is not None:
+        excused = cleared_by_other & (c_step < rec.deadline_step[:, None])
+    else:
+        excused = cleared_by_other
+    main_missed = fault & (rec.zone == Zone.MAIN) & ~tripped & ~excused
     backup_missed = fault & (rec.zone == Zone.BACKUP) & (rec.primary_fail_step >= 0) & ~tripped \
         & ~cleared_by_other
 

@@ -414,7 +414,8 @@ class AgentConfig:
     """``configs/paper.toml`` [agent]: observation history ``m``, counter range, tick, breaker time, and
     the network-input normalization (doc section 3a): the clip ``obs_clip`` and the floors of the
     normal-operation spread of the current and voltage magnitudes, ``norm_std_floor_i_pu`` and
-    ``norm_std_floor_v_pu``."""
+    ``norm_std_floor_v_pu``; and ``primary_deadline_cycles``, the time after inception by which a
+    primary relay that has not tripped counts as failed (its backup is then due)."""
 
     history: int = 4
     counter_max: int = 9
@@ -423,6 +424,7 @@ class AgentConfig:
     obs_clip: float = 24.0
     norm_std_floor_i_pu: float = 0.05
     norm_std_floor_v_pu: float = 0.05
+    primary_deadline_cycles: float = 2.0
 
     def __post_init__(self):
         for key in ("history", "counter_max", "tick"):
@@ -432,7 +434,7 @@ class AgentConfig:
         v = self.breaker_op_cycles
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
             raise ValueError(f"[agent] breaker_op_cycles must be a finite number >= 0, got {v!r}")
-        for key in ("obs_clip", "norm_std_floor_i_pu", "norm_std_floor_v_pu"):
+        for key in ("obs_clip", "norm_std_floor_i_pu", "norm_std_floor_v_pu", "primary_deadline_cycles"):
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
                 raise ValueError(f"[agent] {key} must be a finite number > 0, got {v!r}")
@@ -454,6 +456,11 @@ class AgentConfig:
         the current floor, ``v_a, v_b, v_c`` the voltage floor, in every history step)."""
         step = [self.norm_std_floor_i_pu] * 3 + [self.norm_std_floor_v_pu] * 3
         return np.tile(np.asarray(step, dtype=np.float64), self.history)
+
+    def deadline_steps(self, samples_per_cycle: int) -> int:
+        """``primary_deadline_cycles * N`` rounded up: a primary relay that has not tripped this many
+        samples after inception has failed (doc section 7), as a stuck breaker has."""
+        return int(math.ceil(self.primary_deadline_cycles * samples_per_cycle - 1e-9))
 
     def op_steps(self, samples_per_cycle: int) -> int:
         """Breaker operating time in samples: ``breaker_op_cycles * N`` rounded up (never early)."""

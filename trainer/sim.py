@@ -45,6 +45,7 @@ class FeederSim:
         self.fs = cal.full_scale.reshape(-1)            # (R*6,) peak full scale per channel
         self.present = cal.present                       # (R, 6) bool
         self.op_steps = plant.agent.op_steps(self.N)
+        self.deadline = plant.agent.deadline_steps(self.N)
         # zone tables: zone_of[owner + 1, r] for owner index -1..R-1
         names = plant.section.names
         self.zone_of = np.zeros((self.R + 1, self.R), dtype=np.int8)
@@ -144,9 +145,12 @@ class FeederSim:
         return self.faulted & (self.cleared_step < 0)
 
     def primary_failed(self) -> np.ndarray:
-        """(B,) bool: the owner of the faulted zone has a known breaker failure."""
-        failed = self.breaker.failed.reshape(self.B, self.R)
-        return failed[np.arange(self.B), self.owner_col] & (self.scen.owner >= 0)
+        """(B,) bool: the owner of the faulted zone has failed: its breaker failure is known, or it
+        has not tripped ``primary_deadline_cycles`` after inception (relay failure)."""
+        rows = np.arange(self.B)
+        failed = self.breaker.failed.reshape(self.B, self.R)[rows, self.owner_col]
+        late = self.faulted & (self.trip_step[rows, self.owner_col] < 0) & (self.n >= self.fault_step + self.deadline)
+        return (failed | late) & (self.scen.owner >= 0)
 
     def step(self, actions: np.ndarray | None = None, trips: np.ndarray | None = None) -> StepResult:
         """Advance one sample. ``actions`` (B, R) int feed the counter machines; ``trips`` (B, R) bool,
@@ -225,8 +229,15 @@ class FeederSim:
         fail_step = fail_step.reshape(B, R)
         pfs = np.full((B, R), -1, dtype=np.int64)
         backup = self.zone == Zone.BACKUP
-        owner_fail = fail_step[np.arange(B), self.owner_col]
+        rows = np.arange(B)
+        deadline = np.where(self.has_fault, self.fault_step + self.deadline, -1)
+        owner_trip = self.trip_step[rows, self.owner_col]
+        # relay failure: the owner had not tripped by the deadline (within the episode's steps)
+        late = self.has_fault & ((owner_trip < 0) | (owner_trip >= deadline)) & (deadline < self.n)
+        owner_fail = fail_step[rows, self.owner_col]
+        owner_fail = np.where(late & ((owner_fail < 0) | (deadline < owner_fail)), deadline, owner_fail)
         pfs[backup] = np.broadcast_to(owner_fail[:, None], (B, R))[backup]
         return EpisodeRecord(has_fault=self.has_fault.copy(), fault_step=self.fault_step.copy(),
                              cleared_step=self.cleared_step.copy(), cleared_by=self.cleared_by.copy(),
-                             zone=self.zone.copy(), trip_step=self.trip_step.copy(), primary_fail_step=pfs)
+                             zone=self.zone.copy(), trip_step=self.trip_step.copy(), primary_fail_step=pfs,
+                             deadline_step=deadline)
