@@ -80,6 +80,8 @@ def _type_ok(value, ref) -> bool:
 def _check_tree(values: dict, schema: dict, where: str, path: str) -> None:
     for key, value in values.items():
         name = f"{where}.{key}" if where else key
+        if not name.isprintable():  # keep the error one line: show control characters escaped
+            name = name.encode("unicode_escape").decode("ascii")
         if key not in schema:
             raise UserError(f"{path}: unknown config key '{name}'")
         ref = schema[key]
