@@ -18,12 +18,14 @@ Setup, all in a scratch directory (nothing in the repo is written except ``firmw
   reported status is open.
 - ``benchmarks/firmware_driver.c`` + generated tables + the streams as a C header, linked against
   ``firmware/build/librfw.a`` (``make -C firmware``, the firmware's own flags: -std=c99 -O2
-  -ffp-contract=off ...). Its actions, counters, trips and q sums are checked against the Python
-  binding (``firmware.rfw.Firmware``) before anything is counted.
+  -ffp-contract=off ...). Its actions, counters, trips and the sums of the float32 Q-values' bit
+  patterns are checked against the Python binding (``firmware.rfw.Firmware``) before anything is
+  counted.
 - ``valgrind --tool=callgrind``: instructions (Ir) of ``rfw_step`` per call, inclusive, split by its
   calls into the front end (``rfw_frontend_step``), the MLP (``rfw_policy_core``: normalization, clip,
-  quantization, three int8 layers, argmax) and the counter machine (``rfw_counter_step``); ``other`` is
-  the rest of ``rfw_step`` (argument and state checks, history and observation, dequantized q).
+  quantization, two int8 layers, the float output layer, argmax) and the counter machine
+  (``rfw_counter_step``); ``other`` is the rest of ``rfw_step`` (argument and state checks, history and
+  observation).
 - Latency per observation (median over interleaved rounds of the mean over a loop): ``c`` = ``lib.rfw_policy``
   on one observation through cffi (raw observation: normalization included), ``c_batched`` =
   ``rfw_policy_batch`` over many observations, ``ort`` = ``InferenceSession.run`` of the int8 QDQ
@@ -237,7 +239,7 @@ def closed_loop(tables, prefill, codes, codes_open, op_steps: int):
             acts.append(chr(ord("a") + a))
             ctrs.append(str(c))
             trips += int(tr)
-            qsum += int(fw.last.q.astype(np.int64).sum())
+            qsum += int(fw.last.q.view(np.uint32).astype(np.uint64).sum())  # the driver's unsigned sum
         lines.append(f"E {''.join(acts)} {''.join(ctrs)} {trips} {qsum}")
     return fed, closed, lines
 
@@ -334,17 +336,17 @@ def latencies(tables, qdq: bytes, net, xn: np.ndarray, raw: np.ndarray, quick: b
     ffi, lib = rfw.ffi, rfw.lib
     idx = np.arange(n_one) % len(raw)
     obs_c = [ffi.new("float[26]", raw[i].tolist()) for i in idx]
-    q = ffi.new("int8_t[11]")
+    q = ffi.new("float[11]")
     a = ffi.new("int *")
     policy, batch = lib.rfw_policy, lib.rfw_policy_batch
     if policy(t, obs_c[0], q, a) != lib.RFW_OK:
         raise RuntimeError("rfw_policy refused the benchmark tables")
 
     big = np.ascontiguousarray(np.resize(raw, (n_batch, 26)))
-    qb = np.empty((n_batch, 11), np.int8)
+    qb = np.empty((n_batch, 11), np.float32)
     ab = np.empty(n_batch, np.int32)
     p_obs = ffi.cast("float *", ffi.from_buffer(big))
-    p_q = ffi.cast("int8_t *", ffi.from_buffer(qb, require_writable=True))
+    p_q = ffi.cast("float *", ffi.from_buffer(qb, require_writable=True))
     p_a = ffi.cast("int32_t *", ffi.from_buffer(ab, require_writable=True))
 
     so = ort.SessionOptions()

@@ -4,10 +4,11 @@
  * generated sample stream (bench_stream.h: BENCH_EPISODES episodes of BENCH_STEPS samples, each with
  * its pre-fault cycle and the reported breaker status). Per episode: rfw_prefill, then one rfw_step
  * per sample. Prints one line per episode, "E <actions as letters a..k> <counters as digits> <trips>
- * <sum of q>", so that the caller can check the run against the Python binding bit for bit. Run under
+ * <sum of the float32 Q-values' bit patterns as unsigned integers>", so that the caller can check the run against the Python binding bit for bit. Run under
  * valgrind --tool=callgrind, rfw_step's inclusive cost per call is the cost of one relay step.
  */
 #include <stdio.h>
+#include <string.h>
 
 #include "rfw.h"
 #include "rfw_tables_BENCH.h"
@@ -30,7 +31,7 @@ int main(void)
         return 1;
     }
     for (e = 0; e < BENCH_EPISODES; ++e) {
-        long qsum = 0;
+        unsigned long long qsum = 0;
         int trips = 0;
         s = rfw_prefill(&st, t, bench_prefill[e], BENCH_SPC, 0);
         if (s != RFW_OK) {
@@ -47,12 +48,14 @@ int main(void)
             ctrs[n] = (char)('0' + out.counter);
             trips += out.trip;
             for (i = 0; i < RFW_N_ACT; ++i) {
-                qsum += out.q[i];
+                uint32_t bits;
+                memcpy(&bits, &out.q[i], sizeof bits);
+                qsum += bits;
             }
         }
         acts[BENCH_STEPS] = '\0';
         ctrs[BENCH_STEPS] = '\0';
-        printf("E %s %s %d %ld\n", acts, ctrs, trips, qsum);
+        printf("E %s %s %d %llu\n", acts, ctrs, trips, qsum);
     }
     return 0;
 }

@@ -4,6 +4,8 @@
 (scalars 0-d); `tables_checksum` is zlib.crc32 over all fields but `checksum`, each as its
 little-endian bytes, arrays row-major, no padding. `generate_tables_c` renders the header and the
 source of one relay's table set; floats are written as C99 hexadecimal literals (exact).
+Layers 1 and 2 carry their int8 requantization (m, zp); layer 3 has float output, its ``m3`` is the
+output scale x_scale * w_scale[n] (docs/relay_agent.md section 3b).
 """
 
 from __future__ import annotations
@@ -86,6 +88,8 @@ def tables_fields(
     if np.asarray(k_ch).shape != (N_CH,) or np.any(np.asarray(k_ch, np.float64) < 0):
         raise ExportError(f"k_ch must be {N_CH} non-negative float64 values")
     l1, l2, l3 = params.layers
+    if l1.float_output or l2.float_output or not l3.float_output:
+        raise ExportError("the hidden layers must have int8 outputs and the last layer float output")
     if l2.x_zp != l1.y_zp or l3.x_zp != l2.y_zp or l1.x_zp != params.in_zp:
         raise ExportError("quantization zero points do not chain between layers")
     values = {
@@ -112,16 +116,12 @@ def tables_fields(
         "zp2": l2.y_zp,
         "w3": l3.w,
         "b3": l3.b,
-        "m3": l3.multiplier,
-        "zp3": l3.y_zp,
-        "out_scale": np.float32(params.out_scale),
+        "m3": l3.multiplier,  # output scale float32(x_scale * w_scale[n]): q = (float)acc * m3[n]
     }
     fields: OrderedDict[str, np.ndarray] = OrderedDict()
     for name, dtype, shape in TABLE_LAYOUT:
         if name != "checksum":
             fields[name] = _arr(values[name], dtype, shape, name)
-    if params.zp3 != l3.y_zp:
-        raise ExportError("output zero point does not match the last layer")
     fields["checksum"] = np.asarray(tables_checksum(fields), dtype="<u4")
     return fields
 

@@ -19,7 +19,7 @@ from export.ctables import generate_tables_c, table_clip, tables_fields
 from export.manifest import build_manifest, calibration_summary, default_obs_spec, tool_versions
 from export.onnx_export import check_onnx, export_float_onnx, run_onnx
 from export.quantize import QuantParams, qdq_to_params, quantize_int8
-from export.reference import normalize_obs, reference_forward
+from export.reference import greedy_actions, normalize_obs, reference_q
 
 
 def normalizer_params(normalizer) -> tuple[np.ndarray, np.ndarray, float]:
@@ -73,29 +73,37 @@ def float_q(net, xn: np.ndarray) -> np.ndarray:
     return out
 
 
+def _ulp_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """|a - b| in float32 units in the last place (0: the same bits; +0 and -0 count 0 apart)."""
+
+    def ordered(x):
+        i = np.asarray(x, np.float32).view(np.int32).astype(np.int64)
+        return np.where(i < 0, -(i & 0x7FFFFFFF), i)
+
+    return np.abs(ordered(a) - ordered(b))
+
+
 def parity(net, float_onnx: bytes, qdq: bytes, params: QuantParams, xn: np.ndarray) -> dict:
-    """Reference vs ORT (QDQ) equality and int8 vs float action agreement on normalized observations."""
-    ref_q, ref_y = reference_forward(xn, params)
+    """Reference vs ORT (QDQ) equality of the float32 Q-values (bit for bit) and int8 vs float action
+    agreement on normalized observations. "int8" is the quantized policy (int8 hidden layers, float
+    output layer: docs/relay_agent.md section 3b), "float" the float network (torch)."""
+    ref_q = reference_q(xn, params)
     ort_q = run_onnx(qdq, xn)
     eq = ref_q.view(np.uint32) == ort_q.view(np.uint32)
     fl_onnx = run_onnx(float_onnx, xn)
     fl_torch = float_q(net, xn)
-    a_int8 = np.argmax(ref_y, axis=1)
-    a_float = np.argmax(fl_torch, axis=1)
-    top2 = np.sort(ref_y.astype(np.int32), axis=1)[:, -2:]
+    a_int8 = greedy_actions(ref_q)
+    a_float = greedy_actions(fl_torch)
+    top2 = np.sort(ref_q, axis=1)[:, -2:]
     return {
         "n": int(len(xn)),
         "reference_eq_ort_outputs": int(eq.sum()),
         "reference_eq_ort_rows": int(eq.all(axis=1).sum()),
         "outputs": int(eq.size),
         "max_abs_ort_minus_reference": float(np.abs(ort_q - ref_q).max(initial=0.0)),
-        # where ORT's kernel differs (if ever): per-action mismatch counts and the size in output LSBs
+        # where ORT's kernel differs (if ever): per-action mismatch counts and the size in float32 ULPs
         "mismatch_per_action": [int(v) for v in (~eq).sum(axis=0)],
-        "max_abs_mismatch_lsb": int(
-            np.abs(
-                np.rint(ort_q / np.float32(params.out_scale)) - np.rint(ref_q / np.float32(params.out_scale))
-            ).max(initial=0.0)
-        ),
+        "max_mismatch_ulp": int(_ulp_distance(ort_q, ref_q).max(initial=0)),
         "float_onnx_max_abs_vs_torch": float(np.abs(fl_onnx - fl_torch).max(initial=0.0)),
         "int8_float_action_agreement": float(np.mean(a_int8 == a_float)),
         "int8_output_ties": int(np.sum(top2[:, 0] == top2[:, 1])),
@@ -148,8 +156,9 @@ def export_policy(
         "quantization": {
             "in_scale": float(params.in_scale),
             "in_zp": params.in_zp,
-            "y_scale": [float(lp.y_scale) for lp in params.layers],
-            "y_zp": [lp.y_zp for lp in params.layers],
+            # per layer; null for the last layer, whose output stays float (doc section 3b)
+            "y_scale": [None if lp.float_output else float(lp.y_scale) for lp in params.layers],
+            "y_zp": [None if lp.float_output else lp.y_zp for lp in params.layers],
             "tables_checksum": int(fields["checksum"]),
         },
         "k_ch": [float(v) for v in np.asarray(k_ch, np.float64)],

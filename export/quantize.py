@@ -4,8 +4,16 @@ Settings (DESIGN.md section 8): QDQ format, per-channel symmetric int8 weights, 
 (asymmetric, MinMax calibration), int32 bias. The calibration observations are *normalized* (the
 network input). ORT's QDQ quantizer removes each ReLU and gives the preceding Gemm's output the
 ReLU's quantization (range [0, max], so zero point -128): the ReLU is fused into the requantization
-clamp. At run time ORT fuses DQ -> Gemm -> Q into one QGemm kernel (int32 accumulator including the
-bias, float32 multiplier (x_scale * w_scale[n]) / y_scale, clamp, round half to even, + zero point).
+clamp.
+
+The policy model keeps the Q-values in float (docs/relay_agent.md section 3b): after quantize_static,
+``strip_output_qdq`` removes the QuantizeLinear -> DequantizeLinear pair between the last Gemm and the
+graph output ``q`` (the last Gemm then writes ``q`` itself). At run time ORT fuses DQ -> Gemm -> Q of
+every hidden layer into a QGemm with int8 output (int32 accumulator including the bias, float32
+multiplier (x_scale * w_scale[n]) / y_scale, clamp, round half to even, + zero point) and DQ -> Gemm of
+the last layer into a QGemm with float output: q[n] = float32(acc[n]) * float32(x_scale * w_scale[n]),
+no clamp, no rounding. An int8 output code would be ~0.7 Q-value units wide, more than the gaps
+between near-equal actions; in float the argmax follows the float network's.
 """
 
 from __future__ import annotations
@@ -27,38 +35,52 @@ CALIB_BATCH = 1024
 
 @dataclass(frozen=True)
 class LayerParams:
-    """One quantized Gemm layer: y_q = clamp(round(float32(acc) * multiplier)) + y_zp."""
+    """One quantized Gemm layer, acc = b + (x_q - x_zp) @ w.T (int32).
+
+    Hidden layer (int8 output): y_q = clamp(round_half_even(float32(acc) * multiplier)) + y_zp, with
+    ``multiplier`` = float32(float32(x_scale * w_scale[n]) / y_scale).
+    Last layer (float output, ``float_output`` True, ``y_scale`` and ``y_zp`` None): the Q-values
+    q = float32(acc) * multiplier with ``multiplier`` = float32(x_scale * w_scale[n]), the output scale
+    of the accumulator (no clamp, no rounding)."""
 
     w: np.ndarray  # int8 [out, in], symmetric (zero point 0)
     b: np.ndarray  # int32 [out], scale x_scale * w_scale[n]
     w_scale: np.ndarray  # float32 [out]
     x_scale: np.float32
     x_zp: int
-    y_scale: np.float32
-    y_zp: int
-    multiplier: np.ndarray  # float32 [out] = float32(float32(x_scale * w_scale[n]) / y_scale)
+    y_scale: np.float32 | None  # None: float output (the last layer)
+    y_zp: int | None  # None: float output (the last layer)
+    multiplier: np.ndarray  # float32 [out]: see the class docstring
+
+    @property
+    def float_output(self) -> bool:
+        return self.y_scale is None
 
 
 @dataclass(frozen=True)
 class QuantParams:
+    """The folded policy: input QuantizeLinear (in_scale, in_zp), hidden layers with int8 output and
+    fused ReLU (zero point -128), the last layer with float output (``layers[-1].float_output``)."""
+
     in_scale: np.float32
     in_zp: int
     layers: list[LayerParams] = field(default_factory=list)
-    out_scale: np.float32 = np.float32(1.0)
-    zp3: int = 0
 
     @property
     def shapes(self) -> tuple[int, ...]:
         return (self.layers[0].w.shape[1], *(lp.w.shape[0] for lp in self.layers))
 
 
-def ort_multiplier(x_scale, w_scale, y_scale) -> np.ndarray:
-    """The requantization scale exactly as ORT's QGemm computes it (ComputeOutputScale):
-    float32 out = alpha * a_scale * b_scale[n]; out /= y_scale, every step in float32 (alpha = 1)."""
+def ort_multiplier(x_scale, w_scale, y_scale=None) -> np.ndarray:
+    """The QGemm output scale exactly as ORT computes it (ComputeOutputScale): float32
+    out = alpha * a_scale * b_scale[n]; with an int8 output (y_scale given) out /= y_scale; every step in
+    float32 (alpha = 1). ``y_scale`` None: the float-output scale float32(x_scale * w_scale[n])."""
     x = np.float32(x_scale)
     w = np.asarray(w_scale, dtype=np.float32)
-    y = np.float32(y_scale)
-    return ((np.float32(1.0) * x) * w / y).astype(np.float32)
+    out = ((np.float32(1.0) * x) * w).astype(np.float32)
+    if y_scale is None:
+        return out
+    return (out / np.float32(y_scale)).astype(np.float32)
 
 
 class _ObsReader:
@@ -81,7 +103,8 @@ class _ObsReader:
 
 
 def quantize_int8(float_onnx: bytes, calib_xn: np.ndarray) -> bytes:
-    """QDQ int8 model (bytes) of a float policy model, calibrated on normalized observations."""
+    """QDQ int8 model (bytes) of a float policy model, calibrated on normalized observations, with the
+    last layer's output left in float (``strip_output_qdq``)."""
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
     xn = np.ascontiguousarray(calib_xn, dtype=np.float32)
@@ -120,8 +143,59 @@ def quantize_int8(float_onnx: bytes, calib_xn: np.ndarray) -> bytes:
             root.setLevel(level)
         with open(dst, "rb") as f:
             out = f.read()
+    out = strip_output_qdq(out)
     check_qdq_graph(out)
     return out
+
+
+def strip_output_qdq(qdq: bytes | onnx.ModelProto) -> bytes:
+    """Remove the QuantizeLinear -> DequantizeLinear pair that quantize_static puts between the last
+    Gemm and the graph output ``q``: the last Gemm writes ``q`` directly, so ORT runs it as a QGemm with
+    float output (q[n] = float32(acc[n]) * float32(x_scale * w_scale[n])) instead of rounding the
+    Q-values to int8 and dequantizing them. Initializers only the removed pair used (its scale and
+    zero point) and value_info of the removed tensors go too. Anything but exactly
+    Gemm -> QuantizeLinear -> DequantizeLinear -> q (each with one consumer) is an ExportError."""
+    model = onnx.ModelProto()
+    model.CopyFrom(qdq if isinstance(qdq, onnx.ModelProto) else load_onnx(qdq))
+    g = model.graph
+    outs = [o.name for o in g.output]
+    if outs != [OUTPUT_NAME]:
+        raise ExportError(f"QDQ model: expected the one graph output '{OUTPUT_NAME}', got {outs}")
+    _, producer, consumers = _graph_index(model)
+    dq = producer.get(OUTPUT_NAME)
+    q = producer.get(dq.input[0]) if dq is not None and dq.op_type == "DequantizeLinear" else None
+    gemm = producer.get(q.input[0]) if q is not None and q.op_type == "QuantizeLinear" else None
+    if gemm is None or gemm.op_type != "Gemm":
+        chain = dq.op_type if dq is not None else "nothing"
+        raise ExportError(
+            f"QDQ model: output '{OUTPUT_NAME}' is not Gemm -> QuantizeLinear -> DequantizeLinear "
+            f"(produced by {chain}); nothing to strip"
+        )
+    if len(consumers.get(gemm.output[0], [])) != 1 or len(consumers.get(q.output[0], [])) != 1:
+        raise ExportError("QDQ model: the last Gemm's output quantization has other consumers")
+    dropped_tensors = {gemm.output[0], q.output[0]}
+    gemm.output[0] = OUTPUT_NAME
+    keep = []
+    for n in g.node:
+        if n.op_type in ("QuantizeLinear", "DequantizeLinear") and n.output[0] in (q.output[0], OUTPUT_NAME):
+            continue  # the removed pair (the Gemm now writes OUTPUT_NAME)
+        c = onnx.NodeProto()
+        c.CopyFrom(n)
+        keep.append(c)
+    del g.node[:]
+    g.node.extend(keep)
+    used = {i for n in g.node for i in n.input}
+    inits = [t for t in g.initializer if t.name in used]
+    del g.initializer[:]
+    g.initializer.extend(inits)
+    vis = [v for v in g.value_info if v.name not in dropped_tensors]
+    del g.value_info[:]
+    g.value_info.extend(vis)
+    try:
+        onnx.checker.check_model(model, full_check=True)
+    except Exception as e:
+        raise ExportError(f"QDQ model without the output Q/DQ is invalid: {one_line(e)}") from None
+    return model.SerializeToString()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -164,13 +238,64 @@ def _only(consumers, name, op, what):
 
 
 def check_qdq_graph(qdq: bytes | onnx.ModelProto) -> None:
-    """Verify the QDQ structure the tables assume: Q/DQ around every Gemm, no Relu left, int8
-    activations, hidden outputs with zero point -128 (ReLU fused), per-channel weights with zero point 0."""
+    """Verify the QDQ structure the tables assume: obs -> Q -> DQ -> Gemm, then per hidden layer
+    Gemm -> Q -> DQ -> Gemm (no Relu left, int8 activations, hidden outputs with zero point -128: ReLU
+    fused), and the last Gemm writing the float graph output ``q`` directly (no output Q/DQ);
+    per-channel int8 weights with zero point 0, int32 bias."""
     qdq_to_params(qdq)
 
 
+def _gemm_layer(inits, producer, gemm, act_scale, act_zp):
+    """(w int8 [out, in], b int32 [out], w_scale float32 [out]) of one Gemm of the QDQ model."""
+    attrs = {a.name: a for a in gemm.attribute}
+    alpha = attrs["alpha"].f if "alpha" in attrs else 1.0
+    beta = attrs["beta"].f if "beta" in attrs else 1.0
+    trans_a = attrs["transA"].i if "transA" in attrs else 0
+    trans_b = attrs["transB"].i if "transB" in attrs else 0
+    if alpha != 1.0 or beta != 1.0 or trans_a:
+        raise ExportError(f"QDQ model: Gemm {gemm.name} has alpha/beta != 1 or transA")
+    # weights
+    dq_w = producer.get(gemm.input[1])
+    if dq_w is None or dq_w.op_type != "DequantizeLinear":
+        raise ExportError(f"QDQ model: Gemm {gemm.name} weight is not dequantized int8")
+    w = _const(inits, producer, dq_w.input[0])
+    w_scale, w_zp, w_axis = _qparams(inits, producer, dq_w)
+    if w.dtype != np.int8:
+        raise ExportError(f"QDQ model: Gemm {gemm.name} weight is {w.dtype}, expected int8")
+    if trans_b:
+        want_axis = 0
+    else:
+        w, want_axis = w.T, 1
+    n_out = w.shape[0]
+    w_scale = np.broadcast_to(np.asarray(w_scale, np.float32).reshape(-1), (n_out,)).copy()
+    if w_scale.size > 1 and w_axis != want_axis:
+        raise ExportError(f"QDQ model: Gemm {gemm.name} weight scale is not per output channel")
+    if w_zp is not None and np.any(np.asarray(w_zp) != 0):
+        raise ExportError(f"QDQ model: Gemm {gemm.name} weights are not symmetric (zero point != 0)")
+    # bias
+    if len(gemm.input) < 3 or not gemm.input[2]:
+        b = np.zeros(n_out, np.int32)
+    else:
+        dq_b = producer.get(gemm.input[2])
+        if dq_b is None or dq_b.op_type != "DequantizeLinear":
+            raise ExportError(f"QDQ model: Gemm {gemm.name} bias is not int32 quantized")
+        b = _const(inits, producer, dq_b.input[0]).reshape(-1)
+        b_scale, b_zp, _ = _qparams(inits, producer, dq_b)
+        if b.dtype != np.int32:
+            raise ExportError(f"QDQ model: Gemm {gemm.name} bias is {b.dtype}, expected int32")
+        if b_zp is not None and np.any(np.asarray(b_zp) != 0):
+            raise ExportError(f"QDQ model: Gemm {gemm.name} bias zero point != 0")
+        expect = (act_scale * w_scale).astype(np.float32)
+        if not np.allclose(np.asarray(b_scale, np.float32).reshape(-1), expect, rtol=1e-6, atol=0):
+            raise ExportError(f"QDQ model: Gemm {gemm.name} bias scale != x_scale * w_scale")
+    return np.ascontiguousarray(w, dtype=np.int8), np.ascontiguousarray(b, dtype=np.int32), w_scale
+
+
 def qdq_to_params(qdq: bytes | onnx.ModelProto) -> QuantParams:
-    """Fold a QDQ int8 policy model (obs -> Q -> DQ -> Gemm -> Q -> DQ -> ... -> q) into QuantParams."""
+    """Fold a QDQ int8 policy model into QuantParams: obs -> Q -> DQ -> Gemm -> Q -> DQ -> Gemm -> ...
+    -> Gemm -> q, the hidden Gemms' outputs quantized to int8 (Q -> DQ), the last Gemm's output the
+    float graph output (``strip_output_qdq``). A model whose last Gemm still feeds Q -> DQ -> q (plain
+    quantize_static output) or any other structure is refused with ExportError."""
     model = qdq if isinstance(qdq, onnx.ModelProto) else load_onnx(qdq)
     inits, producer, consumers = _graph_index(model)
     ops = [n.op_type for n in model.graph.node]
@@ -179,6 +304,12 @@ def qdq_to_params(qdq: bytes | onnx.ModelProto) -> QuantParams:
     bad = sorted(set(ops) - {"QuantizeLinear", "DequantizeLinear", "Gemm", "Constant"})
     if bad:
         raise ExportError(f"QDQ model: unexpected node types {bad}")
+    outs = [o.name for o in model.graph.output]
+    if outs != [OUTPUT_NAME]:
+        raise ExportError(f"QDQ model: expected the one graph output '{OUTPUT_NAME}', got {outs}")
+    out_type = model.graph.output[0].type.tensor_type.elem_type
+    if out_type != onnx.TensorProto.FLOAT:
+        raise ExportError(f"QDQ model: output '{OUTPUT_NAME}' is not float32")
 
     q_in = _only(consumers, INPUT_NAME, "QuantizeLinear", f"input '{INPUT_NAME}'")
     in_scale, in_zp, _ = _qparams(inits, producer, q_in)
@@ -190,79 +321,40 @@ def qdq_to_params(qdq: bytes | onnx.ModelProto) -> QuantParams:
     while True:
         dq_x = _only(consumers, cur, "DequantizeLinear", "a quantized activation")
         gemm = _only(consumers, dq_x.output[0], "Gemm", "a dequantized activation")
-        attrs = {a.name: a for a in gemm.attribute}
-        alpha = attrs["alpha"].f if "alpha" in attrs else 1.0
-        beta = attrs["beta"].f if "beta" in attrs else 1.0
-        trans_a = attrs["transA"].i if "transA" in attrs else 0
-        trans_b = attrs["transB"].i if "transB" in attrs else 0
-        if alpha != 1.0 or beta != 1.0 or trans_a:
-            raise ExportError(f"QDQ model: Gemm {gemm.name} has alpha/beta != 1 or transA")
-        # weights
-        dq_w = producer.get(gemm.input[1])
-        if dq_w is None or dq_w.op_type != "DequantizeLinear":
-            raise ExportError(f"QDQ model: Gemm {gemm.name} weight is not dequantized int8")
-        w = _const(inits, producer, dq_w.input[0])
-        w_scale, w_zp, w_axis = _qparams(inits, producer, dq_w)
-        if w.dtype != np.int8:
-            raise ExportError(f"QDQ model: Gemm {gemm.name} weight is {w.dtype}, expected int8")
-        if trans_b:
-            want_axis = 0
-        else:
-            w, want_axis = w.T, 1
-        n_out = w.shape[0]
-        w_scale = np.broadcast_to(np.asarray(w_scale, np.float32).reshape(-1), (n_out,)).copy()
-        if w_scale.size > 1 and w_axis != want_axis:
-            raise ExportError(f"QDQ model: Gemm {gemm.name} weight scale is not per output channel")
-        if w_zp is not None and np.any(np.asarray(w_zp) != 0):
-            raise ExportError(f"QDQ model: Gemm {gemm.name} weights are not symmetric (zero point != 0)")
-        # bias
-        if len(gemm.input) < 3 or not gemm.input[2]:
-            b = np.zeros(n_out, np.int32)
-        else:
-            dq_b = producer.get(gemm.input[2])
-            if dq_b is None or dq_b.op_type != "DequantizeLinear":
-                raise ExportError(f"QDQ model: Gemm {gemm.name} bias is not int32 quantized")
-            b = _const(inits, producer, dq_b.input[0]).reshape(-1)
-            b_scale, b_zp, _ = _qparams(inits, producer, dq_b)
-            if b.dtype != np.int32:
-                raise ExportError(f"QDQ model: Gemm {gemm.name} bias is {b.dtype}, expected int32")
-            if b_zp is not None and np.any(np.asarray(b_zp) != 0):
-                raise ExportError(f"QDQ model: Gemm {gemm.name} bias zero point != 0")
-            expect = (act_scale * w_scale).astype(np.float32)
-            if not np.allclose(np.asarray(b_scale, np.float32).reshape(-1), expect, rtol=1e-6, atol=0):
-                raise ExportError(f"QDQ model: Gemm {gemm.name} bias scale != x_scale * w_scale")
-        # output quantization
+        w, b, w_scale = _gemm_layer(inits, producer, gemm, act_scale, act_zp)
+        if gemm.output[0] == OUTPUT_NAME:  # the last layer: float output, nothing after it
+            if consumers.get(OUTPUT_NAME):
+                raise ExportError(f"QDQ model: the graph output '{OUTPUT_NAME}' feeds other nodes")
+            layers.append(
+                LayerParams(
+                    w=w, b=b, w_scale=w_scale, x_scale=act_scale, x_zp=act_zp, y_scale=None, y_zp=None,
+                    multiplier=ort_multiplier(act_scale, w_scale),
+                )
+            )
+            break
+        # a hidden layer: int8 output quantization
         q_y = _only(consumers, gemm.output[0], "QuantizeLinear", f"Gemm {gemm.name} output")
         y_scale, y_zp, _ = _qparams(inits, producer, q_y)
         if y_zp is None or y_zp.dtype != np.int8:
             raise ExportError(f"QDQ model: Gemm {gemm.name} output is not quantized to int8")
         y_scale, y_zp = np.float32(y_scale), int(y_zp)
+        nxt = consumers.get(q_y.output[0], [])
+        if len(nxt) == 1 and nxt[0].op_type == "DequantizeLinear" and nxt[0].output[0] == OUTPUT_NAME:
+            raise ExportError(
+                f"QDQ model: the last Gemm {gemm.name} output is quantized (QuantizeLinear -> "
+                f"DequantizeLinear -> '{OUTPUT_NAME}'); the policy keeps it in float "
+                "(export.quantize.strip_output_qdq)"
+            )
+        if y_zp != -128:
+            raise ExportError(f"QDQ model: hidden output zero point {y_zp}, expected -128 (fused ReLU)")
         layers.append(
             LayerParams(
-                w=np.ascontiguousarray(w, dtype=np.int8),
-                b=np.ascontiguousarray(b, dtype=np.int32),
-                w_scale=w_scale,
-                x_scale=act_scale,
-                x_zp=act_zp,
-                y_scale=y_scale,
-                y_zp=y_zp,
+                w=w, b=b, w_scale=w_scale, x_scale=act_scale, x_zp=act_zp, y_scale=y_scale, y_zp=y_zp,
                 multiplier=ort_multiplier(act_scale, w_scale, y_scale),
             )
         )
         act_scale, act_zp, cur = y_scale, y_zp, q_y.output[0]
-        nxt = consumers.get(cur, [])
-        if len(nxt) == 1 and nxt[0].op_type == "DequantizeLinear" and nxt[0].output[0] == OUTPUT_NAME:
-            break
-    for lp in layers[:-1]:
-        if lp.y_zp != -128:
-            raise ExportError(f"QDQ model: hidden output zero point {lp.y_zp}, expected -128 (fused ReLU)")
-    dq_out = consumers[cur][0]
-    out_scale, out_zp, _ = _qparams(inits, producer, dq_out)
-    if np.float32(out_scale) != act_scale or int(out_zp) != act_zp:
-        raise ExportError("QDQ model: output DequantizeLinear does not match the last layer's quantization")
     for a, b in zip(layers, layers[1:], strict=False):
         if b.w.shape[1] != a.w.shape[0]:
             raise ExportError("QDQ model: layer shapes do not chain")
-    return QuantParams(
-        in_scale=np.float32(in_scale), in_zp=int(in_zp), layers=layers, out_scale=act_scale, zp3=act_zp
-    )
+    return QuantParams(in_scale=np.float32(in_scale), in_zp=int(in_zp), layers=layers)

@@ -1,14 +1,19 @@
-"""numpy integer reference of the quantized policy, reproducing onnxruntime's QGemm bit for bit.
+"""numpy integer reference of the quantized policy, reproducing onnxruntime's QGemm bit for bit
+(docs/relay_agent.md sections 3a and 3b).
 
-Per layer (all steps in the precision written):
-    acc = b + (x_q - x_zp) @ w.T                      int32 (exact; bias included)
-    v   = float32(acc) * multiplier[n]                float32 multiply
-    v   = clamp(v, -128 - y_zp, 127 - y_zp)           float32 clamp (the fused ReLU for y_zp = -128)
-    y_q = int8(round_half_even(v) + y_zp)
-Input (docs/relay_agent.md section 3a):
+Input:
         xn  = min(max((obs - mean) * inv_std, -clip), clip)                 (float32)
         x_q = clamp(round_half_even(xn / in_scale) + in_zp, -128, 127)   (float32 division)
-Output: q = float32(y_q - zp3) * out_scale; action = first index of the maximum.
+Every layer:
+    acc = b + (x_q - x_zp) @ w.T                      int32 (exact; bias included)
+Hidden layer (int8 output, ReLU fused by y_zp = -128):
+    v   = float32(acc) * multiplier[n]                float32 multiply, multiplier = (x_scale*w_scale[n])/y_scale
+    v   = clamp(v, -128 - y_zp, 127 - y_zp)           float32 clamp
+    y_q = int8(round_half_even(v) + y_zp)
+Last layer (float output, the Q-values):
+    q   = float32(acc) * multiplier[n]                float32 multiply, multiplier = float32(x_scale*w_scale[n]);
+                                                      no clamp, no rounding
+Action: the first index of the maximum of q.
 """
 
 from __future__ import annotations
@@ -41,33 +46,50 @@ def requantize(acc: np.ndarray, multiplier: np.ndarray, y_zp: int) -> np.ndarray
     return (np.rint(v).astype(np.int32) + y_zp).astype(np.int8)
 
 
-def layer_forward(x_q: np.ndarray, lp) -> np.ndarray:
+def float_output(acc: np.ndarray, multiplier: np.ndarray) -> np.ndarray:
+    """int32 accumulators -> float32 outputs of the last layer: float32(acc) * multiplier[n]."""
+    return (acc.astype(np.float32) * np.asarray(multiplier, np.float32)).astype(np.float32)
+
+
+def layer_accumulators(x_q: np.ndarray, lp) -> np.ndarray:
+    """int32 accumulators b + (x_q - x_zp) @ w.T of one layer (OverflowError if outside int32)."""
     acc = (x_q.astype(np.int64) - lp.x_zp) @ lp.w.astype(np.int64).T + lp.b.astype(np.int64)
     if acc.size and (acc.min() < np.iinfo(np.int32).min or acc.max() > np.iinfo(np.int32).max):
         raise OverflowError("int32 accumulator overflow")
-    return requantize(acc.astype(np.int32), lp.multiplier, lp.y_zp)
+    return acc.astype(np.int32)
 
 
-def reference_int8(xn: np.ndarray, params: QuantParams) -> np.ndarray:
-    """int8 Q-value codes (n, n_act) of normalized observations (n, n_obs)."""
+def layer_forward(x_q: np.ndarray, lp) -> np.ndarray:
+    """One layer: int8 outputs of a hidden layer, float32 outputs of the float-output last layer."""
+    acc = layer_accumulators(x_q, lp)
+    if lp.float_output:
+        return float_output(acc, lp.multiplier)
+    return requantize(acc, lp.multiplier, lp.y_zp)
+
+
+def reference_layers(xn: np.ndarray, params: QuantParams) -> list[np.ndarray]:
+    """Every layer's output for normalized observations (n, n_obs): the hidden layers' int8 codes,
+    then the last layer's float32 Q-values (n, n_act)."""
     x = quantize_input(np.atleast_2d(xn), params)
+    outs = []
     for lp in params.layers:
         x = layer_forward(x, lp)
-    return x
+        outs.append(x)
+    if not params.layers or not params.layers[-1].float_output:
+        raise ValueError("the last layer of the policy must have float output")
+    return outs
 
 
-def dequantize_output(y_q: np.ndarray, params: QuantParams) -> np.ndarray:
-    return ((y_q.astype(np.int32) - params.zp3).astype(np.float32) * np.float32(params.out_scale)).astype(
-        np.float32
-    )
+def reference_q(xn: np.ndarray, params: QuantParams) -> np.ndarray:
+    """float32 Q-values (n, n_act) of normalized observations (n, n_obs), bit for bit ORT's."""
+    return reference_layers(xn, params)[-1]
 
 
-def reference_forward(xn: np.ndarray, params: QuantParams) -> tuple[np.ndarray, np.ndarray]:
-    """(dequantized Q-values float32 (n, n_act), int8 codes (n, n_act))."""
-    y = reference_int8(xn, params)
-    return dequantize_output(y, params), y
+def greedy_actions(q: np.ndarray) -> np.ndarray:
+    """First index of the maximum per row (the firmware's argmax; Q-values are never NaN)."""
+    return np.argmax(q, axis=1)
 
 
 def reference_actions(xn: np.ndarray, params: QuantParams) -> np.ndarray:
     """Greedy actions (first maximum on ties, like the firmware's argmax)."""
-    return np.argmax(reference_int8(xn, params), axis=1)
+    return greedy_actions(reference_q(xn, params))

@@ -12,7 +12,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-TABLES_VERSION = 2  # 2: obs_clip (docs/relay_agent.md section 3a)
+TABLES_VERSION = 3  # 2: obs_clip (docs/relay_agent.md section 3a); 3: float output layer (section 3b)
 N_CH, HISTORY, N_OBS, H1, H2, N_ACT, MAX_SPC = 6, 4, 26, 128, 64, 11, 64
 
 # (field, little-endian dtype, shape) in rfw_tables_t order; the checksum covers all but the last.
@@ -40,9 +40,7 @@ FIELDS: tuple[tuple[str, str, tuple[int, ...]], ...] = (
     ("zp2", "<i4", ()),
     ("w3", "i1", (N_ACT, H2)),
     ("b3", "<i4", (N_ACT,)),
-    ("m3", "<f4", (N_ACT,)),
-    ("zp3", "<i4", ()),
-    ("out_scale", "<f4", ()),
+    ("m3", "<f4", (N_ACT,)),  # output scale x_scale * w_scale[n]: q[n] = (float)acc[n] * m3[n]
     ("checksum", "<u4", ()),
 )
 

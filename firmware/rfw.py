@@ -2,7 +2,12 @@
 the front end / counter machine on their own.
 
 The compiled module ``firmware._rfw`` is built by the package install (setup.py, cffi_modules) or, if
-it is missing or older than the C sources, here on first import (in place under firmware/).
+it is missing or older than the C sources, here on first import (in place under firmware/). A module
+found in another checkout (an editable install pointing elsewhere, e.g. from a git worktree) is not
+used when this checkout has the C sources: it is built here from them instead.
+
+The policy's output is float32 Q-values (docs/relay_agent.md section 3b: int8 hidden layers, float
+output layer q[n] = (float)acc[n] * m3[n]); the action is the first index of their maximum.
 """
 
 from __future__ import annotations
@@ -29,9 +34,17 @@ def _stale(origin: str) -> bool:
     return bool(deps) and max(os.path.getmtime(p) for p in deps) > os.path.getmtime(origin)
 
 
+def _foreign(origin: str) -> bool:
+    """A compiled module outside this package directory while this directory has the C sources (the
+    editable install of another checkout would otherwise supply another firmware's binary)."""
+    if os.path.dirname(os.path.abspath(origin)) == HERE:
+        return False
+    return os.path.isfile(os.path.join(HERE, "build_cffi.py")) and os.path.isdir(os.path.join(HERE, "src"))
+
+
 def _load():
     spec = importlib.util.find_spec("firmware._rfw")
-    if spec is None or spec.origin is None or _stale(spec.origin):
+    if spec is None or spec.origin is None or _foreign(spec.origin) or _stale(spec.origin):
         from firmware import build_cffi
 
         build_cffi.build_inplace()
@@ -194,8 +207,7 @@ class StepOutput:
     counter: int
     trip: bool
     tripped: bool
-    q: np.ndarray  # int8 (11,)
-    q_deq: np.ndarray  # float32 (11,)
+    q: np.ndarray  # float32 (11,): the Q-values (doc section 3b)
     obs: np.ndarray  # float32 (26,)
 
 
@@ -229,8 +241,7 @@ class Firmware:
                             1 if breaker_closed else 0, o), "rfw_step")
         self.last = StepOutput(
             action=int(o.action), counter=int(o.counter), trip=bool(o.trip), tripped=bool(o.tripped),
-            q=np.frombuffer(ffi.buffer(o.q), dtype=np.int8).copy(),
-            q_deq=np.frombuffer(ffi.buffer(o.q_deq), dtype=np.float32).copy(),
+            q=np.frombuffer(ffi.buffer(o.q), dtype=np.float32).copy(),
             obs=np.frombuffer(ffi.buffer(o.obs), dtype=np.float32).copy(),
         )
         return self.last.action, self.last.counter, self.last.trip
@@ -244,13 +255,8 @@ class Firmware:
         return bool(self._st.cm.tripped)
 
     def policy(self, obs) -> tuple[np.ndarray, np.ndarray]:
-        """The policy alone on observations (n, 26) float32 (or (26,)) -> (q int8 (n, 11), action (n,))."""
+        """The policy alone on observations (n, 26) float32 (or (26,)) -> (q float32 (n, 11), action (n,))."""
         return policy(self._t, obs)
-
-    def dequantize(self, q) -> np.ndarray:
-        """(q - zp3) * out_scale in float32, as the firmware computes it."""
-        zp = np.int32(self.tables["zp3"])
-        return (np.asarray(q, dtype=np.int32) - zp).astype(np.float32) * np.float32(self.tables["out_scale"])
 
     def frontend(self) -> FrontEnd:
         """A standalone front end with this table set's k_ch and samples_per_cycle."""
@@ -262,7 +268,8 @@ class Firmware:
 
 
 def policy(tables, obs) -> tuple[np.ndarray, np.ndarray]:
-    """rfw_policy_batch: ``tables`` a Tables or an ``rfw_tables_t *``; obs (n, 26) or (26,) float32.
+    """rfw_policy_batch: ``tables`` a Tables or an ``rfw_tables_t *``; obs (n, 26) or (26,) float32 ->
+    (q float32 (n, 11) Q-values, actions int32 (n,)), or ((11,), scalar) for one observation.
     Validates version, shapes, zero points and in_scale, not the checksum (rfw_init does)."""
     t = tables.to_cdata() if isinstance(tables, Tables) else tables
     x = np.ascontiguousarray(obs, dtype=np.float32)
@@ -271,11 +278,11 @@ def policy(tables, obs) -> tuple[np.ndarray, np.ndarray]:
     if x2.ndim != 2 or x2.shape[1] != N_OBS:
         raise ValueError(f"obs: shape {x.shape}, expected (n, {N_OBS})")
     n = x2.shape[0]
-    q = np.empty((n, N_ACT), dtype=np.int8)
+    q = np.empty((n, N_ACT), dtype=np.float32)
     a = np.empty(n, dtype=np.int32)
     if n:
         _check(lib.rfw_policy_batch(t, ffi.cast("float *", ffi.from_buffer(x2)), n,
-                                    ffi.cast("int8_t *", ffi.from_buffer(q, require_writable=True)),
+                                    ffi.cast("float *", ffi.from_buffer(q, require_writable=True)),
                                     ffi.cast("int32_t *", ffi.from_buffer(a, require_writable=True))),
                "rfw_policy_batch")
     return (q[0], a[0]) if single else (q, a)

@@ -74,23 +74,25 @@ def _tables_from_qdq(qdq: bytes, summary: dict):
 
 
 def c_parity(tables, params, qdq: bytes, parity_raw: np.ndarray, normalizer) -> dict:
-    """C firmware policy vs the numpy integer reference (int8 outputs) and vs ORT (dequantized)."""
+    """C firmware policy vs the numpy integer reference and vs ORT's QDQ model: the float32 Q-values
+    bit for bit (docs/relay_agent.md section 3b), and the actions."""
     from export.onnx_export import run_onnx
-    from export.reference import reference_forward
+    from export.reference import greedy_actions, reference_q
     from firmware.rfw import policy
 
     q_c, a_c = policy(tables, parity_raw)
     xn = normalizer.apply(parity_raw)
-    ref_q, ref_y = reference_forward(xn, params)
+    ref_q = reference_q(xn, params)
     ort = run_onnx(qdq, xn)
-    deq_c = ((q_c.astype(np.int32) - params.zp3).astype(np.float32) * np.float32(params.out_scale))
+    bits_c = q_c.view(np.uint32)
     return {"n": int(len(parity_raw)),
-            "c_equals_reference": bool(np.array_equal(q_c, ref_y)),
-            "c_equals_reference_outputs": int((q_c == ref_y).sum()),
-            "c_equals_ort": bool(np.array_equal(deq_c.view(np.uint32), ort.view(np.uint32))),
-            "c_equals_ort_outputs": int((deq_c.view(np.uint32) == ort.view(np.uint32)).sum()),
+            "c_equals_reference": bool(np.array_equal(bits_c, ref_q.view(np.uint32))),
+            "c_equals_reference_outputs": int((bits_c == ref_q.view(np.uint32)).sum()),
+            "c_equals_ort": bool(np.array_equal(bits_c, ort.view(np.uint32))),
+            "c_equals_ort_outputs": int((bits_c == ort.view(np.uint32)).sum()),
             "outputs": int(q_c.size),
-            "c_actions_equal_reference": bool(np.array_equal(a_c, np.argmax(ref_y, axis=1)))}
+            "c_actions_equal_reference": bool(np.array_equal(a_c, greedy_actions(ref_q))),
+            "c_actions_equal_ort": bool(np.array_equal(a_c, greedy_actions(ort)))}
 
 
 def run_export(config, policies_dir: Path, out: Path, progress: bool = True, parity_obs: int = 10000) -> dict:
@@ -131,7 +133,9 @@ def run_export(config, policies_dir: Path, out: Path, progress: bool = True, par
         summary["c_parity"] = cp
         arts[f"summary_{relay}.json"] = (json.dumps(summary, indent=2, sort_keys=True) + "\n").encode()
         exports[relay] = arts
-        section[relay] = {"c_equals_reference": cp["c_equals_reference"], "c_equals_ort": cp["c_equals_ort"],
+        # C == reference / ORT: every float32 Q-value bit for bit and every action
+        section[relay] = {"c_equals_reference": cp["c_equals_reference"] and cp["c_actions_equal_reference"],
+                          "c_equals_ort": cp["c_equals_ort"] and cp["c_actions_equal_ort"],
                           "int8_float_action_agreement": round(summary["parity"]["int8_float_action_agreement"], 6),
                           "parity_observations": cp["n"], "calibration_observations": int(len(calib)),
                           "reference_equals_ort": summary["parity"]["reference_eq_ort_rows"] == cp["n"]}

@@ -1,4 +1,5 @@
-"""export/: float ONNX, int8 QDQ quantization, integer reference == onnxruntime, C tables, manifest."""
+"""export/: float ONNX, int8 QDQ quantization (float output layer), integer reference == onnxruntime,
+C tables, manifest."""
 
 from __future__ import annotations
 
@@ -27,8 +28,8 @@ from export.ctables import (
 from export.manifest import build_manifest, calibration_summary, default_obs_spec, verify_artifact
 from export.onnx_export import check_onnx, export_float_onnx, run_onnx
 from export.pipeline import build_export_manifest, export_policy, float_q, normalizer_arrays, normalizer_params
-from export.quantize import ort_multiplier, qdq_to_params, quantize_int8
-from export.reference import normalize_obs, reference_forward
+from export.quantize import ort_multiplier, qdq_to_params, quantize_int8, strip_output_qdq
+from export.reference import layer_accumulators, normalize_obs, quantize_input, reference_layers, reference_q
 
 ROOT = Path(__file__).resolve().parents[1]
 INCLUDE = ROOT / "firmware" / "include"
@@ -168,8 +169,13 @@ def test_qdq_graph_structure_and_ort_fuses_qgemm(setup, tmp_path):
     model = onnx.load_model_from_string(setup["qdq"])
     ops = [n.op_type for n in model.graph.node]
     assert "Relu" not in ops and ops.count("Gemm") == 3
+    last = next(n for n in model.graph.node if n.op_type == "Gemm" and n.name == "fc3")
+    assert last.output[0] == "q"  # the last Gemm writes the float output: no output Q/DQ
+    assert ops.count("QuantizeLinear") == 3  # the input and the two hidden outputs
     p = setup["params"]
     assert [lp.y_zp for lp in p.layers[:2]] == [-128, -128]
+    assert [lp.float_output for lp in p.layers] == [False, False, True]
+    assert p.layers[2].y_scale is None and p.layers[2].y_zp is None
     for lp, (w, _) in zip(p.layers, linear_layers(setup["net"]), strict=True):
         assert lp.w.dtype == np.int8 and lp.w.shape == w.shape and lp.b.dtype == np.int32
         assert lp.w_scale.shape == (w.shape[0],) and np.all(lp.w_scale > 0)
@@ -179,7 +185,7 @@ def test_qdq_graph_structure_and_ort_fuses_qgemm(setup, tmp_path):
             lp.w.astype(np.float32) * lp.w_scale[:, None], w, atol=float(lp.w_scale.max())
         )
     assert p.layers[1].x_scale == p.layers[0].y_scale and p.layers[2].x_zp == -128
-    # what ORT runs: QuantizeLinear, 3 x QGemm, DequantizeLinear
+    # what ORT runs: QuantizeLinear, 3 x QGemm (the last with float output), no DequantizeLinear
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -187,11 +193,12 @@ def test_qdq_graph_structure_and_ort_fuses_qgemm(setup, tmp_path):
     so.log_severity_level = 3
     ort.InferenceSession(setup["qdq"], so, providers=["CPUExecutionProvider"])
     opt_ops = [n.op_type for n in onnx.load(str(tmp_path / "opt.onnx")).graph.node]
-    assert opt_ops == ["QuantizeLinear", "QGemm", "QGemm", "QGemm", "DequantizeLinear"]
+    assert opt_ops == ["QuantizeLinear", "QGemm", "QGemm", "QGemm"]
 
 
 def test_multiplier_is_float32_xscale_times_wscale_over_yscale(setup):
-    for lp in setup["params"].layers:
+    hidden, last = setup["params"].layers[:-1], setup["params"].layers[-1]
+    for lp in hidden:
         want = np.array(
             [np.float32(np.float32(lp.x_scale) * np.float32(s)) / np.float32(lp.y_scale) for s in lp.w_scale],
             np.float32,
@@ -199,24 +206,34 @@ def test_multiplier_is_float32_xscale_times_wscale_over_yscale(setup):
         assert lp.multiplier.dtype == np.float32
         assert np.array_equal(lp.multiplier.view(np.uint32), want.view(np.uint32))
         assert np.array_equal(ort_multiplier(lp.x_scale, lp.w_scale, lp.y_scale), want)
+    # the float-output layer: the output scale x_scale * w_scale[n], one float32 product
+    want = np.array([np.float32(last.x_scale) * np.float32(s) for s in last.w_scale], np.float32)
+    assert last.multiplier.dtype == np.float32
+    assert np.array_equal(last.multiplier.view(np.uint32), want.view(np.uint32))
+    assert np.array_equal(ort_multiplier(last.x_scale, last.w_scale).view(np.uint32), want.view(np.uint32))
 
 
 def test_reference_equals_onnxruntime_bit_for_bit(setup):
     xn, p, qdq = setup["xn"], setup["params"], setup["qdq"]
     assert len(xn) >= 10_000
-    ref_q, ref_y = reference_forward(xn, p)
+    ref_q = reference_q(xn, p)
     ort_q = run_onnx(qdq, xn)
+    assert ref_q.dtype == ort_q.dtype == np.float32
     eq = ref_q.view(np.uint32) == ort_q.view(np.uint32)
     bad = np.argwhere(~eq)
     assert eq.all(), f"{len(bad)} of {eq.size} outputs differ, first at {bad[:5].tolist()}"
-    # int8 codes equal too (dequantization is injective)
-    ort_y = np.rint(ort_q / p.out_scale).astype(np.int32) + p.zp3
-    assert np.array_equal(ort_y, ref_y.astype(np.int32))
+    # the float output rule itself: q[n] = float32(acc[n]) * float32(x_scale * w_scale[n])
+    h = reference_layers(xn, p)
+    last = p.layers[-1]
+    acc = layer_accumulators(h[-2], last)
+    rule = acc.astype(np.float32) * (np.float32(last.x_scale) * last.w_scale.astype(np.float32))
+    assert np.array_equal(rule.view(np.uint32), ort_q.view(np.uint32))
+    assert len(np.unique(ort_q)) > 1000  # Q-values, not a few hundred int8 levels
     # one observation at a time (ORT's M = 1 path) too
     one = np.concatenate([run_onnx(qdq, xn[i : i + 1]) for i in range(0, 400, 4)])
     assert np.array_equal(one.view(np.uint32), ref_q[0:400:4].view(np.uint32))
-    # the saturating half (not in the calibration set) hits the clamps
-    assert (ref_y == 127).any() or (ref_y == -128).any()
+    # the saturating half (not in the calibration set) hits the hidden layers' clamps
+    assert any((y == 127).any() for y in h[:-1])
 
 
 def test_reference_saturates_out_of_range_inputs(setup):
@@ -224,16 +241,57 @@ def test_reference_saturates_out_of_range_inputs(setup):
     extreme = np.concatenate([xn[:200] * 50.0, -xn[:200] * 50.0, np.zeros((1, 26), np.float32)]).astype(
         np.float32
     )
-    ref_q, _ = reference_forward(extreme, p)
+    ref_q = reference_q(extreme, p)
     assert np.array_equal(ref_q.view(np.uint32), run_onnx(setup["qdq"], extreme).view(np.uint32))
+
+
+def test_qdq_structure_is_checked(setup):
+    """qdq_to_params accepts exactly the stripped structure: plain quantize_static output (the last
+    Gemm's output still Q/DQ'd) and other shapes are one clear ExportError."""
+    model = onnx.load_model_from_string(setup["qdq"])
+    # put an output Q/DQ back after the last Gemm (what quantize_static writes)
+    from onnx import helper, numpy_helper
+
+    g = model.graph
+    last = next(n for n in g.node if n.op_type == "Gemm" and n.output[0] == "q")
+    last.output[0] = "fc3_out"
+    g.initializer.extend([numpy_helper.from_array(np.array(0.5, np.float32), "q_scale"),
+                          numpy_helper.from_array(np.array(3, np.int8), "q_zp")])
+    g.node.extend([helper.make_node("QuantizeLinear", ["fc3_out", "q_scale", "q_zp"], ["fc3_q"]),
+                   helper.make_node("DequantizeLinear", ["fc3_q", "q_scale", "q_zp"], ["q"])])
+    quantized_out = model.SerializeToString()
+    with pytest.raises(ExportError, match="last Gemm .* is quantized") as ei:
+        qdq_to_params(quantized_out)
+    assert "\n" not in str(ei.value)
+    # stripping it gives back the policy model, bit for bit the same parameters and outputs
+    stripped = strip_output_qdq(quantized_out)
+    p = qdq_to_params(stripped)
+    for a, b in zip(p.layers, setup["params"].layers, strict=True):
+        assert np.array_equal(a.multiplier, b.multiplier) and np.array_equal(a.w, b.w)
+    xn = setup["xn"][:500]
+    assert np.array_equal(run_onnx(stripped, xn).view(np.uint32), run_onnx(setup["qdq"], xn).view(np.uint32))
+    assert "q_scale" not in {t.name for t in onnx.load_model_from_string(stripped).graph.initializer}
+    with pytest.raises(ExportError, match="nothing to strip"):
+        strip_output_qdq(setup["qdq"])  # already stripped
+    # the graph output feeding another node, a second output
+    m2 = onnx.load_model_from_string(setup["qdq"])
+    m2.graph.node.append(helper.make_node("QuantizeLinear", ["q", "fc3.bias_quantized_scale"], ["q8"]))
+    m2.graph.output.append(onnx.helper.make_tensor_value_info("q8", onnx.TensorProto.INT8, ["N", 11]))
+    with pytest.raises(ExportError, match="graph output"):
+        qdq_to_params(m2.SerializeToString())
+    # a hidden layer writing the graph output (a missing layer of quantization)
+    m3 = onnx.load_model_from_string(setup["qdq"])
+    m3.graph.node[-1].op_type = "Relu"
+    with pytest.raises(ExportError):
+        qdq_to_params(m3.SerializeToString())
 
 
 def test_int8_and_float_actions_agree(setup):
     xn, p = setup["xn"], setup["params"]
-    _, y = reference_forward(xn, p)
-    agree = float(np.mean(np.argmax(y, axis=1) == np.argmax(float_q(setup["net"], xn), axis=1)))
+    q = reference_q(xn, p)
+    agree = float(np.mean(np.argmax(q, axis=1) == np.argmax(float_q(setup["net"], xn), axis=1)))
     print(f"int8/float argmax agreement (random-init net, synthetic obs): {agree:.4f}")
-    assert agree >= 0.90
+    assert agree >= 0.95
 
 
 # --------------------------------------------------------------------------------------------- C tables
@@ -418,8 +476,10 @@ def test_export_policy_pipeline(setup):
     assert out["policy_R5.int8.onnx"] == setup["qdq"]  # quantization is deterministic
     par = json.loads(out["summary_R5.json"])["parity"]
     assert par["n"] == N_PARITY and par["reference_eq_ort_outputs"] == par["outputs"] == N_PARITY * 11
-    assert par["int8_float_action_agreement"] >= 0.90
-    assert par["max_abs_mismatch_lsb"] == 0 and par["mismatch_per_action"] == [0] * 11
+    assert par["int8_float_action_agreement"] >= 0.95
+    assert par["max_mismatch_ulp"] == 0 and par["mismatch_per_action"] == [0] * 11
+    quant = json.loads(out["summary_R5.json"])["quantization"]
+    assert quant["y_scale"][2] is None and quant["y_zp"] == [-128, -128, None]
     summary = json.loads(out["summary_R5.json"])
     assert summary["normalization"]["clip"] == float(CLIP)
     assert f"    .obs_clip = {float(CLIP).hex()}f" in out["rfw_tables_R5.c"].decode()
@@ -467,9 +527,13 @@ def test_c_tables_equal_reference_on_raw_observations(setup, clip):
     assert int(T["checksum"]) == int(f["checksum"]) == T.c_checksum()
     rfw.Firmware(T)  # rfw_init accepts it
     q_c, a_c = rfw.policy(T, raw)
-    _, y_ref = reference_forward(normalize_obs(raw, setup["mean"], setup["inv_std"], clip), setup["params"])
-    np.testing.assert_array_equal(q_c, y_ref)
-    np.testing.assert_array_equal(a_c, np.argmax(y_ref, axis=1))
+    xn = normalize_obs(raw, setup["mean"], setup["inv_std"], clip)
+    q_ref = reference_q(xn, setup["params"])
+    assert q_c.dtype == np.float32
+    np.testing.assert_array_equal(q_c.view(np.uint32), q_ref.view(np.uint32))
+    np.testing.assert_array_equal(a_c, np.argmax(q_ref, axis=1))
+    # and ORT's QDQ model on the same normalized inputs
+    np.testing.assert_array_equal(q_c.view(np.uint32), run_onnx(setup["qdq"], xn).view(np.uint32))
 
 
 def test_write_atomic(tmp_path):
@@ -510,9 +574,9 @@ def test_trained_net_int8_and_float_actions_agree():
         opt.step()
     qdq = quantize_int8(export_float_onnx(net), xn[:12_000])
     held_out = xn[12_000:]
-    ref_q, y = reference_forward(held_out, qdq_to_params(qdq))
+    ref_q = reference_q(held_out, qdq_to_params(qdq))
     assert np.array_equal(ref_q.view(np.uint32), run_onnx(qdq, held_out).view(np.uint32))
-    agree = float(np.mean(np.argmax(y, axis=1) == np.argmax(float_q(net, held_out), axis=1)))
+    agree = float(np.mean(np.argmax(ref_q, axis=1) == np.argmax(float_q(net, held_out), axis=1)))
     print(f"int8/float argmax agreement (trained net, held-out synthetic obs): {agree:.4f}")
     assert agree >= 0.99
 
@@ -542,8 +606,6 @@ def test_input_quantization_is_ort_quantizelinear_division(setup):
     half = ((k + 0.5) * np.float64(p.in_scale)).astype(np.float32)
     near = np.nextafter(half, rng.choice([-np.inf, np.inf], half.shape).astype(np.float32))
     x = np.concatenate([rng.standard_normal(half.size).astype(np.float32) * 3, half, near]).reshape(-1, 26)
-    from export.reference import quantize_input
-
     assert np.array_equal(sess.run(None, {"x": x})[0], quantize_input(x, p))
 
 

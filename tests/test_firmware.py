@@ -1,5 +1,5 @@
 """Firmware (C99) tests: build hygiene, table-set validation, and bit-exact agreement with independent
-numpy / scalar Python statements of docs/relay_agent.md and DESIGN.md section 8."""
+numpy / scalar Python statements of docs/relay_agent.md (the Q-network: section 3b)."""
 
 from __future__ import annotations
 
@@ -23,7 +23,8 @@ FW = os.path.join(ROOT, "firmware")
 
 def random_tables(rng: np.random.Generator, *, spc: int = 16, tick: int = 1, ties: bool = False,
                   relu: bool = True) -> rfw.Tables:
-    """A random but realistic table set (outputs spread over the int8 range)."""
+    """A random but realistic table set (hidden outputs spread over the int8 range, Q-values over
+    about +-40)."""
     k_ch = rng.uniform(0.3, 1.5, rfw.N_CH) * 2.0 / (spc * 16384 * 20000)  # ~1 pu at 20000 codes peak
     k_ch[rng.random(rfw.N_CH) < 0.2] = 0.0  # some absent channels
     f = {
@@ -46,8 +47,6 @@ def random_tables(rng: np.random.Generator, *, spc: int = 16, tick: int = 1, tie
         "w3": rng.integers(-127, 128, (rfw.N_ACT, rfw.H2)),
         "b3": rng.integers(-30000, 30000, rfw.N_ACT),
         "m3": rng.uniform(5e-5, 5e-4, rfw.N_ACT).astype(np.float32),
-        "zp3": int(rng.integers(-128, 128)),
-        "out_scale": np.float32(rng.uniform(0.01, 0.2)),
     }
     # multipliers that spread every layer's output over the int8 range on typical observations
     if not ties:
@@ -77,8 +76,9 @@ def _ref_acc(T: rfw.Tables, obs: np.ndarray, layer: str) -> np.ndarray:
 
 def ref_policy(T: rfw.Tables, obs: np.ndarray, acc_of: str | None = None):
     """Independent numpy statement: normalization and clip (docs/relay_agent.md section 3a),
-    QuantizeLinear, three QGemm layers with ORT's requantization (int32 acc with bias, float32
-    multiplier, clamp in float, round half to even, add zp), argmax."""
+    QuantizeLinear, two QGemm layers with ORT's requantization (int32 acc with bias, float32
+    multiplier, clamp in float, round half to even, add zp), the output layer in float (section 3b:
+    q = float32(acc) * m3, no clamp, no rounding), argmax (first maximum)."""
     f32 = np.float32
     obs = np.asarray(obs, dtype=f32)
     xn = (obs - T["obs_mean"]) * T["obs_inv_std"]
@@ -103,7 +103,9 @@ def ref_policy(T: rfw.Tables, obs: np.ndarray, acc_of: str | None = None):
     h2 = layer(h1, T["zp1"], T["w2"], T["b2"], T["m2"], T["zp2"])
     if acc_of == "3":
         return acc_only(h2, T["zp2"], T["w3"], T["b3"])
-    out = layer(h2, T["zp2"], T["w3"], T["b3"], T["m3"], T["zp3"]).astype(np.int8)
+    acc3 = acc_only(h2, T["zp2"], T["w3"], T["b3"]).astype(np.int32)
+    out = acc3.astype(f32) * T["m3"]
+    assert out.dtype == f32
     return out, np.argmax(out, axis=-1)
 
 
@@ -216,7 +218,7 @@ def test_objects_no_heap_no_printf_no_mutable_globals(static_lib):
 def test_field_list_matches_header():
     names = [name for name, _ in rfw.ffi.typeof("rfw_tables_t").fields]
     assert names == [f[0] for f in rfw.FIELDS]
-    assert rfw.version() == 0x010000
+    assert rfw.version() == 0x020000
 
 
 def test_coefficient_table_is_current():
@@ -240,13 +242,16 @@ def test_checksum_matches_zlib():
     "change,status",
     [
         (dict(version=1), "RFW_E_VERSION"),  # the layout before obs_clip
-        (dict(version=3), "RFW_E_VERSION"),
+        (dict(version=2), "RFW_E_VERSION"),  # the layout with int8 Q-values (zp3, out_scale)
+        (dict(version=4), "RFW_E_VERSION"),
         (dict(n_obs=25), "RFW_E_SHAPE"),
         (dict(h1=127), "RFW_E_SHAPE"),
         (dict(samples_per_cycle=17), "RFW_E_SHAPE"),
         (dict(samples_per_cycle=128), "RFW_E_SHAPE"),
         (dict(tick=0), "RFW_E_PARAM"),
-        (dict(zp3=300), "RFW_E_PARAM"),
+        (dict(zp2=300), "RFW_E_PARAM"),
+        (dict(m3=np.full(11, np.inf, np.float32)), "RFW_E_PARAM"),
+        (dict(m3=np.full(11, np.nan, np.float32)), "RFW_E_PARAM"),
         (dict(in_scale=np.float32(0)), "RFW_E_PARAM"),
         (dict(k_ch=np.full(6, np.nan)), "RFW_E_PARAM"),
         (dict(obs_clip=np.float32(0)), "RFW_E_PARAM"),
@@ -314,20 +319,21 @@ def test_policy_equals_numpy_reference(seed, kw):
     obs[50:100] = np.float32(-1e30)
     q, a = rfw.policy(T, obs)
     q_ref, a_ref = ref_policy(T, obs)
-    assert q.dtype == np.int8 and q.shape == (10_000, rfw.N_ACT)
-    np.testing.assert_array_equal(q, q_ref)
+    assert q.dtype == np.float32 and q.shape == (10_000, rfw.N_ACT)
+    np.testing.assert_array_equal(q.view(np.uint32), q_ref.view(np.uint32))
     np.testing.assert_array_equal(a, a_ref)
-    assert len(np.unique(q)) > 50  # the outputs actually span the int8 range
+    assert len(np.unique(q)) > 5000  # float Q-values, not a few int8 levels
     # single-observation entry point agrees
-    qi = rfw.ffi.new("int8_t[11]")
+    qi = rfw.ffi.new("float[11]")
     ai = rfw.ffi.new("int *")
     ob = rfw.ffi.new("float[26]", obs[123].tolist())
     assert rfw.lib.rfw_policy(T.to_cdata(), ob, qi, ai) == 0
-    assert list(qi) == q[123].tolist() and ai[0] == a[123]
+    one = np.frombuffer(rfw.ffi.buffer(qi), dtype=np.float32)
+    assert np.array_equal(one.view(np.uint32), q[123].view(np.uint32)) and ai[0] == a[123]
 
 
 def probe_tables(mean, inv_std, clip, in_scale, feats) -> rfw.Tables:
-    """A network whose int8 outputs are its quantized inputs: q[j] = x_q[feats[j]] (j < len(feats))."""
+    """A network whose outputs are its quantized inputs: q[j] = float(x_q[feats[j]]) (j < len(feats))."""
     z = np.zeros
     w1, w2, w3 = z((rfw.H1, rfw.N_OBS), int), z((rfw.H2, rfw.H1), int), z((rfw.N_ACT, rfw.H2), int)
     for j, i in enumerate(feats):
@@ -338,8 +344,7 @@ def probe_tables(mean, inv_std, clip, in_scale, feats) -> rfw.Tables:
         "in_scale": np.float32(in_scale), "in_zp": 0,
         "w1": w1, "b1": z(rfw.H1, int), "m1": np.ones(rfw.H1, np.float32), "zp1": 0,
         "w2": w2, "b2": z(rfw.H2, int), "m2": np.ones(rfw.H2, np.float32), "zp2": 0,
-        "w3": w3, "b3": z(rfw.N_ACT, int), "m3": np.ones(rfw.N_ACT, np.float32), "zp3": 0,
-        "out_scale": np.float32(1),
+        "w3": w3, "b3": z(rfw.N_ACT, int), "m3": np.ones(rfw.N_ACT, np.float32),
     })
 
 
@@ -349,7 +354,8 @@ def c_quantized_input(mean, inv_std, clip, in_scale, obs) -> np.ndarray:
     for lo in range(0, rfw.N_OBS, rfw.N_ACT):
         feats = list(range(lo, min(lo + rfw.N_ACT, rfw.N_OBS)))
         q, _ = rfw.policy(probe_tables(mean, inv_std, clip, in_scale, feats), obs)
-        out[:, feats] = q[:, : len(feats)]
+        assert np.array_equal(q, np.rint(q))  # integers in [-128, 127], exact in float32
+        out[:, feats] = q[:, : len(feats)].astype(np.int8)
     return out
 
 
@@ -415,7 +421,7 @@ def test_policy_entry_points_refuse_bad_clip():
         t = T.replace(obs_clip=np.float32(bad))
         with pytest.raises(rfw.FirmwareError, match="RFW_E_PARAM"):
             rfw.policy(t, obs)
-        qi, ai = rfw.ffi.new("int8_t[11]"), rfw.ffi.new("int *")
+        qi, ai = rfw.ffi.new("float[11]"), rfw.ffi.new("int *")
         ob = rfw.ffi.new("float[26]", obs[0].tolist())
         assert rfw.lib.rfw_policy(t.to_cdata(), ob, qi, ai) == rfw.lib.RFW_E_PARAM
 
@@ -431,17 +437,47 @@ def test_policy_extreme_weights_and_zero_points(in_zp, zp):
         return rng.choice(np.array([-128, 127, -127, 0, 1, -1]), shape, p=[.35, .35, .1, .1, .05, .05])
 
     T = T.replace(w1=ext((rfw.H1, rfw.N_OBS)), w2=ext((rfw.H2, rfw.H1)), w3=ext((rfw.N_ACT, rfw.H2)),
-                  in_zp=in_zp, zp1=zp, zp2=zp, zp3=zp, obs_clip=np.float32(1e30))
+                  in_zp=in_zp, zp1=zp, zp2=zp, obs_clip=np.float32(1e30))
     obs = random_obs(rng, T, 3000)
-    for layer in "123":  # spread every layer's outputs over the int8 range (some saturate)
+    for layer in "123":  # spread the hidden layers' outputs over the int8 range (some saturate)
         acc = _ref_acc(T, obs, layer)
         T = T.replace(**{"m" + layer: (80.0 / (acc.std(axis=0) + 1.0)).astype(np.float32)})
     obs[:1000] = rng.choice(np.float32([-1e30, 1e30]), (1000, rfw.N_OBS))
     q, a = rfw.policy(T, obs)
     q_ref, a_ref = ref_policy(T, obs)
-    np.testing.assert_array_equal(q, q_ref)
+    np.testing.assert_array_equal(q.view(np.uint32), q_ref.view(np.uint32))
     np.testing.assert_array_equal(a, a_ref)
     assert len(np.unique(q)) > 20
+
+
+def test_float_output_and_first_maximum():
+    """Section 3b: q[n] = (float)acc[n] * m3[n] with no clamp and no rounding (accumulators far beyond
+    an int8 range, multipliers that are not powers of two), and the action is the first index of the
+    maximum when Q-values tie exactly."""
+    rng = np.random.default_rng(70)
+    T = random_tables(rng)
+    z = np.zeros
+    b3 = np.array([5, -7, 1_000_000, -2_000_000_000, 2_000_000_000, 3, 2_000_000_000, 9, 9, 0, 2_000_000_000])
+    m3 = np.float32([0.1, 0.3, 1e-3, 7e-7, 1.1e-9, 3.3, 1.1e-9, 0.5, 0.5, 1.0, 1.1e-9])
+    T = T.replace(w3=z((rfw.N_ACT, rfw.H2), int), b3=b3, m3=m3)
+    obs = random_obs(rng, T, 5)
+    q, a = rfw.policy(T, obs)
+    want = b3.astype(np.int32).astype(np.float32) * m3  # float32 product of the exact accumulator
+    assert np.array_equal(q, np.tile(want, (5, 1)))
+    assert np.array_equal(q.view(np.uint32), np.tile(want.view(np.uint32), (5, 1)))
+    assert np.abs(want).max() > 1000 and np.all(a == 2)  # far outside what an int8 output could hold
+    # 4, 6 and 10 tie exactly (2.2): with the rest lowered, the first of them wins
+    lowered = b3.copy()
+    lowered[[2, 5, 7, 8]] = 0
+    q, a = rfw.policy(T.replace(b3=lowered), obs)
+    assert q[0, 4] == q[0, 6] == q[0, 10] == q[0].max() and np.all(a == 4)
+    # two equal maxima (7 and 8): the first, in the policy and in rfw_step
+    b3c = np.zeros(rfw.N_ACT, np.int64)
+    b3c[[7, 8]] = 9
+    tied = T.replace(b3=b3c, m3=np.full(rfw.N_ACT, 0.5, np.float32))
+    q, a = rfw.policy(tied, obs)
+    assert np.all(a == 7) and np.all(q[:, 7] == q[:, 8]) and np.all(q[:, 7] == np.float32(4.5))
+    assert run_composed(tied, rfw.Firmware(tied), waveform_codes(rng, 16, 8), open_at=8) == [7] * 8
 
 
 @pytest.mark.parametrize("tick", [1, 2, 5])
@@ -507,9 +543,9 @@ def run_composed(T: rfw.Tables, fw: rfw.Firmware, codes: np.ndarray, open_at: in
         trip_ref = cm.step(int(a_ref[0]))
         action, counter, trip = fw.step(codes[spc + n], breaker)
         np.testing.assert_array_equal(fw.last.obs, obs.astype(np.float32))
-        np.testing.assert_array_equal(fw.last.q, q_ref[0])
+        assert fw.last.q.dtype == np.float32
+        np.testing.assert_array_equal(fw.last.q.view(np.uint32), q_ref[0].view(np.uint32))
         assert (action, counter, trip, fw.last.tripped) == (int(a_ref[0]), cm.counter, trip_ref, cm.tripped)
-        np.testing.assert_array_equal(fw.last.q_deq, fw.dequantize(q_ref[0]))
         actions.append(action)
         trips += trip
     assert trips <= 1
@@ -549,7 +585,7 @@ def test_step_trip_path(tick):
         in_scale=np.float32(1 / 16), in_zp=0,
         w1=w1, b1=z(rfw.H1, int), m1=np.ones(rfw.H1, np.float32), zp1=-128,
         w2=w2, b2=z(rfw.H2, int), m2=np.ones(rfw.H2, np.float32), zp2=-128,
-        w3=w3, b3=b3, m3=np.ones(rfw.N_ACT, np.float32), zp3=0,
+        w3=w3, b3=b3, m3=np.ones(rfw.N_ACT, np.float32),
     )
     fw = rfw.Firmware(T)
     for _episode in range(2):  # prefill starts a new episode (counter machine reset)
@@ -627,5 +663,5 @@ def test_step_equals_trainer_pipeline():
         trip = cm.step(a)
         action, counter, fw_trip = fw.step(codes[spc + n], bool(closed[0]))
         np.testing.assert_array_equal(fw.last.obs, obs[0])
-        np.testing.assert_array_equal(fw.last.q, q[0])
+        np.testing.assert_array_equal(fw.last.q.view(np.uint32), q[0].view(np.uint32))
         assert (action, counter, fw_trip) == (int(a[0]), int(cm.counter[0]), bool(trip[0]))

@@ -1,8 +1,9 @@
 /* rfw.h: nestrelay relay firmware (C99, no heap, no mutable globals, caller-owned state).
  *
- * Semantics: docs/relay_agent.md (front end section 2, observation section 3, counter machine and trip
- * latch section 4) and DESIGN.md section 8 (int8 MLP with ORT's requantization). The breaker model
- * lives in the plant/emulator; the firmware only sees the reported breaker status.
+ * Semantics: docs/relay_agent.md (front end section 2, observation section 3, network input section
+ * 3a, Q-network section 3b: int8 hidden layers with ORT's requantization, float output layer
+ * q[n] = (float)acc[n] * m3[n], argmax first maximum; counter machine and trip latch section 4). The
+ * breaker model lives in the plant/emulator; the firmware only sees the reported breaker status.
  *
  * Typical use:
  *     rfw_state_t st;  rfw_output_t out;
@@ -21,7 +22,7 @@
 extern "C" {
 #endif
 
-#define RFW_VERSION_MAJOR 1
+#define RFW_VERSION_MAJOR 2 /* 2: float Q-values (tables version 3) */
 #define RFW_VERSION_MINOR 0
 #define RFW_VERSION_PATCH 0
 /* (major << 16) | (minor << 8) | patch */
@@ -79,8 +80,7 @@ typedef struct {
     int32_t counter;          /* counter after this step's update (shown in the next observation) */
     int32_t trip;             /* 1 if the trip command is issued at this step */
     int32_t tripped;          /* latched trip state after this step */
-    int8_t q[RFW_N_ACT];      /* int8 Q-values (network output) */
-    float q_deq[RFW_N_ACT];   /* (q - zp3) * out_scale, float32 */
+    float q[RFW_N_ACT];       /* Q-values (network output, float32: doc section 3b) */
     float obs[RFW_N_OBS];     /* the observation of this step (section 3) */
 } rfw_output_t;
 
@@ -97,8 +97,8 @@ const char *rfw_status_str(rfw_status_t s);
 uint32_t rfw_checksum(const rfw_tables_t *t);
 
 /* Validate t (version, shapes, samples_per_cycle supported and <= RFW_MAX_SPC, checksum, tick >= 1,
- * zero points in int8, finite positive scales and obs_clip, finite k_ch >= 0, finite normalisation
- * and multipliers) and reset *st. On failure *st is left with magic 0. */
+ * zero points in int8, finite positive in_scale and obs_clip, finite k_ch >= 0, finite normalisation,
+ * multipliers and output scales m3) and reset *st. On failure *st is left with magic 0. */
 rfw_status_t rfw_init(rfw_state_t *st, const rfw_tables_t *t);
 
 /* Start an episode: fill the ring with the pre-fault cycle codes[0..n_samples-1] = samples
@@ -112,15 +112,16 @@ rfw_status_t rfw_prefill(rfw_state_t *st, const rfw_tables_t *t, const int16_t c
 rfw_status_t rfw_step(rfw_state_t *st, const rfw_tables_t *t, const int16_t codes[RFW_N_CH],
                       int breaker_closed, rfw_output_t *out);
 
-/* Policy only: normalise, clip, quantise (docs/relay_agent.md section 3a), int8 MLP, argmax. q and
- * action may not be NULL. Checks version, shapes, zero points, in_scale and obs_clip, not the
- * checksum. */
-rfw_status_t rfw_policy(const rfw_tables_t *t, const float obs[RFW_N_OBS], int8_t q[RFW_N_ACT],
+/* Policy only: normalise, clip, quantise (docs/relay_agent.md section 3a), int8 hidden layers, float
+ * output layer (section 3b): q receives the float32 Q-values, action the first index of their
+ * maximum. q and action may not be NULL. Checks version, shapes, zero points, in_scale and obs_clip,
+ * not the checksum. */
+rfw_status_t rfw_policy(const rfw_tables_t *t, const float obs[RFW_N_OBS], float q[RFW_N_ACT],
                         int *action);
 
 /* rfw_policy over n observations (obs row-major [n][RFW_N_OBS], q [n][RFW_N_ACT], actions [n]).
  * Does not re-verify the checksum (call rfw_init or rfw_checksum first). */
-rfw_status_t rfw_policy_batch(const rfw_tables_t *t, const float *obs, uint32_t n, int8_t *q,
+rfw_status_t rfw_policy_batch(const rfw_tables_t *t, const float *obs, uint32_t n, float *q,
                               int32_t *actions);
 
 /* Front end on its own: init for N = spc (RFW_E_SHAPE if unsupported), prefill (as rfw_prefill:

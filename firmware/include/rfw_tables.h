@@ -2,13 +2,16 @@
  *
  * Every table set carries its version, shapes and a checksum; rfw_init() refuses a set whose
  * version, shapes or checksum do not match. Tables are `static const` data in the generated .c file.
+ * Network (docs/relay_agent.md section 3b): layers 1 and 2 are int8 with ORT's requantization
+ * (m1/zp1, m2/zp2; zero point -128 fuses the ReLU); layer 3 keeps its output in float: the
+ * Q-values are q[n] = (float)acc[n] * m3[n]. firmware/layout.py states this layout for Python.
  */
 #ifndef RFW_TABLES_H
 #define RFW_TABLES_H
 
 #include <stdint.h>
 
-#define RFW_TABLES_VERSION 2u  /* 2: obs_clip added */
+#define RFW_TABLES_VERSION 3u  /* 2: obs_clip added; 3: float output layer (zp3, out_scale removed) */
 #define RFW_N_CH 6          /* i_a i_b i_c v_a v_b v_c */
 #define RFW_HISTORY 4       /* m past steps in the observation */
 #define RFW_N_OBS 26        /* RFW_HISTORY * RFW_N_CH + breaker + counter */
@@ -36,11 +39,10 @@ typedef struct {
     int32_t b2[RFW_H2];
     float m2[RFW_H2];
     int32_t zp2;
-    int8_t w3[RFW_N_ACT][RFW_H2];
+    int8_t w3[RFW_N_ACT][RFW_H2];   /* layer 3 (output): float Q-values, not requantized */
     int32_t b3[RFW_N_ACT];
-    float m3[RFW_N_ACT];
-    int32_t zp3;
-    float out_scale;                /* DequantizeLinear of the Q-values: q = (y - zp3) * out_scale */
+    float m3[RFW_N_ACT];            /* output scale x_scale * w_scale[n] (float32 product):
+                                       q[n] = (float)acc[n] * m3[n], no clamp, no rounding */
     uint32_t checksum;              /* CRC-32 (IEEE 802.3, zlib's crc32) over every field above, in order,
                                        each as its little-endian bytes, arrays row-major, no padding */
 } rfw_tables_t;

@@ -20,7 +20,7 @@ const rfw_coeffs_t *rfw_coeffs_for(uint32_t n);
 rfw_status_t rfw_check_tables_light(const rfw_tables_t *t);
 
 /* Policy core without argument checks (rfw_policy.c). */
-void rfw_policy_core(const rfw_tables_t *t, const float obs[RFW_N_OBS], int8_t q[RFW_N_ACT],
+void rfw_policy_core(const rfw_tables_t *t, const float obs[RFW_N_OBS], float q[RFW_N_ACT],
                      int32_t *action);
 
 #endif /* RFW_INTERNAL_H */

@@ -1,9 +1,11 @@
-/* rfw_policy.c: input normalisation, clip and quantisation (docs/relay_agent.md section 3a), int8 MLP
- * with ORT's requantisation, argmax.
+/* rfw_policy.c: input normalisation, clip and quantisation (docs/relay_agent.md section 3a), the
+ * Q-network (section 3b), argmax.
  *
- * Per layer (DESIGN.md section 8): acc = b[n] + sum_i (x[i] - zp_in) * w[n][i] (exact integers),
- * y = (float)acc * m[n], clamp y to [-128 - zp_out, 127 - zp_out] in float, round half to even,
- * add zp_out. Written for the compiler's vectoriser at plain -O2 (C99, no intrinsics, no pragmas):
+ * Per layer: acc = b[n] + sum_i (x[i] - zp_in) * w[n][i] (exact integers). Hidden layers (1, 2) requantise
+ * as ORT's QGemm with int8 output: y = (float)acc * m[n], clamp y to [-128 - zp_out, 127 - zp_out] in
+ * float, round half to even, add zp_out. The output layer (3) keeps its output in float, as ORT's QGemm
+ * with float output: q[n] = (float)acc * m3[n] (m3[n] = x_scale * w_scale[n]), no clamp, no rounding.
+ * The action is the first index of the maximum of q. Written for the compiler's vectoriser at plain -O2 (C99, no intrinsics, no pragmas):
  * fixed trip counts, restrict-qualified locals, four rows per dot-product call sharing the input
  * loads, the weights zero-extended as w + 128 with 128 * sum(x) subtracted afterwards, the
  * requantisation of a whole layer in one loop and rounding by an exact float32 add/subtract instead of
@@ -134,7 +136,7 @@ RFW_CORR(rfw_corr_64, RFW_H2)
 RFW_REQUANT_VEC(rfw_requant_128, RFW_H1)
 RFW_REQUANT_VEC(rfw_requant_64, RFW_H2)
 
-void rfw_policy_core(const rfw_tables_t *t, const float obs[RFW_N_OBS], int8_t q[RFW_N_ACT],
+void rfw_policy_core(const rfw_tables_t *t, const float obs[RFW_N_OBS], float q[RFW_N_ACT],
                      int32_t *action)
 {
     int16_t x0[RFW_N_OBS_PAD];
@@ -184,13 +186,13 @@ void rfw_policy_core(const rfw_tables_t *t, const float obs[RFW_N_OBS], int8_t q
     rfw_dot4_64(x2, t->w3[4], t->w3[5], t->w3[6], t->w3[7], &acc3[4]);
     rfw_dot4_64(x2, t->w3[8], t->w3[9], t->w3[10], t->w3[10], &acc3[8]);
     {
-        const float lo3 = (float)(-128 - t->zp3);
-        const float hi3 = (float)(127 - t->zp3);
+        /* float output: q = (float)acc * m3, acc = bias + dot with two's-complement wrap (int32) */
         const int32_t corr3 = rfw_corr_64(x2);
         best = 0;
         for (i = 0; i < RFW_N_ACT; ++i) {
-            q[i] = (int8_t)(rfw_requant(acc3[i] - corr3, t->b3[i], t->m3[i], lo3, hi3) + t->zp3);
-            if (q[i] > q[best]) {
+            const int32_t acc = (int32_t)((uint32_t)t->b3[i] + (uint32_t)(acc3[i] - corr3));
+            q[i] = (float)acc * t->m3[i];
+            if (q[i] > q[best]) { /* strictly greater: the first maximum wins */
                 best = i;
             }
         }
@@ -198,7 +200,7 @@ void rfw_policy_core(const rfw_tables_t *t, const float obs[RFW_N_OBS], int8_t q
     *action = (int32_t)best;
 }
 
-rfw_status_t rfw_policy(const rfw_tables_t *t, const float obs[RFW_N_OBS], int8_t q[RFW_N_ACT],
+rfw_status_t rfw_policy(const rfw_tables_t *t, const float obs[RFW_N_OBS], float q[RFW_N_ACT],
                         int *action)
 {
     int32_t a = 0;
@@ -215,7 +217,7 @@ rfw_status_t rfw_policy(const rfw_tables_t *t, const float obs[RFW_N_OBS], int8_
     return RFW_OK;
 }
 
-rfw_status_t rfw_policy_batch(const rfw_tables_t *t, const float *obs, uint32_t n, int8_t *q,
+rfw_status_t rfw_policy_batch(const rfw_tables_t *t, const float *obs, uint32_t n, float *q,
                               int32_t *actions)
 {
     uint32_t j;

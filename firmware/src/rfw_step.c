@@ -45,7 +45,6 @@ rfw_status_t rfw_step(rfw_state_t *st, const rfw_tables_t *t, const int16_t code
     uint32_t h;
     int trip = 0;
     int32_t action = 0;
-    int i;
     rfw_status_t s;
     if (st == NULL || t == NULL || codes == NULL || out == NULL) {
         return RFW_E_NULL;
@@ -81,8 +80,5 @@ rfw_status_t rfw_step(rfw_state_t *st, const rfw_tables_t *t, const int16_t code
     out->counter = st->cm.counter;
     out->trip = trip;
     out->tripped = st->cm.tripped;
-    for (i = 0; i < RFW_N_ACT; ++i) {
-        out->q_deq[i] = (float)((int32_t)out->q[i] - t->zp3) * t->out_scale;
-    }
     return RFW_OK;
 }

@@ -96,8 +96,6 @@ uint32_t rfw_checksum(const rfw_tables_t *t)
     c = rfw_crc_i8s(c, &t->w3[0][0], (size_t)RFW_N_ACT * RFW_H2);
     c = rfw_crc_i32s(c, t->b3, RFW_N_ACT);
     c = rfw_crc_f32s(c, t->m3, RFW_N_ACT);
-    c = rfw_crc_i32s(c, &t->zp3, 1u);
-    c = rfw_crc_f32s(c, &t->out_scale, 1u);
     return c ^ 0xFFFFFFFFu;
 }
 
@@ -135,7 +133,7 @@ rfw_status_t rfw_check_tables_light(const rfw_tables_t *t)
     if (t->n_obs != RFW_N_OBS || t->h1 != RFW_H1 || t->h2 != RFW_H2 || t->n_act != RFW_N_ACT) {
         return RFW_E_SHAPE;
     }
-    if (!rfw_zp_ok(t->in_zp) || !rfw_zp_ok(t->zp1) || !rfw_zp_ok(t->zp2) || !rfw_zp_ok(t->zp3)) {
+    if (!rfw_zp_ok(t->in_zp) || !rfw_zp_ok(t->zp1) || !rfw_zp_ok(t->zp2)) {
         return RFW_E_PARAM;
     }
     if (!rfw_pos_finite(t->in_scale) || !rfw_pos_finite(t->obs_clip)) {
@@ -177,7 +175,7 @@ static rfw_status_t rfw_check_tables_full(const rfw_tables_t *t)
     }
     if (!rfw_all_finite_f(t->obs_mean, RFW_N_OBS) || !rfw_all_finite_f(t->obs_inv_std, RFW_N_OBS) ||
         !rfw_all_finite_f(t->m1, RFW_H1) || !rfw_all_finite_f(t->m2, RFW_H2) ||
-        !rfw_all_finite_f(t->m3, RFW_N_ACT) || !isfinite(t->out_scale)) {
+        !rfw_all_finite_f(t->m3, RFW_N_ACT)) {
         return RFW_E_PARAM;
     }
     return RFW_OK;
