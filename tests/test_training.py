@@ -68,3 +68,27 @@ def test_export_parity_on_recorded_observations(quick_plant, trained_r5):
     tables, params = _tables_from_qdq(arts["policy_R5.int8.onnx"], summary)
     cp = c_parity(tables, params, arts["policy_R5.int8.onnx"], par, agent.normalizer)
     assert cp["c_equals_reference"] and cp["c_equals_ort"] and cp["c_actions_equal_reference"]
+
+
+def test_model_selection_keeps_the_best_validated_network(quick_plant):
+    """With ``select_every``, every check is recorded and the kept network is the one with the
+    lowest validation failure rate; re-validating it on the same episodes gives that rate."""
+    from nestrelay.config import load_config
+    from trainer.nested import training_scenarios, validation_failure
+
+    cfg = load_config()
+    ncfg = NestedConfig.from_dict({**cfg.section("nested"), "episodes_per_relay": 96, "select_every": 32,
+                                   "select_episodes": 48, "candidates": 2})
+    dqn = DQNConfig.from_mapping({**cfg.section("dqn"), "learning_starts": 200})
+    result = train_nested(quick_plant, dqn, ncfg, seed=3, progress=False, only=["R5"])
+    checks = result.validation_history["R5"]
+    assert [(c, e) for c, e, _ in checks] == [(c, e) for c in (0, 1) for e in (32, 64, 96, 96)]
+    assert result.validation["R5"] == min(s for _, _, s in checks)
+    assert 0.0 <= result.validation["R5"] <= 1.0
+    # the same validation episodes (drawn first from the run's generator) give the kept network's score
+    rng = np.random.default_rng(3)
+    val = training_scenarios(quick_plant, rng, 48, ["R5"], ncfg)
+    val_seed = int(rng.integers(2**31))
+    r5 = quick_plant.section.names.index("R5")
+    again = validation_failure(quick_plant, result.agents, [r5], val, np.random.default_rng(val_seed))
+    assert again == result.validation["R5"]

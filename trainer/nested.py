@@ -59,7 +59,7 @@ class NestedConfig:
     # stage, validate each every ``select_every`` episodes on ``select_episodes`` fixed episodes of the
     # stage's mix, keep the best network seen (lowest failure rate of the stage's learners)
     candidates: int = 1
-    select_every: int = 0
+    select_every: int = 50
     select_episodes: int = 256
 
     @classmethod
@@ -109,6 +109,7 @@ class NestedResult:
     wall_s: float
     seed: int
     validation: dict[str, float]   # per relay: the kept network's validation failure rate (nan: none)
+    validation_history: dict[str, list]   # per relay: (candidate, episode, failure rate) of every check
 
 
 def fit_normalizer(plant: Plant, rng: np.random.Generator, episodes: int, relay_index: int) -> ObsNormalizer:
@@ -188,6 +189,7 @@ def train_nested(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, seed: int,
     agents: dict[str, DQNAgent] = {}
     curves: dict[str, RelayCurve] = {}
     validation: dict[str, float] = {}
+    history: dict[str, list] = {}
 
     for stage in stages:
         val_scen, val_seed = None, 0
@@ -196,24 +198,27 @@ def train_nested(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, seed: int,
             val_seed = int(rng.integers(2**31))
         best = None
         for cand in range(cfg.candidates):
-            trained, cand_curves, score = _train_stage(plant, dqn, cfg, rng, stage, agents, val_scen, val_seed,
-                                                       progress, f"{'+'.join(stage)}" + (
-                                                           f" #{cand + 1}" if cfg.candidates > 1 else ""))
+            label = "+".join(stage) + (f" #{cand + 1}" if cfg.candidates > 1 else "")
+            trained, cand_curves, score, checks = _train_stage(plant, dqn, cfg, rng, stage, agents, val_scen,
+                                                               val_seed, progress, label)
+            for r in stage:
+                history.setdefault(r, []).extend((cand, ep, sc) for ep, sc in checks)
             if best is None or score < best[2]:
                 best = (trained, cand_curves, score)
         agents.update(best[0])
         curves.update(best[1])
         for r in stage:
             validation[r] = best[2]
-    return NestedResult(agents, curves, stages, time.perf_counter() - t0, seed, validation)
+    return NestedResult(agents, curves, stages, time.perf_counter() - t0, seed, validation, history)
 
 
 def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random.Generator, stage: list[str],
                  trained: dict[str, DQNAgent], val_scen: Scenarios | None, val_seed: int, progress: bool,
-                 label: str) -> tuple[dict, dict, float]:
+                 label: str) -> tuple[dict, dict, float, list]:
     """Train one candidate of a stage's learners with the relays of earlier stages in ``trained``.
     With ``select_every``, the learners' networks are validated every ``select_every`` episodes (and
-    at the end) and the best snapshot is kept. Returns (learner agents, curves, validation score)."""
+    at the end) and the best snapshot is kept. Returns (learner agents, curves, validation score of the
+    kept networks, [(episode, score) of every check])."""
     names = plant.section.names
     R = len(names)
     T = plant.episode_steps
@@ -230,12 +235,14 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
     updating = learners + ([] if cfg.freeze_trained else
                            [names.index(r) for r in agents if names.index(r) not in learners])
     best_score, best_snap = float("inf"), None
+    checks: list[tuple[int, float]] = []
 
     def validate() -> None:
         nonlocal best_score, best_snap
         if val_scen is None:
             return
         score = validation_failure(plant, agents, learners, val_scen, np.random.default_rng(val_seed))
+        checks.append((done_eps, score))
         if score < best_score:
             best_score, best_snap = score, {r: agents[names[r]].snapshot() for r in learners}
 
@@ -247,7 +254,9 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
         b = min(P, cfg.episodes_per_relay - done_eps)
         obs = sim.reset(training_scenarios(plant, rng, b, stage, cfg))
         ep_reward = np.zeros((b, R))
-        eps = {r: agents[names[r]].epsilon(done_eps) for r in updating}
+        # learners follow the exploration schedule; relays of earlier stages that keep learning
+        # (freeze_trained = false) explore at the schedule's end value
+        eps = {r: agents[names[r]].epsilon(done_eps if r in learners else 10**9) for r in updating}
         nstep = {r: NStepAccumulator(dqn.n_step, dqn.gamma, b) for r in updating}
         for _n in range(T):
             actions = np.zeros((b, R), dtype=np.int64)
@@ -291,4 +300,4 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
             agents[names[r]].restore(best_snap[r])
     else:
         best_score = float("nan")
-    return {names[r]: agents[names[r]] for r in learners}, curves, best_score
+    return {names[r]: agents[names[r]] for r in learners}, curves, best_score, checks

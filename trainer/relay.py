@@ -422,7 +422,7 @@ class AgentConfig:
     tick: int = 1
     breaker_op_cycles: float = 0.0
     obs_clip: float = 24.0
-    norm_std_floor_i_pu: float = 0.05
+    norm_std_floor_i_pu: float = 1.0
     norm_std_floor_v_pu: float = 0.05
     primary_deadline_cycles: float = 2.0
 
