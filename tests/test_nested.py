@@ -31,3 +31,9 @@ def test_nested_config_validation():
         NestedConfig.from_dict({"mix_local": 0.9})
     with pytest.raises(ValueError, match="episodes_per_relay"):
         NestedConfig.from_dict({"episodes_per_relay": 0})
+    with pytest.raises(ValueError, match="select_every"):
+        NestedConfig.from_dict({"select_every": -1})
+    with pytest.raises(ValueError, match="candidates"):
+        NestedConfig.from_dict({"candidates": 0})
+    with pytest.raises(ValueError, match="freeze_trained"):
+        NestedConfig.from_dict({"candidates": 2, "freeze_trained": False})

@@ -6,12 +6,21 @@ act greedily with their learned policies and, with ``freeze_trained = false`` (t
 keep learning too, while ``freeze_trained = true`` (the prose, our default) freezes them; relays not
 yet trained take the null action 0 (countdown of an idle counter: they never trip).
 
+Relays of earlier stages that keep learning explore at ``eps_end``; the stage's learners follow the
+exploration schedule.
+
+Model selection (beyond the paper, ``candidates`` / ``select_every``): a stage trains ``candidates``
+independent learners; every ``select_every`` episodes (and at the end) the learners act greedily on
+``select_episodes`` fixed validation episodes of the stage's mix, and the network with the lowest
+failure rate of the stage's learners is kept (``NestedResult.validation``). DQN's greedy policy swings
+from one check to the next; the kept network is the best one seen, not the last.
+
 Episodes run ``parallel_envs`` at a time on the batched plant (trainer/sim.py). Every vector step
 adds each live learner's transitions to its replay buffer and calls its ``update()`` once per
-transition (a gradient step every ``train_every`` calls). A learner's episode ends at its trip
-(terminal) or at the episode horizon
-(truncation, bootstrapped). Exploration: epsilon decays linearly from ``eps_start`` to ``eps_end``
-over ``eps_decay_episodes`` of the relay's own stage (trainer/dqn.py).
+transition (a gradient step every ``train_every`` calls; with ``n_step > 1`` the transitions are
+n-step returns, trainer/buffers.py). A learner's episode ends at its trip (terminal) or at the
+episode horizon (truncation, bootstrapped). Exploration: epsilon decays linearly from
+``eps_start`` to ``eps_end`` over ``eps_decay_episodes`` of the relay's own stage (trainer/dqn.py).
 
 Learning curves: per relay, the episodic reward and whether the relay failed (trainer/failures.py)
 for every training episode. ``episodes_to_converge``: the first episode at which the 25-episode
@@ -75,6 +84,9 @@ class NestedConfig:
                 raise ValueError(f"nested.{name} must be >= 1, got {getattr(cfg, name)}")
         if cfg.select_every < 0:
             raise ValueError(f"nested.select_every must be >= 0, got {cfg.select_every}")
+        if cfg.candidates > 1 and not cfg.freeze_trained:
+            raise ValueError("nested.candidates > 1 needs freeze_trained = true (the candidates of a stage "
+                             "must meet the same earlier relays)")
         if cfg.seed < 0:
             raise ValueError(f"nested.seed must be >= 0, got {cfg.seed}")
         mix = (cfg.mix_local, cfg.mix_backup, cfg.mix_remote, cfg.mix_none)
