@@ -69,95 +69,121 @@ static NRK_INLINE void CAT(prefetch_, SFX)(const nrk_problem *p, long long e)
         __builtin_prefetch((const char *)(p->dY + 2 * (size_t)e * p->k * p->k) + i);
 }
 
-/* Lane l of block w starts episode e: load coefficients, start point, fault set-up (double). Returns
- * whether the lane is faulted. */
-NRK_TARGET static int CAT(fill_, SFX)(const nrk_problem *p, CAT(ws_, SFX) *w, int l, long long e, long long g)
+/* Lanes [0, nl) of block w start episodes ep[0..nl): load coefficients, start point, fault set-up
+ * (double), with every working-set row written once for all lanes (the rows of a block do not fit in L1: lane-by-lane stores miss
+ * it once per lane and row). Lanes [nl, NRK_L) repeat lane 0's episode, inactive. Returns -1 on a
+ * singular fault system, else whether any lane is faulted. */
+NRK_TARGET static int CAT(fill_block_, SFX)(const nrk_problem *p, CAT(ws_, SFX) *w, int nl, const long long *ep,
+                                             long long g)
 {
     const int P = p->P, nz = p->nz, k = p->k;
     const double sg = p->gscale[g];
     const double *us = p->us + 2 * (size_t)g * P;
-    double m[NRK_KMAX * NRK_KMAX * 2], t0[2 * NRK_KMAX];
-    int i, r, c, faulted = 0;
-    w->ep[l] = e;
-    w->act[l] = 1;
-    w->it[l] = 0;
-    {
-        const double *lm = p->lm + (size_t)e * p->n_loads;
-        REAL *cz = w->cz + l, *km = w->km + l, *x = w->x + l, *u = w->us + l;
-        for (i = 0; i < nz; i++) {
-            const double a = sg - lm[p->br_load[i]];
-            cz[(size_t)i * ROW] = (REAL)(a * p->yv[2 * i]);
-            cz[(size_t)i * ROW + NRK_L] = (REAL)(a * p->yv[2 * i + 1]);
-        }
-        for (i = nz; i < P; i++) {
-            const double mu = lm[p->br_load[i]];
-            km[(size_t)(i - nz) * ROW] = (REAL)(mu * p->ks[2 * i]);
-            km[(size_t)(i - nz) * ROW + NRK_L] = (REAL)(mu * p->ks[2 * i + 1]);
-        }
-        if (p->warm) {
-            const double *wm = p->warm + 2 * (size_t)e * P;
-            for (i = 0; i < P; i++) {
-                x[(size_t)i * ROW] = (REAL)wm[2 * i];
-                x[(size_t)i * ROW + NRK_L] = (REAL)wm[2 * i + 1];
+    const double *lmr[NRK_L], *wmr[NRK_L], *zar[NRK_KMAX][NRK_L];
+    double t0r[NRK_KMAX][NRK_L], t0i[NRK_KMAX][NRK_L], fl[NRK_L];
+    int i, r, c, l, anyf = 0;
+    for (l = 0; l < NRK_L; l++) {
+        const long long e = ep[l < nl ? l : 0];
+        w->ep[l] = e;
+        w->act[l] = l < nl;
+        w->it[l] = 0;
+        lmr[l] = p->lm + (size_t)e * p->n_loads;
+        wmr[l] = p->warm ? p->warm + 2 * (size_t)e * P : NULL;
+        fl[l] = 0;
+    }
+    if (k > 0)
+        for (l = 0; l < NRK_L; l++) {
+            const long long e = w->ep[l];
+            const double *dy = p->dY + 2 * (size_t)e * k * k;
+            double m[NRK_KMAX * NRK_KMAX * 2];
+            int faulted = 0;
+            for (i = 0; i < 2 * k * k; i++)
+                faulted |= dy[i] != 0.0;
+            for (r = 0; r < k; r++) {
+                w->kpos[r][l] = p->iperm[p->K[(size_t)e * k + r]];
+                zar[r][l] = p->za + 2 * (g * p->za_g + p->K[(size_t)e * k + r] * p->za_k);
+                t0r[r][l] = t0i[r][l] = 0;
             }
-        } else {
-            for (i = 0; i < P; i++)
-                x[(size_t)i * ROW] = x[(size_t)i * ROW + NRK_L] = 0;
+            if (faulted && nrk_fault_m(k, dy, p->z + 2 * (size_t)g * p->n * p->n, p->n, p->K + (size_t)e * k, m) != 0)
+                return -1;
+            if (!faulted)
+                for (i = 0; i < 2 * k * k; i++)
+                    m[i] = 0;
+            fl[l] = faulted && l < nl;
+            anyf |= faulted && l < nl;
+            /* t0 = M vs[K]: the fault's current from the source alone */
+            for (r = 0; r < k; r++) {
+                double tr = 0, ti = 0;
+                for (c = 0; c < k; c++) {
+                    const double *vk = p->vs + 2 * ((size_t)g * p->n + p->K[(size_t)e * k + c]);
+                    const double mr = m[2 * (r * k + c)], mi = m[2 * (r * k + c) + 1];
+                    tr += mr * vk[0] - mi * vk[1];
+                    ti += mr * vk[1] + mi * vk[0];
+                    w->mm[(size_t)(r * k + c) * ROW + l] = (REAL)mr;
+                    w->mm[(size_t)(r * k + c) * ROW + NRK_L + l] = (REAL)mi;
+                    w->md[(size_t)(r * k + c) * ROW + l] = mr;
+                    w->md[(size_t)(r * k + c) * ROW + NRK_L + l] = mi;
+                }
+                t0r[r][l] = tr;
+                t0i[r][l] = ti;
+            }
         }
-        for (i = 0; i < P; i++) {
-            u[(size_t)i * ROW] = (REAL)us[2 * i];
-            u[(size_t)i * ROW + NRK_L] = (REAL)us[2 * i + 1];
+    for (i = 0; i < nz; i++) {
+        const long long bl = p->br_load[i];
+        const double yr = p->yv[2 * i], yi = p->yv[2 * i + 1];
+        REAL *cz = w->cz + (size_t)i * ROW;
+        for (l = 0; l < NRK_L; l++) {
+            const double a = sg - lmr[l][bl];
+            cz[l] = (REAL)(a * yr);
+            cz[NRK_L + l] = (REAL)(a * yi);
         }
     }
-    if (k == 0)
-        return 0;
-    {
-        const double *dy = p->dY + 2 * (size_t)e * k * k;
-        for (i = 0; i < 2 * k * k; i++)
-            faulted |= dy[i] != 0.0;
-        for (r = 0; r < k; r++)
-            w->kpos[r][l] = p->iperm[p->K[(size_t)e * k + r]];
-        if (!faulted) {
-            /* M = 0: the block's fault correction leaves this lane alone */
-            for (r = 0; r < k * k; r++) {
-                w->mm[(size_t)r * ROW + l] = w->mm[(size_t)r * ROW + NRK_L + l] = 0;
-                w->md[(size_t)r * ROW + l] = w->md[(size_t)r * ROW + NRK_L + l] = 0;
-            }
-            return 0;
+    for (i = nz; i < P; i++) {
+        const long long bl = p->br_load[i];
+        const double kr = p->ks[2 * i], ki = p->ks[2 * i + 1];
+        REAL *km = w->km + (size_t)(i - nz) * ROW;
+        for (l = 0; l < NRK_L; l++) {
+            const double mu = lmr[l][bl];
+            km[l] = (REAL)(mu * kr);
+            km[NRK_L + l] = (REAL)(mu * ki);
         }
-        if (nrk_fault_m(k, dy, p->z + 2 * (size_t)g * p->n * p->n, p->n, p->K + (size_t)e * k, m) != 0)
-            return -1;
-    }
-    /* t0 = M vs[K]: the fault's current from the source alone; us -= aK^T t0 / vb */
-    for (r = 0; r < k; r++) {
-        double tr = 0, ti = 0;
-        for (c = 0; c < k; c++) {
-            const double *vk = p->vs + 2 * ((size_t)g * p->n + p->K[(size_t)e * k + c]);
-            const double mr = m[2 * (r * k + c)], mi = m[2 * (r * k + c) + 1];
-            tr += mr * vk[0] - mi * vk[1];
-            ti += mr * vk[1] + mi * vk[0];
-            w->mm[(size_t)(r * k + c) * ROW + l] = (REAL)mr;
-            w->mm[(size_t)(r * k + c) * ROW + NRK_L + l] = (REAL)mi;
-            w->md[(size_t)(r * k + c) * ROW + l] = mr;
-            w->md[(size_t)(r * k + c) * ROW + NRK_L + l] = mi;
-        }
-        t0[2 * r] = tr;
-        t0[2 * r + 1] = ti;
     }
     for (i = 0; i < P; i++) {
-        double sr = 0, si = 0;
-        for (r = 0; r < k; r++) {
-            const double *a = p->za + 2 * (g * p->za_g + p->K[(size_t)e * k + r] * p->za_k + i * p->za_p);
-            const double ar = a[0] * p->ivb[i], ai = a[1] * p->ivb[i];
-            w->ak[(size_t)(i * k + r) * ROW + l] = (REAL)ar;
-            w->ak[(size_t)(i * k + r) * ROW + NRK_L + l] = (REAL)ai;
-            sr += ar * t0[2 * r] - ai * t0[2 * r + 1];
-            si += ar * t0[2 * r + 1] + ai * t0[2 * r];
-        }
-        w->us[(size_t)i * ROW + l] = (REAL)(us[2 * i] - sr);
-        w->us[(size_t)i * ROW + NRK_L + l] = (REAL)(us[2 * i + 1] - si);
+        REAL *x = w->x + (size_t)i * ROW;
+        if (p->warm)
+            for (l = 0; l < NRK_L; l++) {
+                x[l] = (REAL)wmr[l][2 * i];
+                x[NRK_L + l] = (REAL)wmr[l][2 * i + 1];
+            }
+        else
+            for (l = 0; l < ROW; l++)
+                x[l] = 0;
     }
-    return 1;
+    for (i = 0; i < P; i++) {
+        const double ivb = p->ivb[i];
+        const size_t off = 2 * (size_t)i * p->za_p;
+        double sr[NRK_L], si[NRK_L];
+        REAL *u = w->us + (size_t)i * ROW;
+        for (l = 0; l < NRK_L; l++)
+            sr[l] = si[l] = 0;
+        if (anyf)
+            for (r = 0; r < k; r++) {
+                REAL *ak = w->ak + (size_t)(i * k + r) * ROW;
+                for (l = 0; l < NRK_L; l++) {
+                    const double *a = zar[r][l] + off;
+                    const double ar = fl[l] != 0 ? a[0] * ivb : 0, ai = fl[l] != 0 ? a[1] * ivb : 0;
+                    ak[l] = (REAL)ar;
+                    ak[NRK_L + l] = (REAL)ai;
+                    sr[l] += ar * t0r[r][l] - ai * t0i[r][l];
+                    si[l] += ar * t0i[r][l] + ai * t0r[r][l];
+                }
+            }
+        for (l = 0; l < NRK_L; l++) {
+            u[l] = (REAL)(us[2 * i] - sr[l]);
+            u[NRK_L + l] = (REAL)(us[2 * i + 1] - si[l]);
+        }
+    }
+    return anyf;
 }
 
 /* u = us + A^T v / vb, minus the fault's correction aK^T (M v[K]) when the block has a fault */
@@ -424,21 +450,20 @@ NRK_TARGET static int CAT(solve_, SFX)(const nrk_problem *p)
         const double sg = p->gscale[g];
         double d[NRK_L];
         int nl = 0, anyf = 0, live, it, l, cur = 0;
-        /* a block: the next episodes of this network, up to NRK_L; spare lanes idle at zero */
-        /* no clearing: idle lanes keep the previous block's (finite) values and are never written out */
-        memset(w.kpos, 0, sizeof w.kpos);
-        for (l = 0; l < NRK_L; l++)
-            w.act[l] = 0;
+        /* a block: the next episodes of this network, up to NRK_L; spare lanes repeat lane 0, inactive */
         while (nl < NRK_L && s0 + nl < p->b && p->gid[p->order[s0 + nl]] == g) {
-            int f;
-            if (s0 + nl + 1 < p->b)
-                CAT(prefetch_, SFX)(p, p->order[s0 + nl + 1]);
-            f = CAT(fill_, SFX)(p, &w, nl, p->order[s0 + nl], g);
-            if (f < 0)
-                err = 1;
-            anyf |= f > 0;
+            if (s0 == 0)
+                CAT(prefetch_, SFX)(p, p->order[s0 + nl]);
             nl++;
         }
+        anyf = CAT(fill_block_, SFX)(p, &w, nl, p->order + s0, g);
+        if (anyf < 0) {
+            err = 1;
+            anyf = 0;
+        }
+        /* the next block's input rows arrive while this one iterates */
+        for (l = 0; l < NRK_L && s0 + nl + l < p->b; l++)
+            CAT(prefetch_, SFX)(p, p->order[s0 + nl + l]);
         live = nl;
         for (it = 1; live > 0 && !err; it++) {
             REAL *u = w.u[cur];
