@@ -132,7 +132,8 @@ class RelayPhasors:
          phases the line does not have are 0.
     v_v: (B, R, 3) complex, the relay bus's phase-to-neutral voltages (V) on the line's phases, others 0.
     v_nodes: (B, N) complex, every node voltage (``feeder.nodes`` order), or None.
-    j_load: (B, n_load_phases) the converged load deviation currents (pass as ``warm=`` to the next solve).
+    j_load: (B, n_load_phases) the converged load deviation currents (pass as ``warm=`` to the next solve), in
+            the iteration's precision (complex64 when ``single``: a start point, half the memory traffic).
     iterations: the largest fixed-point iteration count over the batch.
     """
 
@@ -719,7 +720,7 @@ class PlantSolver:
         combo = self._grid_combo[f.tap_index(ls)] if len(f.tap_grid) else np.zeros(B, dtype=int)
         if isinstance(warm, RelayPhasors):
             warm = warm.j_load
-        jw = None if warm is None else np.asarray(warm, dtype=complex).reshape(B, self.n_br)
+        jw = None if warm is None else np.asarray(warm, dtype=self._it_dtype).reshape(B, self.n_br)
 
         key = combo * (1 << self.R) + open_bits
         ukeys, gid_ep = np.unique(key, return_inverse=True)
@@ -729,7 +730,7 @@ class PlantSolver:
         i_a = np.zeros((B, self.R, 3), dtype=complex)
         v_v = np.zeros((B, self.R, 3), dtype=complex)
         v_nodes = np.zeros((B, self.n), dtype=complex) if keep_nodes else None
-        j_all = np.zeros((B, self.n_br), dtype=complex)
+        j_all = np.zeros((B, self.n_br), dtype=self._it_dtype)
         iters = 0
         # episodes sorted by network, then cut into chunks
         order = np.argsort(gid_ep, kind="stable")
@@ -865,10 +866,12 @@ class PlantSolver:
             pr.K, pr.dY = buf(K, np.int64, "long long *"), buf(dY, complex)
             pr.fline = buf(fline, np.int64, "long long *")
         if jw is not None:
-            pr.warm = buf(jw, complex)
+            jw = np.ascontiguousarray(jw)
+            keep.append(jw)
+            pr.warm = ffi.cast("void *", ffi.from_buffer(jw))
         pr.open = buf(om, np.uint8, "unsigned char *")
         iters = np.zeros(B, dtype=np.int32)
-        pr.x, pr.iters = ffi.cast("double *", ffi.from_buffer(j_all)), ffi.cast("int *", ffi.from_buffer(iters))
+        pr.x, pr.iters = ffi.cast("void *", ffi.from_buffer(j_all)), ffi.cast("int *", ffi.from_buffer(iters))
         pr.ia, pr.vv = ffi.cast("double *", ffi.from_buffer(i_a)), ffi.cast("double *", ffi.from_buffer(v_v))
         if v_nodes is not None:
             pr.vn = ffi.cast("double *", ffi.from_buffer(v_nodes))

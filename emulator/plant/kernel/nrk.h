@@ -65,7 +65,8 @@ typedef struct {
     const long long *K; /* (B, k) fault nodes */
     const double *dY;   /* (B, k, k) complex: fault admittance change; all zero = not faulted */
     const long long *fline; /* (B) faulted line's index, -1 if none */
-    const double *warm; /* (B, P) complex start, or NULL (zeros) */
+    const void *warm;   /* (B, P) complex start in the iteration precision (complex64 if single), or NULL
+                           (zeros) */
     /* relays */
     int R;
     const int *r_line;  /* (R) line index */
@@ -75,7 +76,7 @@ typedef struct {
     const double *r_y;  /* (R, 3, 6) complex: sending-end rows of the line's YPrim */
     const unsigned char *open; /* (B, R) breaker open */
     /* outputs, indexed by episode */
-    double *x;          /* (B, P) complex: converged deviation currents */
+    void *x;            /* (B, P) complex, iteration precision: converged deviation currents */
     int *iters;         /* (B) iterations of each episode */
     double *ia;         /* (B, R, 3) complex: relay currents (slots the kernel does not write stay as given) */
     double *vv;         /* (B, R, 3) complex: relay bus voltages */

@@ -59,10 +59,10 @@ typedef struct {
 static NRK_INLINE void CAT(prefetch_, SFX)(const nrk_problem *p, long long e)
 {
     size_t i;
-    const size_t nw = 16 * (size_t)p->P, nl = 8 * (size_t)p->n_loads, ny = 16 * (size_t)p->k * p->k;
+    const size_t nw = 2 * sizeof(REAL) * (size_t)p->P, nl = 8 * (size_t)p->n_loads, ny = 16 * (size_t)p->k * p->k;
     if (p->warm)
         for (i = 0; i < nw; i += 64)
-            __builtin_prefetch((const char *)(p->warm + 2 * (size_t)e * p->P) + i);
+            __builtin_prefetch((const char *)((const REAL *)p->warm + 2 * (size_t)e * p->P) + i);
     for (i = 0; i < nl; i += 64)
         __builtin_prefetch((const char *)(p->lm + (size_t)e * p->n_loads) + i);
     for (i = 0; i < ny; i += 64)
@@ -79,7 +79,9 @@ NRK_TARGET static int CAT(fill_block_, SFX)(const nrk_problem *p, CAT(ws_, SFX) 
     const int P = p->P, nz = p->nz, k = p->k;
     const double sg = p->gscale[g];
     const double *us = p->us + 2 * (size_t)g * P;
-    const double *lmr[NRK_L], *wmr[NRK_L], *zar[NRK_KMAX][NRK_L];
+    const double *lmr[NRK_L];
+    const REAL *wmr[NRK_L];
+    const double *zar[NRK_KMAX][NRK_L];
     double t0r[NRK_KMAX][NRK_L], t0i[NRK_KMAX][NRK_L], fl[NRK_L];
     int i, r, c, l, anyf = 0;
     for (l = 0; l < NRK_L; l++) {
@@ -88,7 +90,7 @@ NRK_TARGET static int CAT(fill_block_, SFX)(const nrk_problem *p, CAT(ws_, SFX) 
         w->act[l] = l < nl;
         w->it[l] = 0;
         lmr[l] = p->lm + (size_t)e * p->n_loads;
-        wmr[l] = p->warm ? p->warm + 2 * (size_t)e * P : NULL;
+        wmr[l] = p->warm ? (const REAL *)p->warm + 2 * (size_t)e * P : NULL;
         fl[l] = 0;
     }
     if (k > 0)
@@ -152,8 +154,8 @@ NRK_TARGET static int CAT(fill_block_, SFX)(const nrk_problem *p, CAT(ws_, SFX) 
         REAL *x = w->x + (size_t)i * ROW;
         if (p->warm)
             for (l = 0; l < NRK_L; l++) {
-                x[l] = (REAL)wmr[l][2 * i];
-                x[NRK_L + l] = (REAL)wmr[l][2 * i + 1];
+                x[l] = wmr[l][2 * i];
+                x[NRK_L + l] = wmr[l][2 * i + 1];
             }
         else
             for (l = 0; l < ROW; l++)
@@ -355,10 +357,10 @@ NRK_TARGET static void CAT(outputs_, SFX)(const nrk_problem *p, CAT(ws_, SFX) *w
     }
     for (l = 0; l < nl; l++) {
         const long long e = w->ep[l];
-        double *xo = p->x + 2 * (size_t)e * P;
+        REAL *xo = (REAL *)p->x + 2 * (size_t)e * P;
         for (i = 0; i < P; i++) {
-            xo[2 * i] = w->xd[(size_t)i * ROW + l];
-            xo[2 * i + 1] = w->xd[(size_t)i * ROW + NRK_L + l];
+            xo[2 * i] = w->x[(size_t)i * ROW + l];
+            xo[2 * i + 1] = w->x[(size_t)i * ROW + NRK_L + l];
         }
         p->iters[e] = w->it[l];
         if (p->vn) {
