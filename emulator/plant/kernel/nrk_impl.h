@@ -67,6 +67,30 @@ static NRK_INLINE void CAT(prefetch_, SFX)(const nrk_problem *p, long long e)
         __builtin_prefetch((const char *)(p->lm + (size_t)e * p->n_loads) + i);
     for (i = 0; i < ny; i += 64)
         __builtin_prefetch((const char *)(p->dY + 2 * (size_t)e * p->k * p->k) + i);
+    if (p->k > 0) {
+        __builtin_prefetch(p->K + (size_t)e * p->k);
+        __builtin_prefetch(p->fline + e);
+    }
+    __builtin_prefetch(p->open + (size_t)e * p->R);
+}
+
+/* Start fetching the network rows episode e's fault set-up reads (its K: fetched a block earlier):
+ * the rows of (A^T Z)[g] at the fault nodes and Z[g][K, K] */
+static NRK_INLINE void CAT(prefetch_fault_, SFX)(const nrk_problem *p, long long e)
+{
+    const long long g = p->gid[e];
+    const long long *K = p->K + (size_t)e * p->k;
+    const size_t nz = 16 * (size_t)p->P * (size_t)p->za_p;
+    int r;
+    size_t i;
+    for (r = 0; r < p->k; r++) {
+        const char *a = (const char *)(p->za + 2 * (g * p->za_g + K[r] * p->za_k));
+        const char *z = (const char *)(p->z + 2 * ((size_t)g * p->n * p->n + (size_t)K[r] * p->n + K[0]));
+        for (i = 0; i < nz; i += 64)
+            __builtin_prefetch(a + i);
+        __builtin_prefetch(z);
+        __builtin_prefetch(z + 64);
+    }
 }
 
 /* Lanes [0, nl) of block w start episodes ep[0..nl): load coefficients, start point, fault set-up
@@ -454,8 +478,11 @@ NRK_TARGET static int CAT(solve_, SFX)(const nrk_problem *p)
         int nl = 0, anyf = 0, live, it, l, cur = 0;
         /* a block: the next episodes of this network, up to NRK_L; spare lanes repeat lane 0, inactive */
         while (nl < NRK_L && s0 + nl < p->b && p->gid[p->order[s0 + nl]] == g) {
-            if (s0 == 0)
+            if (s0 == 0) {
                 CAT(prefetch_, SFX)(p, p->order[s0 + nl]);
+                if (s0 + NRK_L + nl < p->b)
+                    CAT(prefetch_, SFX)(p, p->order[s0 + NRK_L + nl]);
+            }
             nl++;
         }
         anyf = CAT(fill_block_, SFX)(p, &w, nl, p->order + s0, g);
@@ -463,9 +490,13 @@ NRK_TARGET static int CAT(solve_, SFX)(const nrk_problem *p)
             err = 1;
             anyf = 0;
         }
-        /* the next block's input rows arrive while this one iterates */
-        for (l = 0; l < NRK_L && s0 + nl + l < p->b; l++)
-            CAT(prefetch_, SFX)(p, p->order[s0 + nl + l]);
+        /* the next blocks' input rows arrive while this one iterates: the episode rows two blocks
+         * ahead, the network rows of the next block's faults (their K now in cache) */
+        for (l = 0; l < NRK_L && s0 + nl + NRK_L + l < p->b; l++)
+            CAT(prefetch_, SFX)(p, p->order[s0 + nl + NRK_L + l]);
+        if (anyf && p->za_p == 1)
+            for (l = 0; l < NRK_L && s0 + nl + l < p->b; l++)
+                CAT(prefetch_fault_, SFX)(p, p->order[s0 + nl + l]);
         live = nl;
         for (it = 1; live > 0 && !err; it++) {
             REAL *u = w.u[cur];
