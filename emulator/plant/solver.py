@@ -700,7 +700,7 @@ class PlantSolver:
         B = lm.shape[0]
         if lm.shape != (B, len(f.loads)):
             raise PlantError(f"load_mult must have shape (B, {len(f.loads)}), got {lm.shape}")
-        if not np.all(np.isfinite(lm)) or np.any(lm < 0):
+        if B and not (lm.min() >= 0 and lm.max() < np.inf):   # NaN fails the first test
             raise PlantError("load multipliers must be finite and >= 0")
         ls = np.broadcast_to(np.asarray(load_scale, dtype=float), (B,))
         if not np.all(np.isfinite(ls)):
@@ -722,21 +722,36 @@ class PlantSolver:
             warm = warm.j_load
         jw = None if warm is None else np.asarray(warm, dtype=self._it_dtype).reshape(B, self.n_br)
 
+        # episodes sorted by network (stable; a radix sort for small keys), then cut into chunks
         key = combo * (1 << self.R) + open_bits
-        ukeys, gid_ep = np.unique(key, return_inverse=True)
-        gids = np.array([self._group_id(int(k >> self.R), int(k & ((1 << self.R) - 1))) for k in ukeys],
-                        dtype=int)
-        gid_ep = gids[np.asarray(gid_ep).reshape(-1)]
+        order = np.argsort(key.astype(np.uint16) if B and key.max() < 1 << 16 else key, kind="stable")
+        ks = key[order]
+        first = np.ones(B, dtype=bool)
+        first[1:] = ks[1:] != ks[:-1]
+        gids = np.array([self._group_id(int(k >> self.R), int(k & ((1 << self.R) - 1))) for k in ks[first]],
+                        dtype=np.int64)
+        gid_ep = np.empty(B, dtype=np.int64)
+        gid_ep[order] = gids[np.cumsum(first) - 1]
+        iters = 0
+        if self.backend == "c" and self.fast_loads:
+            # the kernel writes every entry but the relay slots of phases a line does not have (no
+            # zero-filling: calloc of recycled heap memory clears it)
+            i_a = np.empty((B, self.R, 3), dtype=complex)
+            v_v = np.empty((B, self.R, 3), dtype=complex)
+            for r, info in enumerate(self.relay_info):
+                missing = sorted(set(range(3)) - set(info[4].tolist()))
+                if missing:
+                    i_a[:, r, missing] = 0.0
+                    v_v[:, r, missing] = 0.0
+            v_nodes = np.empty((B, self.n), dtype=complex) if keep_nodes else None
+            j_all = np.empty((B, self.n_br), dtype=self._it_dtype)
+            slices = [order[s:s + self.chunk] for s in range(0, B, self.chunk)]
+            return self._solve_c(slices, gid_ep, lm, K, dY, fline, om, jw, i_a, v_v, v_nodes, j_all)
         i_a = np.zeros((B, self.R, 3), dtype=complex)
         v_v = np.zeros((B, self.R, 3), dtype=complex)
         v_nodes = np.zeros((B, self.n), dtype=complex) if keep_nodes else None
         j_all = np.zeros((B, self.n_br), dtype=self._it_dtype)
-        iters = 0
-        # episodes sorted by network, then cut into chunks
-        order = np.argsort(gid_ep, kind="stable")
         slices = [order[s:s + self.chunk] for s in range(0, B, self.chunk)]
-        if self.backend == "c" and self.fast_loads:
-            return self._solve_c(slices, gid_ep, lm, K, dY, fline, om, jw, i_a, v_v, v_nodes, j_all)
 
         def run(sl):
             return self._solve_chunk(gid_ep[sl], lm[sl], K[sl], dY[sl], fline[sl], om[sl],
@@ -860,7 +875,7 @@ class PlantSolver:
             pr.za, pr.za_g, pr.za_k, pr.za_p = ffi.cast("double *", ffi.from_buffer(self._AZ)), n * P, 1, n
         pr.gid = buf(gid, np.int64, "long long *")
         pr.lm, pr.n_loads = buf(lm, float), lm.shape[1]
-        faulted = bool(np.any(dY != 0))
+        faulted = bool(dY.any())
         pr.k = K.shape[1] if faulted else 0
         if faulted:
             pr.K, pr.dY = buf(K, np.int64, "long long *"), buf(dY, complex)
