@@ -48,6 +48,7 @@ typedef struct {
     REAL *ak;           /* (P, k) fault: (A^T Z[:, K]) / vbase */
     REAL *mm;           /* (k, k) fault: M = (I + dY Z[K, K])^-1 dY */
     double *xd, *vd, *bd, *md; /* (P), (n), (n), (k, k): the same in double for the outputs */
+    int *iptr, *iidx;   /* (n + 1), (2 P): the load phases at each elimination position (inject) */
     REAL act[NRK_L];    /* 1 while the lane iterates */
     int kpos[NRK_KMAX][NRK_L]; /* fault nodes by elimination position */
     long long ep[NRK_L];
@@ -94,8 +95,8 @@ static NRK_INLINE void CAT(prefetch_fault_, SFX)(const nrk_problem *p, long long
 }
 
 /* Lanes [0, nl) of block w start episodes ep[0..nl): load coefficients, start point, fault set-up
- * (double), with every working-set row written once for all lanes (the rows of a block do not fit in L1: lane-by-lane stores miss
- * it once per lane and row). Lanes [nl, NRK_L) repeat lane 0's episode, inactive. Returns -1 on a
+ * (double), with every working-set row written once for all lanes (the rows of a block do not
+ * fit in L1: lane-by-lane stores miss it once per lane and row). Lanes [nl, NRK_L) repeat lane 0's episode, inactive. Returns -1 on a
  * singular fault system, else whether any lane is faulted. */
 NRK_TARGET static int CAT(fill_block_, SFX)(const nrk_problem *p, CAT(ws_, SFX) *w, int nl, const long long *ep,
                                              long long g)
@@ -344,7 +345,7 @@ NRK_TARGET static void CAT(outputs_, SFX)(const nrk_problem *p, CAT(ws_, SFX) *w
     int i, l, r, c, a, j;
     for (i = 0; i < P * ROW; i++)
         w->xd[i] = (double)w->x[i];
-    CAT(injectd_, SFX)(p, w->xd, v);
+    CAT(injectd_, SFX)(p, w->iptr, w->iidx, w->xd, v);
     CAT(lud_, SFX)(p, lv, uv, dv, v);
     for (i = 0; i < n; i++) {
         const double *s = vs + 2 * (size_t)p->perm[i];
@@ -451,10 +452,36 @@ NRK_TARGET static int CAT(solve_, SFX)(const nrk_problem *p)
     CAT(ws_, SFX) w;
     long long s0 = 0;
     int worst = 0, err = 0;
-    if (!mem || !memd) {
+    int *imem = (int *)malloc(((size_t)n + 1 + 2 * (size_t)P) * sizeof(int));
+    if (!mem || !memd || !imem) {
         free(mem);
         free(memd);
+        free(imem);
         return -1;
+    }
+    w.iptr = imem;
+    w.iidx = imem + n + 1;
+    {
+        int i, q = 0;
+        for (i = 0; i <= n; i++)
+            w.iptr[i] = 0;
+        for (i = 0; i < P; i++) {
+            if (p->pa[i] >= 0)
+                w.iptr[p->pa[i] + 1]++;
+            if (p->pb[i] >= 0)
+                w.iptr[p->pb[i] + 1]++;
+        }
+        for (i = 0; i < n; i++)
+            w.iptr[i + 1] += w.iptr[i];
+        for (i = 0; i < n; i++) {
+            int j;
+            for (j = 0; j < P; j++) {
+                if (p->pa[j] == i)
+                    w.iidx[q++] = j + 1;
+                if (p->pb[j] == i)
+                    w.iidx[q++] = -(j + 1);
+            }
+        }
     }
     w.x = mem;
     w.u[0] = w.x + (size_t)P * ROW;
@@ -500,7 +527,7 @@ NRK_TARGET static int CAT(solve_, SFX)(const nrk_problem *p)
         live = nl;
         for (it = 1; live > 0 && !err; it++) {
             REAL *u = w.u[cur];
-            CAT(inject_, SFX)(p, w.x, w.v);
+            CAT(inject_, SFX)(p, w.iptr, w.iidx, w.x, w.v);
             CAT(lu_, SFX)(p, lv, uv, dv, w.v);
             CAT(voltages_, SFX)(p, &w, anyf, u);
             CAT(loads_, SFX)(p, &w, sg, u, it > 1 ? w.u[1 - cur] : NULL, d);
@@ -523,6 +550,7 @@ NRK_TARGET static int CAT(solve_, SFX)(const nrk_problem *p)
     }
     free(mem);
     free(memd);
+    free(imem);
     return err ? -1 : worst;
 }
 

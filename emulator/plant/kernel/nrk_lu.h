@@ -6,24 +6,30 @@
  * of the surrounding code; vectors of the native width, as wider generic vectors are lowered through
  * the stack. */
 
-/* v = A x: each load phase's deviation current enters its first node and leaves its second (ground:
- * -1, dropped). x: (P, 2, NRK_L); v: (n, 2, NRK_L) by elimination position, overwritten. */
-static NRK_INLINE void NRK_INJ(const nrk_problem *p, const NRK_T *restrict x, NRK_T *restrict v)
+/* v = A x: each load phase's deviation current enters its first node and leaves its second (ground
+ * dropped), gathered per node (every row of v written once, no clearing pass): iptr (n + 1), iidx:
+ * per elimination position the load phases at it, phase + 1 entering, -(phase + 1) leaving.
+ * x: (P, 2, NRK_L); v: (n, 2, NRK_L) by elimination position, overwritten. */
+static NRK_INLINE void NRK_INJ(const nrk_problem *p, const int *restrict iptr, const int *restrict iidx,
+                               const NRK_T *restrict x, NRK_T *restrict v)
 {
-    int i, h;
-    memset(v, 0, (size_t)p->n * 2 * NRK_L * sizeof(NRK_T));
-    for (i = 0; i < p->P; i++) {
-        const NRK_V *xi = (const NRK_V *)(x + (size_t)i * 2 * NRK_L);
-        if (p->pa[i] >= 0) {
-            NRK_V *va = (NRK_V *)(v + (size_t)p->pa[i] * 2 * NRK_L);
-            for (h = 0; h < 2 * NRK_NH; h++)
-                va[h] += xi[h];
+    int i, q, h;
+    for (i = 0; i < p->n; i++) {
+        NRK_V acc[2 * NRK_NH];
+        NRK_V *vi = (NRK_V *)(v + (size_t)i * 2 * NRK_L);
+        memset(acc, 0, sizeof acc);
+        for (q = iptr[i]; q < iptr[i + 1]; q++) {
+            const int j = iidx[q] > 0 ? iidx[q] - 1 : -iidx[q] - 1;
+            const NRK_V *xj = (const NRK_V *)(x + (size_t)j * 2 * NRK_L);
+            if (iidx[q] > 0)
+                for (h = 0; h < 2 * NRK_NH; h++)
+                    acc[h] += xj[h];
+            else
+                for (h = 0; h < 2 * NRK_NH; h++)
+                    acc[h] -= xj[h];
         }
-        if (p->pb[i] >= 0) {
-            NRK_V *vb = (NRK_V *)(v + (size_t)p->pb[i] * 2 * NRK_L);
-            for (h = 0; h < 2 * NRK_NH; h++)
-                vb[h] -= xi[h];
-        }
+        for (h = 0; h < 2 * NRK_NH; h++)
+            vi[h] = acc[h];
     }
 }
 
