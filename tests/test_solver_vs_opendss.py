@@ -202,10 +202,14 @@ def test_solver_code_paths_agree(plant):
 
 def test_default_backend_is_the_compiled_kernel(plant):
     """The OpenDSS comparisons above run on the default backend: the C kernel wherever it builds."""
+    import shutil
+
     from emulator.plant import solver as mod
 
     _, solver, _ = plant
     assert solver.backend == ("c" if mod._kernel() is not None else "numpy")
+    if shutil.which("gcc") or shutil.which("cc"):   # a machine with a compiler must build the kernel
+        assert mod._kernel() is not None, f"the plant kernel did not build: {mod.KERNEL_ERROR}"
     with pytest.raises(mod.PlantError, match="backend"):
         PlantSolver(solver.feeder, RELAYS, backend="fortran")
 

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import os
 import sys
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -48,6 +49,7 @@ from emulator.plant.types import FaultBatch, FaultPoint, FaultType, PlantError
 KMAX = 6  # nodes touched by one fault's admittance change (a 3-phase line's two ends)
 _BLAS: list = []   # [(get_num_threads, set_num_threads)] of numpy's OpenBLAS, or [None]
 _KERNEL: list = []  # [(ffi, lib)] of the compiled kernel, or [None]
+KERNEL_ERROR: list = []  # [why the kernel could not be built or loaded] after a failed _kernel()
 
 
 def _kernel():
@@ -72,8 +74,11 @@ def _kernel():
                 sys.modules.pop("emulator.plant._kernel", None)
             mod = importlib.import_module("emulator.plant._kernel")
             _KERNEL.append((mod.ffi, mod.lib))
-        except Exception:  # noqa: BLE001 - any failure to build or load means the numpy fallback
+        except Exception as exc:  # noqa: BLE001 - any failure to build or load means the numpy fallback
             _KERNEL.append(None)
+            KERNEL_ERROR.append(f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
+            warnings.warn(f"plant C kernel unavailable, using the numpy solver ({KERNEL_ERROR[0]})",
+                          RuntimeWarning, stacklevel=2)
     return _KERNEL[0]
 
 
