@@ -43,6 +43,7 @@ import re
 import shutil
 import statistics
 import subprocess
+import sys
 import tempfile
 import time
 import tomllib
@@ -150,22 +151,26 @@ def stream_observations(k_ch, spc: int, prefill, codes, closed, fault_step, rng)
 
 
 def trained_policy():
-    """(net, normalizer, calibration dict, metadata) of ``runs/demo/policy_R5`` if it exists, loads
-    (hash-checked) and carries its relay calibration; else None."""
+    """(net, normalizer, calibration dict, metadata, AgentConfig) of ``runs/demo/policy_R5`` if it
+    exists, loads (hash-checked), carries its relay calibration and a config of this schema; else None."""
     from trainer.networks import load_checkpoint
+    from trainer.relay import AgentConfig
 
     if not DEMO_POLICY.with_suffix(".pt").exists():
         return None
     try:
         net, norm, meta = load_checkpoint(DEMO_POLICY)
+        agent = AgentConfig.from_mapping(meta.get("config", {}).get("agent", {}))
         cal = meta["calibration"]
         ok = (net.n_obs, net.n_act, tuple(net.hidden)) == (26, 11, (128, 64)) and len(cal["k_ch"]) == 6
         cal = {"k_ch": np.asarray(cal["k_ch"], np.float64), "full_scale": np.asarray(cal["full_scale"], float),
                "present": np.asarray(cal["present"], bool), "i_nom_a": float(cal["i_nom_a"]),
                "v_nom_v": float(cal["v_nom_v"]), "i_max_a": float(cal["i_max_a"])}
-    except (ValueError, KeyError, TypeError):
+    except (ValueError, KeyError, TypeError) as exc:   # e.g. a checkpoint of an older config schema
+        print(f"bench firmware: {DEMO_POLICY.relative_to(ROOT)}.pt not used ({str(exc).splitlines()[0]}); "
+              "random-init policy instead", file=sys.stderr)
         return None
-    return (net, norm, cal, meta) if ok else None
+    return (net, norm, cal, meta, agent) if ok else None
 
 
 def random_policy(seed: int, obs, normal, clip: float, floor):
@@ -405,9 +410,8 @@ def run(quick: bool = False, config=None, seed=None) -> dict:
     rng = np.random.default_rng(seed)
     trained = trained_policy()
     if trained is not None:  # the streams this relay was trained for: its channels and calibration
-        net, normalizer, cal, meta = trained
+        net, normalizer, cal, meta, agent = trained
         samp = dict(samp, **meta.get("config", {}).get("sampling", {}))
-        agent = AgentConfig.from_mapping(meta.get("config", {}).get("agent", {}))
         nom = np.array([cal["i_nom_a"]] * 3 + [cal["v_nom_v"]] * 3)
         fs = np.where(cal["present"], cal["full_scale"] / nom, 0.0)
         k_ch, i_max_pu = cal["k_ch"], cal["i_max_a"] / cal["i_nom_a"]
