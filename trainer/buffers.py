@@ -103,6 +103,10 @@ class NStepAccumulator:
         self.pending: list[deque] = [deque() for _ in range(int(n_envs))]
 
     def push(self, env, obs, act, rew, next_obs, done) -> tuple:
+        if self.n == 1:   # one-step transitions as they are (the paper's DQN, the training hot path)
+            k = np.ones(len(np.asarray(env).reshape(-1)), np.float32)
+            return (obs, np.asarray(act, np.int64), np.asarray(rew, np.float32), next_obs,
+                    np.asarray(done, bool), k) if len(k) else ()
         out = []
         for i, e in enumerate(np.asarray(env).reshape(-1)):
             q = self.pending[e]

@@ -307,7 +307,8 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
             next_check += cfg.select_every
     bar.close()
     if val_scen is not None:
-        validate()
+        if not checks or checks[-1][0] != done_eps:   # the final network, unless just validated
+            validate()
         for r in learners:
             agents[names[r]].restore(best_snap[r])
     else:
