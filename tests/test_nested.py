@@ -37,3 +37,22 @@ def test_nested_config_validation():
         NestedConfig.from_dict({"candidates": 0})
     with pytest.raises(ValueError, match="freeze_trained"):
         NestedConfig.from_dict({"candidates": 2, "freeze_trained": False})
+    with pytest.raises(ValueError, match="tail_cycles"):
+        NestedConfig.from_dict({"tail_cycles": -1.0})
+
+
+def test_learning_window_cuts_the_stationary_tail(quick_plant):
+    """With ``tail_cycles`` a learner stores fewer transitions per episode (it stops learning a few
+    cycles after the last event) but still learns every episode."""
+    from nestrelay.config import load_config
+
+    cfg = load_config()
+    dqn = DQNConfig.from_mapping({**cfg.section("dqn"), "learning_starts": 64, "n_step": 2})
+    stored = {}
+    for tail in (0.0, 1.0):
+        ncfg = NestedConfig.from_dict({**cfg.section("nested"), "episodes_per_relay": 16, "tail_cycles": tail,
+                                       "select_every": 0})
+        res = train_nested(quick_plant, dqn, ncfg, seed=2, progress=False, only=["R5"])
+        stored[tail] = res.agents["R5"].buffer.size
+        assert len(res.curves["R5"].reward) == 16
+    assert 0 < stored[1.0] < 0.7 * stored[0.0]

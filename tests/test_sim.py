@@ -3,6 +3,7 @@
 import numpy as np
 
 from emulator.plant.scenarios import EvalClass
+from trainer.buffers import NStepAccumulator
 from trainer.failures import Failure, classify
 from trainer.sim import FeederSim
 
@@ -73,3 +74,36 @@ def test_silent_primary_fails_at_the_deadline(quick_plant):
     assert np.all(rec.primary_fail_step[:, r4] == deadline)
     kinds = classify(rec)
     assert np.all(kinds[:, r5] == Failure.FN_PRIMARY) and np.all(kinds[:, r4] == Failure.OK)
+
+
+def test_learning_window_follows_the_last_event(quick_plant):
+    """The window closes ``tail`` steps after the episode's last event: the primary deadline while the
+    fault is present, then the breaker opening that clears it; 0 keeps every step."""
+    scen = quick_plant.sampler.sample(np.random.default_rng(8), 2, cls=EvalClass.LOCAL_FAULT, relay="R5")
+    scen.breaker_fail[:] = False
+    scen.fault_step[:] = 20
+    deadline = quick_plant.agent.deadline_steps(quick_plant.samples_per_cycle)
+    r5 = quick_plant.section.names.index("R5")
+    sim = FeederSim(quick_plant, 200, np.random.default_rng(0))
+    sim.reset(scen)
+    tail = 10
+    inside = []
+    for n in range(200):
+        inside.append(sim.learning_window(tail).copy())
+        assert sim.learning_window(0).all()
+        trips = np.zeros((2, len(quick_plant.section.names)), bool)
+        trips[1, r5] = n == 60            # episode 1: cleared after the deadline, at step 60
+        sim.step(None, trips)
+    inside = np.array(inside)
+    last = [20 + deadline + tail, max(20 + deadline, 60 + quick_plant.agent.op_steps(16)) + tail]
+    for e in range(2):
+        assert inside[: last[e] + 1, e].all() and not inside[last[e] + 1:, e].any()
+
+
+def test_nstep_flush_of_some_environments():
+    acc = NStepAccumulator(3, 0.5, 2)
+    obs = np.zeros((2, 1), np.float32)
+    acc.push(np.array([0, 1]), obs, np.array([1, 2]), np.array([1.0, 2.0]), obs + 1, np.array([False, False]))
+    out = acc.flush(obs + 5, np.array([1]))
+    assert out[1].tolist() == [2] and out[3][0, 0] == 5.0
+    assert len(acc.pending[0]) == 1 and len(acc.pending[1]) == 0

@@ -118,10 +118,12 @@ class NStepAccumulator:
                 out.append(self._complete(q, next_obs[i], False))
         return self._stack(out)
 
-    def flush(self, last_obs) -> tuple:
-        """Complete every pending transition, bootstrapping from ``last_obs[e]`` (truncation)."""
+    def flush(self, last_obs, envs=None) -> tuple:
+        """Complete every pending transition of the environments ``envs`` (default all), bootstrapping
+        from ``last_obs[e]`` (truncation)."""
         out = []
-        for e, q in enumerate(self.pending):
+        for e in range(len(self.pending)) if envs is None else np.asarray(envs).reshape(-1):
+            q = self.pending[e]
             while q:
                 out.append(self._complete(q, last_obs[e], False))
         return self._stack(out)

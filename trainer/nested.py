@@ -70,6 +70,10 @@ class NestedConfig:
     candidates: int = 1
     select_every: int = 50
     select_episodes: int = 256
+    # learning window (beyond the paper; 0 = off, the whole episode): a learner's transitions stop
+    # ``tail_cycles`` after the episode's last event (inception, a breaker opening, the primary
+    # deadline of a fault still present); the rest of the episode is stationary and is truncated
+    tail_cycles: float = 0.0
 
     @classmethod
     def from_dict(cls, d: dict) -> NestedConfig:
@@ -82,6 +86,8 @@ class NestedConfig:
                      "select_episodes"):
             if getattr(cfg, name) < 1:
                 raise ValueError(f"nested.{name} must be >= 1, got {getattr(cfg, name)}")
+        if not cfg.tail_cycles >= 0:
+            raise ValueError(f"nested.tail_cycles must be >= 0, got {cfg.tail_cycles}")
         if cfg.select_every < 0:
             raise ValueError(f"nested.select_every must be >= 0, got {cfg.select_every}")
         if cfg.candidates > 1 and not cfg.freeze_trained:
@@ -235,6 +241,7 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
     R = len(names)
     T = plant.episode_steps
     P = cfg.parallel_envs
+    tail = int(round(cfg.tail_cycles * plant.samples_per_cycle))
     agents = dict(trained)
     learners = [names.index(r) for r in stage]
     curves: dict[str, RelayCurve] = {}
@@ -270,26 +277,35 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
         # (freeze_trained = false) explore at the schedule's end value
         eps = {r: agents[names[r]].epsilon(done_eps if r in learners else 10**9) for r in updating}
         nstep = {r: NStepAccumulator(dqn.n_step, dqn.gamma, b) for r in updating}
+        learn = sim.learning_window(tail)
+        done = np.zeros((b, R), dtype=bool)
         for _n in range(T):
+            if not (learn[:, None] & ~done[:, learners]).any():
+                break
             actions = np.zeros((b, R), dtype=np.int64)
             for r in frozen:
                 actions[:, r] = agents[names[r]].greedy(obs[:, r])
             for r in updating:
                 actions[:, r] = agents[names[r]].act(obs[:, r], eps[r], rng)
             res = sim.step(actions)
+            done = res.done
+            learn_next = sim.learning_window(tail)
+            leaving = np.flatnonzero(learn & ~learn_next)
             for r in updating:
-                live = res.live[:, r]
+                live = res.live[:, r] & learn
                 if live.any():
                     done_tr = nstep[r].push(np.flatnonzero(live), obs[live, r], actions[live, r],
                                             res.reward[live, r], res.obs[live, r], res.done[live, r])
                     if done_tr:
                         agents[names[r]].observe(*done_tr)
+                if len(leaving):   # truncation at the window's end: bootstrap the pending n-step returns
+                    done_tr = nstep[r].flush(res.obs[:, r], leaving)
+                    if done_tr:
+                        agents[names[r]].observe(*done_tr)
                 for _ in range(int(live.sum())):   # one call per env transition (train_every inside)
                     agents[names[r]].update()
-            ep_reward += res.reward
-            obs = res.obs
-            if res.done[:, learners].all():
-                break
+            ep_reward += res.reward * learn[:, None]
+            obs, learn = res.obs, learn_next
         for r in updating:   # truncation at the horizon: bootstrap the pending n-step transitions
             done_tr = nstep[r].flush(obs[:, r])
             if done_tr:

@@ -152,6 +152,19 @@ class FeederSim:
         late = self.faulted & (self.trip_step[rows, self.owner_col] < 0) & (self.n >= self.fault_step + self.deadline)
         return (failed | late) & (self.scen.owner >= 0)
 
+    def learning_window(self, tail_steps: int) -> np.ndarray:
+        """(B,) bool: step ``n`` is within ``tail_steps`` of the episode's last event as known now:
+        inception (a future one too), a trip command (its breaker opening or failing ``op_steps``
+        later), a breaker opening, and the primary deadline while a section fault is present.
+        ``tail_steps = 0``: every step (the whole episode)."""
+        if tail_steps == 0:
+            return np.ones(self.B, dtype=bool)
+        ev = np.maximum(self.fault_step, self.trip_step.max(axis=1) + self.op_steps)
+        ev = np.maximum(ev, self.open_step.max(axis=1))
+        due = self.has_fault & (self.cleared_step < 0) & (self.scen.owner >= 0)
+        ev = np.where(due, np.maximum(ev, self.fault_step + self.deadline), ev)
+        return self.n <= ev + tail_steps
+
     def step(self, actions: np.ndarray | None = None, trips: np.ndarray | None = None) -> StepResult:
         """Advance one sample. ``actions`` (B, R) int feed the counter machines; ``trips`` (B, R) bool,
         where given, are direct trip decisions (conventional relays) and bypass the counter."""
