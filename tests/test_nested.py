@@ -56,3 +56,21 @@ def test_learning_window_cuts_the_stationary_tail(quick_plant):
         stored[tail] = res.agents["R5"].buffer.size
         assert len(res.curves["R5"].reward) == 16
     assert 0 < stored[1.0] < 0.7 * stored[0.0]
+
+
+def test_remote_episodes_fail_the_owners_breaker(quick_plant):
+    """mix_remote_fail: in a remote episode the breaker of the relay owning the faulted zone is stuck,
+    so the learner meets that relay's backup clearing the fault; faults beyond the section have none."""
+    import numpy as np
+
+    from trainer.nested import training_scenarios
+
+    mix = {"mix_local": 0.0, "mix_backup": 0.0, "mix_remote": 1.0, "mix_none": 0.0}
+    for p_fail in (0.0, 1.0):
+        cfg = NestedConfig.from_dict({**mix, "mix_remote_fail": p_fail})
+        scen = training_scenarios(quick_plant, np.random.default_rng(3), 400, ["R2"], cfg)
+        owned = scen.owner >= 0
+        assert owned.any() and (~owned).any()
+        stuck = scen.breaker_fail[np.flatnonzero(owned), scen.owner[owned]]
+        assert stuck.all() if p_fail else not stuck.any()
+        assert scen.breaker_fail.sum() == (owned.sum() if p_fail else 0)

@@ -19,8 +19,11 @@ Episodes run ``parallel_envs`` at a time on the batched plant (trainer/sim.py). 
 adds each live learner's transitions to its replay buffer and calls its ``update()`` once per
 transition (a gradient step every ``train_every`` calls; with ``n_step > 1`` the transitions are
 n-step returns, trainer/buffers.py). A learner's episode ends at its trip (terminal) or at the
-episode horizon (truncation, bootstrapped). Exploration: epsilon decays linearly from
-``eps_start`` to ``eps_end`` over ``eps_decay_episodes`` of the relay's own stage (trainer/dqn.py).
+episode horizon (truncation, bootstrapped); with ``tail_cycles`` (beyond the paper) it is truncated
+earlier, ``tail_cycles`` after the episode's last event (``FeederSim.learning_window``), where the rest
+of the episode is stationary (the learning curves then sum the rewards of that window).
+Exploration: epsilon decays linearly from ``eps_start`` to ``eps_end`` over ``eps_decay_episodes`` of
+the relay's own stage (trainer/dqn.py).
 
 Learning curves: per relay, the episodic reward and whether the relay failed (trainer/failures.py)
 for every training episode. ``episodes_to_converge``: the first episode at which the 25-episode
@@ -58,10 +61,12 @@ class NestedConfig:
     seed: int = 0                        # base seed; seed k of --seeds runs uses seed + k
     normalizer_episodes: int = 64        # episodes of null-action observations to fit the normalizer
     # the learner's episode mix: faults in its primary zone, in its backup zone (the downstream
-    # breaker failing in a fraction ``mix_backup_fail`` of those), remote faults, no fault
+    # breaker failing in a fraction ``mix_backup_fail`` of those), remote faults (the owning relay's
+    # breaker failing in a fraction ``mix_remote_fail``: its own backup clears them), no fault
     mix_local: float = 0.35
     mix_backup: float = 0.30
     mix_backup_fail: float = 0.5
+    mix_remote_fail: float = 0.0
     mix_remote: float = 0.20
     mix_none: float = 0.15
     # model selection (beyond the paper; 0 / 1 = off): train ``candidates`` independent learners per
@@ -96,9 +101,10 @@ class NestedConfig:
         if cfg.seed < 0:
             raise ValueError(f"nested.seed must be >= 0, got {cfg.seed}")
         mix = (cfg.mix_local, cfg.mix_backup, cfg.mix_remote, cfg.mix_none)
-        if any(m < 0 for m in mix) or not 0 <= cfg.mix_backup_fail <= 1 or abs(sum(mix) - 1.0) > 1e-9:
+        fails = (cfg.mix_backup_fail, cfg.mix_remote_fail)
+        if any(m < 0 for m in mix) or not all(0 <= f <= 1 for f in fails) or abs(sum(mix) - 1.0) > 1e-9:
             raise ValueError("nested.mix_local + mix_backup + mix_remote + mix_none must be 1 (each >= 0), "
-                             "mix_backup_fail in [0, 1]")
+                             "mix_backup_fail and mix_remote_fail in [0, 1]")
         return cfg
 
 
@@ -151,7 +157,10 @@ def training_scenarios(plant: Plant, rng: np.random.Generator, n: int, learners:
     """``n`` training episodes focused on the stage's learners (a learner per episode, uniformly):
     the configured mix of its local, backup-zone, remote and no-fault scenarios. In backup-zone
     episodes the downstream breaker fails with probability ``mix_backup_fail``, so the learner sees
-    both cases it must tell apart (hold while the primary clears; trip once it has failed)."""
+    both cases it must tell apart (hold while the primary clears; trip once it has failed). In remote
+    episodes the breaker of the relay owning the faulted zone (if any) fails with probability
+    ``mix_remote_fail``: the learner then meets that relay's backup clearing the fault (the evaluation's
+    backup class, seen from two levels up), which it must ride through."""
     focus = rng.integers(0, len(learners), n)
     parts = []
     for k, relay in enumerate(learners):
@@ -169,6 +178,9 @@ def training_scenarios(plant: Plant, rng: np.random.Generator, n: int, learners:
             if cls is EvalClass.BACKUP:
                 healthy = rng.random(int(c)) >= cfg.mix_backup_fail
                 scen.breaker_fail[healthy] = False
+            elif cls is EvalClass.REMOTE_FAULT and cfg.mix_remote_fail > 0:
+                stuck = (scen.owner >= 0) & (rng.random(int(c)) < cfg.mix_remote_fail)
+                scen.breaker_fail[np.flatnonzero(stuck), scen.owner[stuck]] = True
             parts.append(scen)
     return Scenarios.concat(parts).subset(rng.permutation(n))
 
