@@ -19,7 +19,7 @@ from export.ctables import generate_tables_c, table_clip, tables_fields
 from export.manifest import build_manifest, calibration_summary, default_obs_spec, tool_versions
 from export.onnx_export import check_onnx, export_float_onnx, run_onnx
 from export.quantize import QuantParams, qdq_to_params, quantize_int8
-from export.reference import greedy_actions, normalize_obs, reference_q
+from export.reference import greedy_actions, normalize_obs, reference_q, same_operation
 
 
 def normalizer_params(normalizer) -> tuple[np.ndarray, np.ndarray, float]:
@@ -83,15 +83,19 @@ def _ulp_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.abs(ordered(a) - ordered(b))
 
 
-def parity(net, float_onnx: bytes, qdq: bytes, params: QuantParams, xn: np.ndarray) -> dict:
+def parity(net, float_onnx: bytes, qdq: bytes, params: QuantParams, xn: np.ndarray,
+           counter: np.ndarray | None = None) -> dict:
     """Reference vs ORT (QDQ) equality of the float32 Q-values (bit for bit) and int8 vs float action
     agreement on normalized observations. "int8" is the quantized policy (int8 hidden layers, float
-    output layer: docs/relay_agent.md section 3b), "float" the float network (torch)."""
+    output layer: docs/relay_agent.md section 3b), "float" the float network (torch). ``counter``: the
+    observations' raw counter values (observation 25), for the operation agreement; without it, the
+    normalized value (the counter's normalization is the identity)."""
     ref_q = reference_q(xn, params)
     ort_q = run_onnx(qdq, xn)
     eq = ref_q.view(np.uint32) == ort_q.view(np.uint32)
     fl_onnx = run_onnx(float_onnx, xn)
     fl_torch = float_q(net, xn)
+    counter = xn[:, 25] if counter is None else counter
     a_int8 = greedy_actions(ref_q)
     a_float = greedy_actions(fl_torch)
     top2 = np.sort(ref_q, axis=1)[:, -2:]
@@ -106,6 +110,8 @@ def parity(net, float_onnx: bytes, qdq: bytes, params: QuantParams, xn: np.ndarr
         "max_mismatch_ulp": int(_ulp_distance(ort_q, ref_q).max(initial=0)),
         "float_onnx_max_abs_vs_torch": float(np.abs(fl_onnx - fl_torch).max(initial=0.0)),
         "int8_float_action_agreement": float(np.mean(a_int8 == a_float)),
+        # the same counter operation (0 and 10 on an idle counter are one operation)
+        "int8_float_operation_agreement": float(np.mean(same_operation(a_int8, a_float, counter))),
         "int8_output_ties": int(np.sum(top2[:, 0] == top2[:, 1])),
         "int8_float_max_abs_q": float(np.abs(ref_q - fl_torch).max(initial=0.0)),
     }
@@ -141,11 +147,12 @@ def export_policy(
         relay, params, mean, inv_std, k_ch, samples_per_cycle, tick, prov, obs_clip=clip
     )
     fields = tables_fields(params, mean, inv_std, k_ch, samples_per_cycle, tick, obs_clip=clip)
+    p_raw = raw if parity_obs_raw is None else parity_obs_raw
     px = xn if parity_obs_raw is None else normalize_obs(parity_obs_raw, mean, inv_std, clip)
     summary = {
         "relay": relay,
         "provenance": provenance,
-        "parity": parity(net, float_onnx, qdq, params, px),
+        "parity": parity(net, float_onnx, qdq, params, px, counter=np.asarray(p_raw)[:, 25]),
         "calibration": calibration_summary(raw),
         # clip: the tables' obs_clip (FLT_MAX when the normalizer has none), so the JSON stays finite
         "normalization": {

@@ -90,6 +90,15 @@ def greedy_actions(q: np.ndarray) -> np.ndarray:
     return np.argmax(q, axis=1)
 
 
+def same_operation(a: np.ndarray, b: np.ndarray, counter: np.ndarray) -> np.ndarray:
+    """(n,) bool: actions ``a`` and ``b`` do the same thing to the counter machine whose observed value
+    is ``counter`` (docs/relay_agent.md section 4): equal actions, or countdown (0) and reset (10) on an
+    idle counter (counter 0), which both leave it idle and issue no trip."""
+    a, b = np.asarray(a), np.asarray(b)
+    idle_pair = (np.asarray(counter) == 0) & (np.minimum(a, b) == 0) & (np.maximum(a, b) == 10)
+    return (a == b) | idle_pair
+
+
 def reference_actions(xn: np.ndarray, params: QuantParams) -> np.ndarray:
     """Greedy actions (first maximum on ties, like the firmware's argmax)."""
     return greedy_actions(reference_q(xn, params))

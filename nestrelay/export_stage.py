@@ -137,6 +137,8 @@ def run_export(config, policies_dir: Path, out: Path, progress: bool = True, par
         section[relay] = {"c_equals_reference": cp["c_equals_reference"] and cp["c_actions_equal_reference"],
                           "c_equals_ort": cp["c_equals_ort"] and cp["c_actions_equal_ort"],
                           "int8_float_action_agreement": round(summary["parity"]["int8_float_action_agreement"], 6),
+                          "int8_float_operation_agreement":
+                              round(summary["parity"]["int8_float_operation_agreement"], 6),
                           "parity_observations": cp["n"], "calibration_observations": int(len(calib)),
                           "reference_equals_ort": summary["parity"]["reference_eq_ort_rows"] == cp["n"]}
     manifest = build_export_manifest(exports, plant.observation_spec)

@@ -185,11 +185,15 @@ def markdown(report: dict) -> str:
     ex = report.get("export")
     if ex:
         lines += ["## Export and firmware parity", "",
-                  "| relay | C == reference | C == ORT | int8/float action agreement |",
-                  "|---|---|---|---|"]
+                  "| relay | C == reference | C == ORT | int8/float action agreement | same counter operation |",
+                  "|---|---|---|---|---|"]
         for r, d in ex["relays"].items():
+            op = d.get("int8_float_operation_agreement")
             lines.append(f"| {r} | {d['c_equals_reference']} | {d['c_equals_ort']} | "
-                         f"{100 * d['int8_float_action_agreement']:.2f}% |")
+                         f"{100 * d['int8_float_action_agreement']:.2f}% | "
+                         f"{'-' if op is None else f'{100 * op:.2f}%'} |")
+        lines += ["", "Same counter operation: countdown (0) and reset (10) on an idle counter both leave it "
+                      "idle, so they count as one decision."]
         lines.append("")
     st = report.get("settings")
     if st:

@@ -29,7 +29,14 @@ from export.manifest import build_manifest, calibration_summary, default_obs_spe
 from export.onnx_export import check_onnx, export_float_onnx, run_onnx
 from export.pipeline import build_export_manifest, export_policy, float_q, normalizer_arrays, normalizer_params
 from export.quantize import ort_multiplier, qdq_to_params, quantize_int8, strip_output_qdq
-from export.reference import layer_accumulators, normalize_obs, quantize_input, reference_layers, reference_q
+from export.reference import (
+    layer_accumulators,
+    normalize_obs,
+    quantize_input,
+    reference_layers,
+    reference_q,
+    same_operation,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 INCLUDE = ROOT / "firmware" / "include"
@@ -622,3 +629,10 @@ def test_exports_the_trainers_qnetwork():
     par = summary["parity"]
     assert par["reference_eq_ort_outputs"] == par["outputs"] == 3000 * 11
     assert summary["normalization"]["clip"] == 4.0
+
+
+def test_same_operation_joins_countdown_and_reset_on_an_idle_counter():
+    a = np.array([0, 10, 0, 10, 3, 3, 0])
+    b = np.array([10, 0, 10, 10, 3, 4, 0])
+    counter = np.array([0, 0, 5, 2, 0, 0, 1])
+    assert same_operation(a, b, counter).tolist() == [True, True, False, True, True, False, True]

@@ -31,6 +31,7 @@ def run(args):
         for relay, r in result["relays"].items():
             print(f"{relay}: C == reference {r['c_equals_reference']}, C == ORT {r['c_equals_ort']}, "
                   f"int8/float action agreement {100 * r['int8_float_action_agreement']:.2f}% "
+                  f"(same counter operation {100 * r['int8_float_operation_agreement']:.2f}%) "
                   f"on {r['parity_observations']} recorded observations")
         print(f"artifacts and manifest.json in {out}")
     return 0
