@@ -103,6 +103,9 @@ def learning_curves(results: list, relays: list[str]) -> dict:
             "final_failure_rate": float(failed[:, -max(1, failed.shape[1] // 10):].mean()),
             "validation_failure_rate": [None if np.isnan(r.validation[relay]) else round(r.validation[relay], 4)
                                         for r in results],
+            # per seed: [candidate, episode, failure rate] of every model-selection check
+            "validation_history": [[[int(c), int(e), round(float(f), 4)]
+                                    for c, e, f in r.validation_history.get(relay, [])] for r in results],
         }
     return out
 
