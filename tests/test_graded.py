@@ -1,0 +1,51 @@
+"""The hand-written graded counter policy (trainer/graded.py): the yardstick coordinates the easy
+cases and refuses bad settings."""
+
+import numpy as np
+import pytest
+
+from emulator.plant.scenarios import EvalClass
+from trainer.evaluate import CallableBank
+from trainer.failures import Failure, classify
+from trainer.graded import graded_policies, graded_policy, tree_height
+from trainer.sim import FeederSim
+
+
+def _run(plant, scen, bank, steps=120):
+    sim = FeederSim(plant, steps, np.random.default_rng(0))
+    sim.reset(scen)
+    bank.reset(len(scen))
+    for _ in range(steps):
+        acts, _ = bank.decide(sim)
+        sim.step(acts)
+    return sim
+
+
+def test_tree_heights(quick_plant):
+    assert {r: tree_height(quick_plant, r) for r in quick_plant.section.names} == \
+        {"R1": 0, "R2": 2, "R3": 3, "R4": 1, "R5": 0}
+
+
+def test_graded_policy_clears_a_bolted_leaf_fault_alone(quick_plant):
+    bank = CallableBank(quick_plant, graded_policies(quick_plant))
+    scen = quick_plant.sampler.sample(np.random.default_rng(11), 24, cls=EvalClass.LOCAL_FAULT, relay="R5")
+    scen.faults.rf_ohm[:] = 0.5
+    sim = _run(quick_plant, scen, bank)
+    r5 = quick_plant.section.names.index("R5")
+    assert np.all(sim.cleared_by == r5)
+    assert np.all(sim.trip_step[:, r5] - scen.fault_step <= 3)        # within 3 samples of inception
+    assert np.all(classify(sim.record()) == Failure.OK)
+
+
+def test_graded_policy_holds_in_normal_operation(quick_plant):
+    bank = CallableBank(quick_plant, graded_policies(quick_plant))
+    scen = quick_plant.sampler.sample(np.random.default_rng(12), 32, cls=EvalClass.NO_FAULT)
+    sim = _run(quick_plant, scen, bank)
+    assert np.all(sim.trip_step < 0)
+
+
+def test_graded_settings_are_checked(quick_plant):
+    with pytest.raises(ValueError, match="counters"):
+        graded_policies(quick_plant, counters=(0, 5))
+    with pytest.raises(ValueError, match="stop_samples"):
+        graded_policy(0, 1.0, (1,), 4)
