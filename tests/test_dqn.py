@@ -457,3 +457,12 @@ def test_snapshot_restore(backend):
     assert np.array_equal(agent.q_values(obs), q0)
     agent.update()   # training continues from the restored parameters
     assert not np.array_equal(agent.q_values(obs), q0)
+
+
+def test_nstep_flush_of_some_environments():
+    acc = NStepAccumulator(3, 0.5, 2)
+    obs = np.zeros((2, 1), np.float32)
+    acc.push(np.array([0, 1]), obs, np.array([1, 2]), np.array([1.0, 2.0]), obs + 1, np.array([False, False]))
+    out = acc.flush(obs + 5, np.array([1]))
+    assert out[1].tolist() == [2] and out[3][0, 0] == 5.0
+    assert len(acc.pending[0]) == 1 and len(acc.pending[1]) == 0

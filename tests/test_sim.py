@@ -3,7 +3,6 @@
 import numpy as np
 
 from emulator.plant.scenarios import EvalClass
-from trainer.buffers import NStepAccumulator
 from trainer.failures import Failure, classify
 from trainer.sim import FeederSim
 
@@ -98,12 +97,3 @@ def test_learning_window_follows_the_last_event(quick_plant):
     last = [20 + deadline + tail, max(20 + deadline, 60 + quick_plant.agent.op_steps(16)) + tail]
     for e in range(2):
         assert inside[: last[e] + 1, e].all() and not inside[last[e] + 1:, e].any()
-
-
-def test_nstep_flush_of_some_environments():
-    acc = NStepAccumulator(3, 0.5, 2)
-    obs = np.zeros((2, 1), np.float32)
-    acc.push(np.array([0, 1]), obs, np.array([1, 2]), np.array([1.0, 2.0]), obs + 1, np.array([False, False]))
-    out = acc.flush(obs + 5, np.array([1]))
-    assert out[1].tolist() == [2] and out[3][0, 0] == 5.0
-    assert len(acc.pending[0]) == 1 and len(acc.pending[1]) == 0

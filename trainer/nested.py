@@ -253,7 +253,7 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
     R = len(names)
     T = plant.episode_steps
     P = cfg.parallel_envs
-    tail = int(round(cfg.tail_cycles * plant.samples_per_cycle))
+    tail = max(1, round(cfg.tail_cycles * plant.samples_per_cycle)) if cfg.tail_cycles > 0 else 0
     agents = dict(trained)
     learners = [names.index(r) for r in stage]
     curves: dict[str, RelayCurve] = {}
