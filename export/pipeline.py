@@ -84,18 +84,16 @@ def _ulp_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def parity(net, float_onnx: bytes, qdq: bytes, params: QuantParams, xn: np.ndarray,
-           counter: np.ndarray | None = None) -> dict:
+           counter: np.ndarray) -> dict:
     """Reference vs ORT (QDQ) equality of the float32 Q-values (bit for bit) and int8 vs float action
     agreement on normalized observations. "int8" is the quantized policy (int8 hidden layers, float
     output layer: docs/relay_agent.md section 3b), "float" the float network (torch). ``counter``: the
-    observations' raw counter values (observation 25), for the operation agreement; without it, the
-    normalized value (the counter's normalization is the identity)."""
+    observations' raw counter values (observation 25), for the operation agreement."""
     ref_q = reference_q(xn, params)
     ort_q = run_onnx(qdq, xn)
     eq = ref_q.view(np.uint32) == ort_q.view(np.uint32)
     fl_onnx = run_onnx(float_onnx, xn)
     fl_torch = float_q(net, xn)
-    counter = xn[:, 25] if counter is None else counter
     a_int8 = greedy_actions(ref_q)
     a_float = greedy_actions(fl_torch)
     top2 = np.sort(ref_q, axis=1)[:, -2:]
@@ -147,12 +145,12 @@ def export_policy(
         relay, params, mean, inv_std, k_ch, samples_per_cycle, tick, prov, obs_clip=clip
     )
     fields = tables_fields(params, mean, inv_std, k_ch, samples_per_cycle, tick, obs_clip=clip)
-    p_raw = raw if parity_obs_raw is None else parity_obs_raw
-    px = xn if parity_obs_raw is None else normalize_obs(parity_obs_raw, mean, inv_std, clip)
+    p_raw = raw if parity_obs_raw is None else np.asarray(parity_obs_raw, dtype=np.float32)
+    px = xn if parity_obs_raw is None else normalize_obs(p_raw, mean, inv_std, clip)
     summary = {
         "relay": relay,
         "provenance": provenance,
-        "parity": parity(net, float_onnx, qdq, params, px, counter=np.asarray(p_raw)[:, 25]),
+        "parity": parity(net, float_onnx, qdq, params, px, counter=p_raw[:, 25]),
         "calibration": calibration_summary(raw),
         # clip: the tables' obs_clip (FLT_MAX when the normalizer has none), so the JSON stays finite
         "normalization": {

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from export.common import N_ACT
 from export.quantize import QuantParams
 
 
@@ -95,7 +96,8 @@ def same_operation(a: np.ndarray, b: np.ndarray, counter: np.ndarray) -> np.ndar
     is ``counter`` (docs/relay_agent.md section 4): equal actions, or countdown (0) and reset (10) on an
     idle counter (counter 0), which both leave it idle and issue no trip."""
     a, b = np.asarray(a), np.asarray(b)
-    idle_pair = (np.asarray(counter) == 0) & (np.minimum(a, b) == 0) & (np.maximum(a, b) == 10)
+    reset = N_ACT - 1   # the last action (10)
+    idle_pair = (np.asarray(counter) == 0) & (np.minimum(a, b) == 0) & (np.maximum(a, b) == reset)
     return (a == b) | idle_pair
 
 

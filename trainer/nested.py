@@ -76,8 +76,8 @@ class NestedConfig:
     select_every: int = 50
     select_episodes: int = 256
     # learning window (beyond the paper; 0 = off, the whole episode): a learner's transitions stop
-    # ``tail_cycles`` after the episode's last event (inception, a breaker opening, the primary
-    # deadline of a fault still present); the rest of the episode is stationary and is truncated
+    # ``tail_cycles`` after the episode's last event (inception, a trip, a breaker opening, the
+    # primary deadline of a fault still present); the rest of the episode is stationary and is truncated
     tail_cycles: float = 0.0
 
     @classmethod
