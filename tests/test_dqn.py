@@ -14,6 +14,7 @@ import torch
 from trainer.buffers import NStepAccumulator, ReplayBatch, ReplayBuffer
 from trainer.dqn import DQNAgent, DQNConfig
 from trainer.networks import ObsNormalizer, QNetwork, load_checkpoint, save_checkpoint
+from trainer.relay import phase_rotations
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -305,8 +306,9 @@ def _batch(rng, b=4, n_obs=26):
 
 @pytest.mark.parametrize("backend", ["numpy", "torch"])
 @pytest.mark.parametrize("double", [True, False])
-def test_td_target_by_hand(backend, double):
-    cfg = DQNConfig(gamma=0.9, tau=0.25, double_dqn=double)
+@pytest.mark.parametrize("alpha", [0.0, 0.6])
+def test_td_target_by_hand(backend, double, alpha):
+    cfg = DQNConfig(gamma=0.9, tau=0.25, double_dqn=double, action_gap_alpha=alpha)
     agent = DQNAgent(cfg, seed=1, backend=backend)
     with torch.no_grad():  # make the target net differ so double and plain targets disagree
         for p in agent.q_target.parameters():
@@ -316,10 +318,12 @@ def test_td_target_by_hand(backend, double):
     y_hand = []
     with torch.no_grad():
         qo, qt = q0(batch.next_obs).numpy(), t0(batch.next_obs).numpy()
+        qt_s = t0(batch.obs).numpy()
     for i in range(4):
         v = qt[i, int(np.argmax(qo[i]))] if double else qt[i].max()
         k = float(batch.steps[i])   # n-step transitions bootstrap with gamma^k
-        y_hand.append(float(batch.rewards[i]) + (0.9 ** k * v if batch.dones[i] == 0 else 0.0))
+        gap = qt_s[i].max() - qt_s[i, int(batch.actions[i])]   # advantage learning's action gap
+        y_hand.append(float(batch.rewards[i]) + (0.9 ** k * v if batch.dones[i] == 0 else 0.0) - alpha * gap)
     assert any(np.argmax(qo[i]) != np.argmax(qt[i]) for i in range(4))
     loss = agent.train_step(batch)
     assert np.allclose(agent.last_target.numpy(), y_hand, rtol=1e-5, atol=1e-5)  # float32 paths
@@ -466,3 +470,36 @@ def test_nstep_flush_of_some_environments():
     out = acc.flush(obs + 5, np.array([1]))
     assert out[1].tolist() == [2] and out[3][0, 0] == 5.0
     assert len(acc.pending[0]) == 1 and len(acc.pending[1]) == 0
+
+
+def test_phase_rotations_move_every_phase_in_every_history_step():
+    perms = phase_rotations(4)
+    assert len(perms) == 2
+    # feature value = 10 * step + channel (i_a i_b i_c v_a v_b v_c), then breaker 1 and counter 7
+    obs = np.r_[(10 * np.arange(4)[:, None] + np.arange(6)[None, :]).reshape(-1), 1, 7].astype(np.float32)
+    rot = obs[perms[0]]
+    assert rot[:6].tolist() == [1, 2, 0, 4, 5, 3]            # b in a's place, c in b's, a in c's
+    assert rot[18:24].tolist() == [31, 32, 30, 34, 35, 33]
+    assert rot[24:].tolist() == [1, 7]
+    assert obs[perms[0]][perms[0]].tolist() == obs[perms[1]].tolist()   # the two rotations compose
+
+
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_symmetry_augmentation_permutes_raw_values_of_obs_and_next_obs_alike(backend):
+    n = 26
+    rng = np.random.default_rng(0)
+    norm = ObsNormalizer(rng.normal(size=n).astype(np.float32), rng.uniform(0.5, 2, n).astype(np.float32))
+    agent = DQNAgent(DQNConfig(), n, 11, seed=0, normalizer=norm, backend=backend, symmetries=phase_rotations(4))
+    raw = rng.normal(size=(600, n)).astype(np.float32)
+    obs, nxt = norm.apply(raw), norm.apply(raw + 1)
+    o2, n2 = obs.copy(), nxt.copy()
+    agent.augment(o2, n2)
+    perms = [np.arange(n)] + phase_rotations(4)
+    seen = set()
+    for i in range(len(raw)):
+        k = next(k for k, p in enumerate(perms) if np.allclose(o2[i], norm.apply(raw[i][p]), atol=1e-5))
+        assert np.allclose(n2[i], norm.apply((raw[i] + 1)[perms[k]]), atol=1e-5)
+        seen.add(k)
+    assert seen == {0, 1, 2}
+    with pytest.raises(ValueError, match="permutations"):
+        DQNAgent(DQNConfig(), n, 11, symmetries=[np.zeros(n, np.int64)])

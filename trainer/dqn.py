@@ -14,11 +14,21 @@ Update (one gradient step, repeated ``gradient_steps`` times every ``train_every
   ``double_dqn = False``: ``max_a Q_target(s', a)``), computed without gradient; ``k`` is the
   transition's length (1, or up to ``n_step`` with n-step returns, where ``r`` is the discounted sum
   of k rewards: ``trainer.buffers.NStepAccumulator``);
+- with ``action_gap_alpha = alpha > 0`` (beyond the paper: advantage learning, Bellemare et al. 2016,
+  "Increasing the action gap"): ``y -= alpha * (max_b Q_target(s, b) - Q_target(s, a))``. The greedy
+  policy is preserved and every suboptimal action's gap to it grows to about ``1 / (1 - alpha)`` times
+  its true value, so small errors in the Q-values (int8 quantization) no longer flip the argmax;
 - loss ``mean((Q_online(s, a) - y)^2)`` (MSE); one Adam step;
 - soft target update after every gradient step: ``theta_target <- theta_target + tau (theta - theta_target)``.
 
 Observations are normalized by the agent's ``ObsNormalizer`` before they reach the network and before
 they are stored (the buffer holds normalized observations).
+
+Symmetry augmentation (beyond the paper, ``symmetries``: feature permutations such as
+``trainer.relay.phase_rotations``): every sampled transition is replaced, with equal probability, by
+itself or one of its permuted copies, the same permutation for ``s`` and ``s'`` (raw values permuted,
+then normalized and clipped again). A relay should answer a fault on phase a as it answers the same
+fault on phase b; without it a policy can be blind to one phase's faults.
 
 Exploration schedule (``epsilon(episode)``, episode counted from 0): linear in episodes from
 ``eps_start`` at episode 0 to ``eps_end`` at episode ``eps_decay_episodes``, constant ``eps_end`` after
@@ -74,6 +84,9 @@ class DQNConfig:
     n_step: int = 1
     """Length of the returns stored in the buffer (1: the paper's one-step DQN). Longer returns
     carry a trip's reward back through the counter's countdown in fewer updates."""
+    action_gap_alpha: float = 0.0
+    """Advantage learning's alpha in [0, 1) (0: the paper's double DQN target; see the module
+    docstring)."""
 
     def __post_init__(self):
         if isinstance(self.hidden, list):
@@ -103,6 +116,8 @@ class DQNConfig:
         for key in ("eps_start", "eps_end"):
             if not 0 <= num(key) <= 1:
                 raise ValueError(f"[dqn] {key} must be in [0, 1], got {getattr(self, key)!r}")
+        if not 0 <= num("action_gap_alpha") < 1:
+            raise ValueError(f"[dqn] action_gap_alpha must be in [0, 1), got {self.action_gap_alpha!r}")
         if not isinstance(self.double_dqn, bool):
             raise ValueError(f"[dqn] double_dqn must be true or false, got {self.double_dqn!r}")
         if self.batch_size > self.buffer_size:
@@ -136,9 +151,12 @@ class DQNAgent:
     """
 
     def __init__(self, cfg: DQNConfig, n_obs: int = 26, n_act: int = 11, seed: int = 0,
-                 normalizer: ObsNormalizer | None = None, backend: str = "numpy"):
+                 normalizer: ObsNormalizer | None = None, backend: str = "numpy", symmetries=()):
         if backend not in ("numpy", "torch"):
             raise ValueError(f"backend must be 'numpy' or 'torch', got {backend!r}")
+        self.symmetries = [np.asarray(p, dtype=np.int64) for p in symmetries]
+        if any(sorted(p.tolist()) != list(range(n_obs)) for p in self.symmetries):
+            raise ValueError(f"symmetries must be permutations of the {n_obs} features")
         self.cfg = cfg
         self.backend = backend
         self.n_obs, self.n_act = int(n_obs), int(n_act)
@@ -228,6 +246,20 @@ class DQNAgent:
         self.buffer.add(o, act, rew, self.normalizer.apply(next_obs), done, steps)
         self.n_transitions += o.shape[0]
 
+    def augment(self, obs: np.ndarray, next_obs: np.ndarray) -> None:
+        """Symmetry augmentation of a sampled batch of normalized observations, in place (see the
+        module docstring); draws one integer per row from the agent's generator."""
+        if not self.symmetries:
+            return
+        pick = self.rng.integers(0, len(self.symmetries) + 1, size=obs.shape[0])
+        norm = self.normalizer
+        for k, perm in enumerate(self.symmetries, start=1):
+            rows = np.flatnonzero(pick == k)
+            if len(rows):
+                for x in (obs, next_obs):
+                    raw = x[rows] / norm.inv_std + norm.mean
+                    x[rows] = norm.apply(raw[:, perm])
+
     def td_target(self, batch: ReplayBatch) -> torch.Tensor:
         """The regression target (b,) of a batch (normalized observations), with torch, no gradient."""
         with torch.no_grad():
@@ -237,7 +269,12 @@ class DQNAgent:
                 v_next = q_next_t.gather(1, a_star).squeeze(1)
             else:
                 v_next = q_next_t.max(dim=1).values
-            return batch.rewards + self.cfg.gamma ** batch.steps * (1.0 - batch.dones) * v_next
+            y = batch.rewards + self.cfg.gamma ** batch.steps * (1.0 - batch.dones) * v_next
+            if self.cfg.action_gap_alpha:
+                q_t = self.q_target(batch.obs)
+                gap = q_t.max(dim=1).values - q_t.gather(1, batch.actions.unsqueeze(1)).squeeze(1)
+                y = y - self.cfg.action_gap_alpha * gap
+            return y
 
     def train_step(self, batch: ReplayBatch) -> float:
         """One gradient step on ``batch`` and a soft target update; returns the loss.
@@ -277,9 +314,13 @@ class DQNAgent:
                 x = self._x
                 np.take(buf.obs, idx, axis=0, out=x[: c.batch_size])
                 np.take(buf.next_obs, idx, axis=0, out=x[c.batch_size:])
+                self.augment(x[: c.batch_size], x[c.batch_size:])
                 loss = self._np_step(x, buf.actions[idx], buf.rewards[idx], buf.dones[idx], buf.steps[idx])
             else:
-                loss = self.train_step(self.buffer.sample(self.rng, c.batch_size))
+                batch = self.buffer.sample(self.rng, c.batch_size)
+                obs, next_obs = batch.obs.numpy().copy(), batch.next_obs.numpy().copy()
+                self.augment(obs, next_obs)
+                loss = self.train_step(batch._replace(obs=torch.from_numpy(obs), next_obs=torch.from_numpy(next_obs)))
         return loss
 
     # ---------------------------------------------------------------- numpy backend
@@ -299,6 +340,9 @@ class DQNAgent:
         else:
             v_next = q_next_t.max(axis=1)
         y = rewards + np.float32(c.gamma) ** steps * (np.float32(1.0) - dones) * v_next
+        if c.action_gap_alpha:
+            q_t = _mlp(self._layers_t, x[:b])[-1]
+            y = y - np.float32(c.action_gap_alpha) * (q_t.max(axis=1) - q_t[rows, actions])
         diff = q_all[rows, actions] - y
         loss = float(diff @ diff) / b
         # backward of mean((q - y)^2) through the online network (first b rows only)

@@ -22,6 +22,8 @@ n-step returns, trainer/buffers.py). A learner's episode ends at its trip (termi
 episode horizon (truncation, bootstrapped); with ``tail_cycles`` (beyond the paper) it is truncated
 earlier, ``tail_cycles`` after the episode's last event (``FeederSim.learning_window``), where the rest
 of the episode is stationary (the learning curves then sum the rewards of that window).
+With ``phase_rotation`` (beyond the paper) a three-phase learner trains on phase-rotated copies of its
+sampled transitions too (symmetry augmentation, trainer/dqn.py).
 Exploration: epsilon decays linearly from ``eps_start`` to ``eps_end`` over ``eps_decay_episodes`` of
 the relay's own stage (trainer/dqn.py).
 
@@ -46,6 +48,7 @@ from trainer.dqn import DQNAgent, DQNConfig
 from trainer.failures import Failure, classify
 from trainer.networks import ObsNormalizer
 from trainer.plant import Plant
+from trainer.relay import phase_rotations
 from trainer.sim import FeederSim
 
 
@@ -79,6 +82,9 @@ class NestedConfig:
     # ``tail_cycles`` after the episode's last event (inception, a trip, a breaker opening, the
     # primary deadline of a fault still present); the rest of the episode is stationary and is truncated
     tail_cycles: float = 0.0
+    # phase rotation (beyond the paper; false = off): symmetry augmentation of a three-phase relay's
+    # sampled transitions by the cyclic phase rotations (trainer/dqn.py, trainer.relay.phase_rotations)
+    phase_rotation: bool = False
 
     @classmethod
     def from_dict(cls, d: dict) -> NestedConfig:
@@ -100,6 +106,9 @@ class NestedConfig:
                              "must meet the same earlier relays)")
         if cfg.seed < 0:
             raise ValueError(f"nested.seed must be >= 0, got {cfg.seed}")
+        for name in ("freeze_trained", "train_equal_height_together", "phase_rotation"):
+            if not isinstance(getattr(cfg, name), bool):
+                raise ValueError(f"nested.{name} must be true or false, got {getattr(cfg, name)!r}")
         mix = (cfg.mix_local, cfg.mix_backup, cfg.mix_remote, cfg.mix_none)
         fails = (cfg.mix_backup_fail, cfg.mix_remote_fail)
         if any(m < 0 for m in mix) or not all(0 <= f <= 1 for f in fails) or abs(sum(mix) - 1.0) > 1e-9:
@@ -259,8 +268,11 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
     curves: dict[str, RelayCurve] = {}
     for r in learners:
         norm = fit_normalizer(plant, rng, cfg.normalizer_episodes, r)
+        three_phase = bool(plant.calibration.present[r].all())
         agents[names[r]] = DQNAgent(dqn, plant.agent.n_obs, plant.agent.n_actions,
-                                    seed=int(rng.integers(2**31)), normalizer=norm)
+                                    seed=int(rng.integers(2**31)), normalizer=norm,
+                                    symmetries=phase_rotations(plant.agent.history)
+                                    if cfg.phase_rotation and three_phase else ())
         curves[names[r]] = RelayCurve([], [])
     frozen = [names.index(r) for r in agents if names.index(r) not in learners and cfg.freeze_trained]
     updating = learners + ([] if cfg.freeze_trained else

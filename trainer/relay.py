@@ -211,6 +211,21 @@ def build_observation(history: History, breaker_closed, counter) -> np.ndarray:
     return obs
 
 
+def phase_rotations(history: int) -> list[np.ndarray]:
+    """The two cyclic phase rotations of the observation as feature permutations: ``obs[perm]`` is
+    the observation with phase b's channels in a's place, c's in b's and a's in c's (and the other
+    rotation), in every history step; breaker state and counter stay. Used for symmetry augmentation
+    in training (trainer/dqn.py ``symmetries``)."""
+    n = observation_size(history)
+    perms = []
+    for k in (1, 2):
+        step = np.r_[(np.arange(3) + k) % 3, 3 + (np.arange(3) + k) % 3]
+        perm = np.arange(n)
+        perm[: N_CHANNELS * history] = (np.arange(history)[:, None] * N_CHANNELS + step[None, :]).reshape(-1)
+        perms.append(perm)
+    return perms
+
+
 # --------------------------------------------------------------------------------------------------
 # Counter machine (section 4)
 # --------------------------------------------------------------------------------------------------
