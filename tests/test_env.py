@@ -30,17 +30,16 @@ def test_trip_terminates_and_rewards_follow_table_iii(quick_plant):
     _, r0, term0, _, _ = env.step(1)
     _, r1, term1, _, step_info = env.step(0)
     assert not term0 and term1 and step_info["trip"]
-    assert r0 == quick_plant.reward.normal_hold and r1 == quick_plant.reward.normal_trip
+    rw = quick_plant.reward
+    assert r0 == rw.normal_hold - rw.arm_cost and r1 == rw.normal_trip   # set 1 with no fault: arm cost
 
 
 def test_arm_cost_only_charges_setting_a_counter_without_fault(quick_plant):
     import dataclasses
 
-    from trainer.relay import RewardConfig
-
-    plant = dataclasses.replace(quick_plant, reward=RewardConfig(arm_cost=3.0))
+    plant = dataclasses.replace(quick_plant, reward=dataclasses.replace(quick_plant.reward, arm_cost=3.0))
     env = RelayEnv(plant, "R5")
     env.reset(seed=1)
     _, r_set, *_ = env.step(5)      # arming with no fault present: hold +3 minus the cost
     _, r_hold, *_ = env.step(10)    # reset: a plain hold
-    assert r_set == quick_plant.reward.normal_hold - 3.0 and r_hold == quick_plant.reward.normal_hold
+    assert r_set == plant.reward.normal_hold - 3.0 and r_hold == plant.reward.normal_hold

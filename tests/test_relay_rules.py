@@ -375,7 +375,8 @@ def test_backup_reward_before_and_after_primary_breaker_failure():
 
 def test_configs_match_paper_toml():
     cfg = tomllib.loads((ROOT / "configs" / "paper.toml").read_text())
-    assert RewardConfig.from_mapping(cfg["reward"]) == RewardConfig()
+    # Table III, plus the beyond-the-paper arm cost the preset sets (the default 0 is the paper)
+    assert RewardConfig.from_mapping(cfg["reward"]) == RewardConfig(arm_cost=cfg["reward"]["arm_cost"])
     assert AgentConfig.from_mapping(cfg["agent"]) == AgentConfig()
     a = AgentConfig()
     assert a.n_obs == 26 and a.n_actions == 11 and a.op_steps(16) == 0
