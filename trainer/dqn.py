@@ -17,7 +17,7 @@ Update (one gradient step, repeated ``gradient_steps`` times every ``train_every
 - with ``action_gap_alpha = alpha > 0`` (beyond the paper: advantage learning, Bellemare et al. 2016,
   "Increasing the action gap"): ``y -= alpha * (max_b Q_target(s, b) - Q_target(s, a))``. The greedy
   policy is preserved and every suboptimal action's gap to it grows to about ``1 / (1 - alpha)`` times
-  its true value, so small errors in the Q-values (int8 quantization) no longer flip the argmax;
+  its true value, so fewer small errors in the Q-values (int8 quantization) flip the argmax;
 - loss ``mean((Q_online(s, a) - y)^2)`` (MSE); one Adam step;
 - soft target update after every gradient step: ``theta_target <- theta_target + tau (theta - theta_target)``.
 
@@ -28,7 +28,9 @@ Symmetry augmentation (beyond the paper, ``symmetries``: feature permutations su
 ``trainer.relay.phase_rotations``): every sampled transition is replaced, with equal probability, by
 itself or one of its permuted copies, the same permutation for ``s`` and ``s'`` (raw values permuted,
 then normalized and clipped again). A relay should answer a fault on phase a as it answers the same
-fault on phase b; without it a policy can be blind to one phase's faults.
+fault on phase b; without it a policy can be blind to one phase's faults. On an unbalanced feeder,
+though, the phases a fault involves also tell where it is (laterals carry different phases), and the
+rotation erases that cue: the presets leave it off.
 
 Exploration schedule (``epsilon(episode)``, episode counted from 0): linear in episodes from
 ``eps_start`` at episode 0 to ``eps_end`` at episode ``eps_decay_episodes``, constant ``eps_end`` after
