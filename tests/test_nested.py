@@ -39,6 +39,14 @@ def test_nested_config_validation():
         NestedConfig.from_dict({"candidates": 2, "freeze_trained": False})
     with pytest.raises(ValueError, match="tail_cycles"):
         NestedConfig.from_dict({"tail_cycles": -1.0})
+    with pytest.raises(ValueError, match="phase_rotation"):
+        NestedConfig.from_dict({"phase_rotation": True})
+    assert NestedConfig.from_dict({"phase_rotation": ["R3"]}).phase_rotation == ("R3",)
+
+
+def test_phase_rotation_names_known_relays(quick_plant):
+    with pytest.raises(ValueError, match="unknown relay 'R9'"):
+        train_nested(quick_plant, DQNConfig(), NestedConfig(phase_rotation=("R9",)), seed=0, progress=False)
 
 
 def test_learning_window_cuts_the_stationary_tail(quick_plant):

@@ -22,8 +22,8 @@ n-step returns, trainer/buffers.py). A learner's episode ends at its trip (termi
 episode horizon (truncation, bootstrapped); with ``tail_cycles`` (beyond the paper) it is truncated
 earlier, ``tail_cycles`` after the episode's last event (``FeederSim.learning_window``), where the rest
 of the episode is stationary (the learning curves then sum the rewards of that window).
-With ``phase_rotation`` (beyond the paper) a three-phase learner trains on phase-rotated copies of its
-sampled transitions too (symmetry augmentation, trainer/dqn.py).
+A three-phase learner listed in ``phase_rotation`` (beyond the paper) trains on phase-rotated copies of
+its sampled transitions too (symmetry augmentation, trainer/dqn.py).
 Exploration: epsilon decays linearly from ``eps_start`` to ``eps_end`` over ``eps_decay_episodes`` of
 the relay's own stage (trainer/dqn.py).
 
@@ -82,9 +82,9 @@ class NestedConfig:
     # ``tail_cycles`` after the episode's last event (inception, a trip, a breaker opening, the
     # primary deadline of a fault still present); the rest of the episode is stationary and is truncated
     tail_cycles: float = 0.0
-    # phase rotation (beyond the paper; false = off): symmetry augmentation of a three-phase relay's
-    # sampled transitions by the cyclic phase rotations (trainer/dqn.py, trainer.relay.phase_rotations)
-    phase_rotation: bool = False
+    # phase rotation (beyond the paper; empty = off): the relays whose sampled transitions get symmetry
+    # augmentation by the cyclic phase rotations, if three-phase (trainer/dqn.py, trainer.relay.phase_rotations)
+    phase_rotation: tuple[str, ...] = ()
 
     @classmethod
     def from_dict(cls, d: dict) -> NestedConfig:
@@ -93,6 +93,10 @@ class NestedConfig:
         if bad:
             raise ValueError(f"unknown nested key {sorted(bad)[0]!r}")
         cfg = cls(**d)
+        if isinstance(cfg.phase_rotation, list):
+            object.__setattr__(cfg, "phase_rotation", tuple(cfg.phase_rotation))
+        if not isinstance(cfg.phase_rotation, tuple) or not all(isinstance(r, str) for r in cfg.phase_rotation):
+            raise ValueError(f"nested.phase_rotation must be a list of relay names, got {cfg.phase_rotation!r}")
         for name in ("episodes_per_relay", "parallel_envs", "seeds", "normalizer_episodes", "candidates",
                      "select_episodes"):
             if getattr(cfg, name) < 1:
@@ -106,7 +110,7 @@ class NestedConfig:
                              "must meet the same earlier relays)")
         if cfg.seed < 0:
             raise ValueError(f"nested.seed must be >= 0, got {cfg.seed}")
-        for name in ("freeze_trained", "train_equal_height_together", "phase_rotation"):
+        for name in ("freeze_trained", "train_equal_height_together"):
             if not isinstance(getattr(cfg, name), bool):
                 raise ValueError(f"nested.{name} must be true or false, got {getattr(cfg, name)!r}")
         mix = (cfg.mix_local, cfg.mix_backup, cfg.mix_remote, cfg.mix_none)
@@ -219,6 +223,9 @@ def train_nested(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, seed: int,
                  progress: bool = True, only: list[str] | None = None) -> NestedResult:
     """Run the nested schedule; ``only`` restricts it to the stages holding these relays (a leaf
     relay can be trained alone: its stage does not depend on the others)."""
+    unknown = sorted(set(cfg.phase_rotation) - set(plant.section.names))
+    if unknown:
+        raise ValueError(f"nested.phase_rotation: unknown relay {unknown[0]!r}")
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
@@ -272,7 +279,7 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
         agents[names[r]] = DQNAgent(dqn, plant.agent.n_obs, plant.agent.n_actions,
                                     seed=int(rng.integers(2**31)), normalizer=norm,
                                     symmetries=phase_rotations(plant.agent.history)
-                                    if cfg.phase_rotation and three_phase else ())
+                                    if names[r] in cfg.phase_rotation and three_phase else ())
         curves[names[r]] = RelayCurve([], [])
     frozen = [names.index(r) for r in agents if names.index(r) not in learners and cfg.freeze_trained]
     updating = learners + ([] if cfg.freeze_trained else
