@@ -7,7 +7,7 @@ import pytest
 from emulator.plant.scenarios import EvalClass
 from trainer.evaluate import CallableBank
 from trainer.failures import Failure, classify
-from trainer.graded import graded_policies, graded_policy, tree_height
+from trainer.graded import graded_policies, graded_policy
 from trainer.sim import FeederSim
 
 
@@ -21,8 +21,8 @@ def _run(plant, scen, bank, steps=120):
     return sim
 
 
-def test_tree_heights(quick_plant):
-    assert {r: tree_height(quick_plant, r) for r in quick_plant.section.names} == \
+def test_tree_heights(quick_plant):   # the heights the graded counters are chosen by
+    assert {r: quick_plant.section.relays[r].height for r in quick_plant.section.names} == \
         {"R1": 0, "R2": 2, "R3": 3, "R4": 1, "R5": 0}
 
 

@@ -319,10 +319,9 @@ class DQNAgent:
                 self.augment(x[: c.batch_size], x[c.batch_size:])
                 loss = self._np_step(x, buf.actions[idx], buf.rewards[idx], buf.dones[idx], buf.steps[idx])
             else:
-                batch = self.buffer.sample(self.rng, c.batch_size)
-                obs, next_obs = batch.obs.numpy().copy(), batch.next_obs.numpy().copy()
-                self.augment(obs, next_obs)
-                loss = self.train_step(batch._replace(obs=torch.from_numpy(obs), next_obs=torch.from_numpy(next_obs)))
+                batch = self.buffer.sample(self.rng, c.batch_size)   # fancy indexing: a copy, own rows
+                self.augment(batch.obs.numpy(), batch.next_obs.numpy())
+                loss = self.train_step(batch)
         return loss
 
     # ---------------------------------------------------------------- numpy backend

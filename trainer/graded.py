@@ -29,12 +29,6 @@ from trainer.plant import Plant
 from trainer.sim import FeederSim
 
 
-def tree_height(plant: Plant, relay: str) -> int:
-    """0 for a relay without downstream relays, else 1 + the largest height below it."""
-    kids = plant.section.relays[relay].children
-    return 0 if not kids else 1 + max(tree_height(plant, c) for c in kids)
-
-
 def noise_delta_pu(plant: Plant, mult: float, episodes: int = 200, seed: int = 5) -> np.ndarray:
     """(R,) ``mult`` times the 99.9th percentile of |i(n) - i(n-1)| (pu) in normal operation."""
     rng = np.random.default_rng(seed)
@@ -80,7 +74,7 @@ def graded_policies(plant: Plant, delta_mult: float = 5.0, counters: tuple[int, 
     if any(not 1 <= c <= plant.agent.counter_max for c in counters):
         raise ValueError(f"counters must be 1..{plant.agent.counter_max}, got {counters}")
     delta = noise_delta_pu(plant, delta_mult)
-    return {r: graded_policy(tree_height(plant, r), float(delta[i]), tuple(counters), stop_samples)
+    return {r: graded_policy(plant.section.relays[r].height, float(delta[i]), tuple(counters), stop_samples)
             for i, r in enumerate(plant.section.names)}
 
 
