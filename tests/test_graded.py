@@ -7,7 +7,7 @@ import pytest
 from emulator.plant.scenarios import EvalClass
 from trainer.evaluate import CallableBank
 from trainer.failures import Failure, classify
-from trainer.graded import graded_policies, graded_policy
+from trainer.graded import ResetRule, graded_policies, graded_policy
 from trainer.sim import FeederSim
 
 
@@ -48,4 +48,35 @@ def test_graded_settings_are_checked(quick_plant):
     with pytest.raises(ValueError, match="counters"):
         graded_policies(quick_plant, counters=(0, 5))
     with pytest.raises(ValueError, match="stop_samples"):
-        graded_policy(0, 1.0, (1,), 4)
+        graded_policy(0, 1.0, (1,), ResetRule.FLAT, stop_samples=4)
+    with pytest.raises(ValueError, match="rel"):
+        graded_policy(0, 1.0, (1,), ResetRule.DECLINE, rel=1.5)
+
+
+def _obs(i_pu, counter):
+    """Observations (B, 26) from phase-a current histories (B, 4) (oldest first); b, c at 1 pu."""
+    i_pu = np.asarray(i_pu, dtype=np.float32)
+    obs = np.zeros((len(i_pu), 26), dtype=np.float32)
+    for j in range(4):
+        obs[:, 6 * j] = i_pu[:, j]
+        obs[:, 6 * j + 1: 6 * j + 3] = 1.0
+        obs[:, 6 * j + 3: 6 * j + 6] = 1.0
+    obs[:, 24] = 1.0
+    obs[:, 25] = counter
+    return obs
+
+
+@pytest.mark.parametrize("rule", list(ResetRule))
+def test_graded_rules(rule):
+    act = graded_policy(2, 0.1, (1, 5, 7, 9), rule)
+    # idle, current rising: arm with the height's counter
+    assert act(_obs([[1, 1, 1, 3]], 0)).tolist() == [7]
+    # armed, rising: count down
+    assert act(_obs([[3, 5, 7, 9]], 4)).tolist() == [0]
+    # armed, a flat stretch of two samples (a DFT pause or a clearing in the first cycle)
+    flat = act(_obs([[5, 7, 7, 7]], 4)).tolist()
+    assert flat == ([10] if rule is ResetRule.FLAT else [0])
+    # armed, falling well below its value three samples back (the fault left the DFT window)
+    assert act(_obs([[9, 8, 6, 4]], 4)).tolist() == [10]
+    # armed, a small dip (the DFT's, well within rel): the decline rule keeps counting
+    assert act(_obs([[9, 9.2, 9.0, 8.9]], 4)).tolist() == ([10] if rule is ResetRule.FLAT else [0])

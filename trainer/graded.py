@@ -6,19 +6,29 @@ definite-time relays, with the counter as the timer:
 
 * a relay arms its counter when its largest phase current rises by more than ``delta`` (pu) from one
   sample to the next (relays of height 3 and more wait for three rising samples in a row);
-* the counter value grows with the relay's height in the relay tree (``counters[h]``: leaves 1, then
-  5, 9, 9 by default), so a downstream relay trips first;
-* an armed relay resets once its current has stopped rising for ``stop_samples`` samples (1-3): its
-  downstream relay has cleared the fault, or (the weakness, section 9) the one-cycle DFT paused.
+* the counter value grows with the relay's height in the relay tree (``counters[h]``), so a
+  downstream relay trips first;
+* an armed relay resets when the current says its downstream relay has cleared the fault, by one of
+  two rules (``ResetRule``):
+
+  - ``FLAT``: the current has stopped rising for ``stop_samples`` samples (1-3). For the one-sample
+    tick: the counter is too short to wait for anything slower. Its weakness (section 9): the
+    one-cycle DFT also pauses for 2-3 samples while a persistent fault's magnitude rises.
+  - ``DECLINE``: the largest phase current is falling and has fallen below ``rel`` times its value
+    ``m - 1`` samples back, less ``delta``. A clearing shows as that decline once the fault samples
+    leave the DFT window, at most one cycle after inception; the counters must outlast it, which
+    takes ``tick > 1`` (counters 1 / 5 / 7 / 9 by height at tick 4: 4, 20, 28 and 36 samples).
 
 ``delta`` per relay is ``delta_mult`` times the 99.9th percentile of the per-sample change of the
 current magnitudes in normal operation (noise and ADC quantization). Run it through the evaluation
-classes with ``python -m trainer.graded --config configs/paper.toml --episodes 300``.
+classes with ``python -m trainer.graded --config configs/paper.toml --episodes 300``; the rule
+follows the config's tick unless ``--reset`` names one.
 """
 
 from __future__ import annotations
 
 import argparse
+import enum
 import json
 from collections.abc import Callable
 
@@ -26,7 +36,20 @@ import numpy as np
 
 from emulator.plant.scenarios import EvalClass
 from trainer.plant import Plant
+from trainer.relay import N_CHANNELS
 from trainer.sim import FeederSim
+
+
+class ResetRule(enum.Enum):
+    FLAT = "flat"          # the rise stopped for stop_samples samples (tick 1)
+    DECLINE = "decline"    # the current fell below rel times its value m - 1 samples back (tick > 1)
+
+
+# the settings each rule was tuned with on configs/paper.toml (tick 1 and tick 4)
+DEFAULTS = {
+    ResetRule.FLAT: {"counters": (1, 5, 9, 9), "delta_mult": 5.0},
+    ResetRule.DECLINE: {"counters": (1, 5, 7, 9), "delta_mult": 3.0},
+}
 
 
 def noise_delta_pu(plant: Plant, mult: float, episodes: int = 200, seed: int = 5) -> np.ndarray:
@@ -34,10 +57,13 @@ def noise_delta_pu(plant: Plant, mult: float, episodes: int = 200, seed: int = 5
     rng = np.random.default_rng(seed)
     sim = FeederSim(plant, 64, rng)
     sim.reset(plant.sampler.sample(rng, episodes, cls=EvalClass.NO_FAULT))
-    steps = []
-    for _ in range(63):
-        o = sim.step().obs
-        steps.append(np.abs(o[:, :, 18:21] - o[:, :, 12:15]))
+    steps, prev = [], None
+    for _ in range(64):
+        sim.step()
+        mag = sim.mag[:, :, :3].copy()                    # (B, R, 3) phase current magnitudes (pu)
+        if prev is not None:
+            steps.append(np.abs(mag - prev))
+        prev = mag
     d = np.stack(steps)                                   # (T, B, R, 3)
     out = np.empty(len(plant.section.names))
     for r in range(len(out)):
@@ -46,35 +72,55 @@ def noise_delta_pu(plant: Plant, mult: float, episodes: int = 200, seed: int = 5
     return mult * out
 
 
-def graded_policy(height: int, delta_pu: float, counters: tuple[int, ...], stop_samples: int) -> Callable:
-    """obs (B, 26) float32 -> actions (B,) of one relay."""
-    if not 1 <= stop_samples <= 3:
-        raise ValueError(f"stop_samples must be 1..3 (the history has 3 steps), got {stop_samples}")
+def graded_policy(height: int, delta_pu: float, counters: tuple[int, ...], rule: ResetRule, *,
+                  stop_samples: int = 2, rel: float = 0.9, history: int = 4,
+                  counter_max: int = 9) -> Callable:
+    """obs (B, 6 history + 2) float32 -> actions (B,) of one relay."""
+    if history < 2:
+        raise ValueError(f"history must be >= 2 for a rise to be seen, got {history}")
+    if not 1 <= stop_samples <= history - 1:
+        raise ValueError(f"stop_samples must be 1..{history - 1} (the history has {history - 1} steps), "
+                         f"got {stop_samples}")
+    if not 0.0 < rel <= 1.0:
+        raise ValueError(f"rel must be in (0, 1], got {rel}")
     k = counters[min(height, len(counters) - 1)]
-    need = 3 if height >= 3 else 1
+    need = min(3, history - 1) if height >= 3 else 1
+    n_mag = N_CHANNELS * history
 
     def act(obs: np.ndarray) -> np.ndarray:
-        i = [obs[:, 6 * j: 6 * j + 3] for j in range(4)]                    # oldest first
-        d = [(i[3 - j] - i[2 - j]).max(axis=1) for j in range(3)]           # d[0]: the latest step
-        rising = [x > delta_pu for x in d]
-        start = np.logical_and.reduce(rising[:need])
-        stopped = np.logical_and.reduce([~r for r in rising[:stop_samples]])
-        idle = obs[:, 25] == 0
+        i = obs[:, :n_mag].reshape(len(obs), history, N_CHANNELS)[:, :, :3]    # oldest first
+        d = i[:, 1:] - i[:, :-1]                                                 # (B, m-1, 3)
+        rising = d.max(axis=2)[:, ::-1] > delta_pu                               # [:, 0]: the latest step
+        start = rising[:, :need].all(axis=1)
+        if rule is ResetRule.FLAT:
+            cleared = ~rising[:, :stop_samples].any(axis=1)
+        elif rule is ResetRule.DECLINE:
+            m = i.max(axis=2)
+            cleared = (m[:, -1] < rel * m[:, 0] - delta_pu) & (m[:, -1] < m[:, -2])
+        else:
+            raise ValueError(f"unknown reset rule {rule!r}")
+        idle = obs[:, n_mag + 1] == 0
         a = np.zeros(len(obs), dtype=np.int64)
         a[idle & start] = k
-        a[~idle & stopped] = 10
+        a[~idle & cleared] = counter_max + 1
         return a
 
     return act
 
 
-def graded_policies(plant: Plant, delta_mult: float = 5.0, counters: tuple[int, ...] = (1, 5, 9, 9),
-                    stop_samples: int = 2) -> dict[str, Callable]:
-    """Every relay's graded policy, for ``trainer.evaluate.CallableBank``."""
-    if any(not 1 <= c <= plant.agent.counter_max for c in counters):
-        raise ValueError(f"counters must be 1..{plant.agent.counter_max}, got {counters}")
+def graded_policies(plant: Plant, rule: ResetRule = ResetRule.FLAT, delta_mult: float | None = None,
+                    counters: tuple[int, ...] | None = None, stop_samples: int = 2,
+                    rel: float = 0.9) -> dict[str, Callable]:
+    """Every relay's graded policy, for ``trainer.evaluate.CallableBank`` (None: ``DEFAULTS[rule]``)."""
+    counters = DEFAULTS[rule]["counters"] if counters is None else tuple(counters)
+    delta_mult = DEFAULTS[rule]["delta_mult"] if delta_mult is None else delta_mult
+    agent = plant.agent
+    if any(not 1 <= c <= agent.counter_max for c in counters):
+        raise ValueError(f"counters must be 1..{agent.counter_max}, got {counters}")
     delta = noise_delta_pu(plant, delta_mult)
-    return {r: graded_policy(plant.section.relays[r].height, float(delta[i]), tuple(counters), stop_samples)
+    return {r: graded_policy(plant.section.relays[r].height, float(delta[i]), counters, rule,
+                             stop_samples=stop_samples, rel=rel, history=agent.history,
+                             counter_max=agent.counter_max)
             for i, r in enumerate(plant.section.names)}
 
 
@@ -87,17 +133,23 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default="configs/paper.toml")
     ap.add_argument("--episodes", type=int, default=300, help="episodes per class")
-    ap.add_argument("--delta-mult", type=float, default=5.0)
-    ap.add_argument("--counters", default="1,5,9,9", help="counter value by tree height")
-    ap.add_argument("--stop-samples", type=int, default=2)
+    ap.add_argument("--reset", choices=[r.value for r in ResetRule], default=None,
+                    help="reset rule (default: flat at tick 1, decline at tick > 1)")
+    ap.add_argument("--delta-mult", type=float, default=None, help="default: the rule's DEFAULTS")
+    ap.add_argument("--counters", default=None, help="counter value by tree height, e.g. 1,5,7,9")
+    ap.add_argument("--stop-samples", type=int, default=2, help="flat rule: samples without a rise")
+    ap.add_argument("--rel", type=float, default=0.9, help="decline rule: fraction of the earlier current")
     args = ap.parse_args(argv)
     config = load_config(args.config)
     plant = build_plant_or_fail(config)
     names = plant.section.names
-    counters = tuple(int(v) for v in args.counters.split(","))
-    bank = CallableBank(plant, graded_policies(plant, args.delta_mult, counters, args.stop_samples))
+    rule = ResetRule(args.reset) if args.reset else (ResetRule.FLAT if plant.agent.tick == 1 else ResetRule.DECLINE)
+    counters = tuple(int(v) for v in args.counters.split(",")) if args.counters else DEFAULTS[rule]["counters"]
+    delta_mult = DEFAULTS[rule]["delta_mult"] if args.delta_mult is None else args.delta_mult
+    bank = CallableBank(plant, graded_policies(plant, rule, delta_mult, counters, args.stop_samples, args.rel))
     out = {"config": args.config, "config_sha256": config.sha256, "episodes_per_class": args.episodes,
-           "counters": counters, "stop_samples": args.stop_samples, "delta_mult": args.delta_mult, "classes": {}}
+           "tick": plant.agent.tick, "reset": rule.value, "counters": counters, "delta_mult": delta_mult,
+           "stop_samples": args.stop_samples, "rel": args.rel, "classes": {}}
     for c, (cname, cls) in enumerate(CLASSES.items()):
         seed = 777 + c
         scen, who = class_scenarios(plant, cls, args.episodes, seed)
