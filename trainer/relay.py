@@ -385,6 +385,9 @@ class RewardConfig:
     # beyond the paper (0 = Table III exactly): a cost for arming a counter (actions 1..9) while no
     # fault is present, which breaks the near-ties between the non-tripping actions in normal operation
     arm_cost: float = 0.0
+    # beyond the paper (0 = Table III exactly): a cost for every step a counter is active (after the
+    # step's action) while no fault is present: pre-armed counters in normal operation pay for it
+    armed_cost: float = 0.0
 
     def __post_init__(self):
         for f in fields(self):

@@ -186,6 +186,9 @@ class FeederSim:
         if cost:
             a = np.asarray(actions)
             rew -= np.float32(cost) * ((a >= 1) & (a <= self.plant.agent.counter_max) & ~present[:, None])
+        cost = self.plant.reward.armed_cost
+        if cost:
+            rew -= np.float32(cost) * (self.counter.active.reshape(B, R) & ~present[:, None])
         rew *= live
         self.trip_step[trip & (self.trip_step < 0)] = n
         self.breaker.command(trip.reshape(B * R), n, self.stuck)
