@@ -538,7 +538,8 @@ def run_composed(T: rfw.Tables, fw: rfw.Firmware, codes: np.ndarray, open_at: in
         breaker = n < open_at
         pu = fe.step(n, codes[spc + n])
         hist = hist[1:] + [pu]
-        obs = np.concatenate(hist + [np.float32([1.0 if breaker else 0.0, cm.counter])])
+        remaining = np.float32(cm.counter) - np.float32(cm.phase) / np.float32(tick)   # section 3
+        obs = np.concatenate(hist + [np.float32([1.0 if breaker else 0.0, remaining])])
         q_ref, a_ref = ref_policy(T, obs[None])
         trip_ref = cm.step(int(a_ref[0]))
         action, counter, trip = fw.step(codes[spc + n], breaker)
@@ -579,7 +580,7 @@ def test_step_trip_path(tick):
     w1, w2, w3 = z((rfw.H1, rfw.N_OBS), int), z((rfw.H2, rfw.H1), int), z((rfw.N_ACT, rfw.H2), int)
     w1[0, 25] = w2[0, 0] = w3[0, 0] = 1  # q[0] = 16 * counter
     b3 = np.full(rfw.N_ACT, -100)
-    b3[0], b3[1] = 0, 8  # counter 0 -> action 1 (set 1), counter 1 -> action 0 (countdown)
+    b3[0], b3[1] = 0, 2  # counter 0 -> action 1 (set 1), counter 0.25..1 -> action 0 (countdown)
     T = T.replace(
         obs_mean=z(26, np.float32), obs_inv_std=np.ones(26, np.float32), obs_clip=np.float32(24),
         in_scale=np.float32(1 / 16), in_zp=0,
@@ -658,7 +659,7 @@ def test_step_equals_trainer_pipeline():
     for n in range(300):
         closed = np.array([n < 250])
         hist.push(front.step(n, codes[None, spc + n]))
-        obs = relay.build_observation(hist, closed, cm.counter)
+        obs = relay.build_observation(hist, closed, cm.remaining())
         q, a = rfw.policy(T, obs)
         trip = cm.step(a)
         action, counter, fw_trip = fw.step(codes[spc + n], bool(closed[0]))

@@ -97,11 +97,13 @@ def test_counter_and_breaker_match_scalar_rules(seqs, tick, op_steps, stuck_bits
     ref_b = [scalar_breaker(t, op_steps, bool(stuck[i])) for i, t in enumerate(trips_ref)]
     prev_closed = np.ones(b, dtype=bool)
     prev_counter = np.zeros(b, dtype=np.int64)
+    prev_phase = np.zeros(b, dtype=np.int64)
     for n in range(acts.shape[1]):
-        obs = build_observation(hist, brk.closed, cm.counter)
-        # observation of step n shows the status after step n-1
+        obs = build_observation(hist, brk.closed, cm.remaining())
+        # observation of step n shows the status after step n-1: the counter less the elapsed phase
         assert np.array_equal(obs[:, 24], prev_closed.astype(np.float32))
-        assert np.array_equal(obs[:, 25], prev_counter.astype(np.float32))
+        remaining = prev_counter.astype(np.float32) - prev_phase.astype(np.float32) / np.float32(tick)
+        assert np.array_equal(obs[:, 25], remaining)
         trip = cm.step(acts[:, n])
         brk.command(trip, n, stuck)
         opens = brk.opens_now(n)
@@ -116,6 +118,7 @@ def test_counter_and_breaker_match_scalar_rules(seqs, tick, op_steps, stuck_bits
             assert brk.failed[i] == failed
         prev_closed = brk.closed.copy()
         prev_counter = cm.counter.copy()
+        prev_phase = cm.phase.copy()
 
 
 def test_fastest_trip_is_set1_then_countdown():

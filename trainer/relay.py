@@ -26,7 +26,7 @@ Calling order per step ``n`` (one relay; the caller stacks relays)::
 
     mag = front.step(n, codes_n)              # (B, 6) float32
     hist.push(mag)
-    obs = build_observation(hist, brk.closed, cm.counter)
+    obs = build_observation(hist, brk.closed, cm.remaining())
     trip = cm.step(actions)                   # actions chosen from obs
     brk.command(trip, n, stuck)               # call every step, with trip all False if none
     opened = brk.opens_now(n)                 # plant: these breakers are open from sample n+1 on
@@ -202,7 +202,8 @@ def observation_size(m: int = 4) -> int:
 
 
 def build_observation(history: History, breaker_closed, counter) -> np.ndarray:
-    """The observation (B, 6m+2) float32 (26 for m = 4): magnitudes oldest first, closed, counter."""
+    """The observation (B, 6m+2) float32 (26 for m = 4): magnitudes oldest first, closed, counter
+    (``CounterMachine.remaining()``: the counter in units still to run, ``counter - phase / tick``)."""
     b, m, _ = history.values.shape
     obs = np.empty((b, N_CHANNELS * m + 2), dtype=np.float32)
     obs[:, : N_CHANNELS * m] = history.values.reshape(b, N_CHANNELS * m)
@@ -258,6 +259,12 @@ class CounterMachine:
         self.active[m] = False
         self.phase[m] = 0
         self.tripped[m] = False
+
+    def remaining(self) -> np.ndarray:
+        """(B,) float32 ``counter - phase / tick``: the counter units still to run, as the observation
+        shows it (section 3). At ``tick = 1`` the counter itself; at ``tick > 1`` the phase within the
+        unit is visible too, so "countdown" and "set k" are not the same observation later."""
+        return self.counter.astype(np.float32) - self.phase.astype(np.float32) / np.float32(self.tick)
 
     def step(self, actions) -> np.ndarray:
         """Apply ``actions`` (B,) int; return ``trip`` (B,) bool. ValueError on an invalid action."""

@@ -136,7 +136,7 @@ class FeederSim:
         self.hist.push(mag)
         self.mag = mag.reshape(self.B, self.R, 6)
         closed = self.breaker.closed if n > 0 else np.ones(self.B * self.R, bool)
-        self.obs = build_observation(self.hist, closed, self.counter.counter).reshape(self.B, self.R, -1)
+        self.obs = build_observation(self.hist, closed, self.counter.remaining()).reshape(self.B, self.R, -1)
 
     # ------------------------------------------------------------------------------------- step
     @property

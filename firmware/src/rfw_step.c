@@ -69,7 +69,8 @@ rfw_status_t rfw_step(rfw_state_t *st, const rfw_tables_t *t, const int16_t code
         memcpy(&out->obs[h * RFW_N_CH], st->hist[h], sizeof st->hist[h]);
     }
     out->obs[RFW_HISTORY * RFW_N_CH] = breaker_closed ? 1.0f : 0.0f;
-    out->obs[RFW_HISTORY * RFW_N_CH + 1] = (float)st->cm.counter;
+    /* the counter units still to run: counter - phase / tick (float32; the counter at tick 1) */
+    out->obs[RFW_HISTORY * RFW_N_CH + 1] = (float)st->cm.counter - (float)st->cm.phase / (float)t->tick;
 
     rfw_policy_core(t, out->obs, out->q, &action);
     s = rfw_counter_step(&st->cm, t->tick, (int)action, &trip);
