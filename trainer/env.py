@@ -31,7 +31,8 @@ class RelayEnv(gym.Env):
 
     Observation space: ``Box(26,)`` float32: the last 4 steps of the three phase currents and three
     phase voltages (per unit, one-cycle DFT, oldest first; absent phases 0), the breaker status
-    (1 closed) and the counter (0 idle, 1..9 active). See docs/relay_agent.md.
+    (1 closed) and the counter (0 idle; when active the units still to run, counter - phase / tick).
+    See docs/relay_agent.md.
 
     Action space: ``Discrete(11)``: 0 countdown (hold when idle), 1..9 set the counter, 10 reset.
 
