@@ -42,6 +42,25 @@ def test_nested_config_validation():
     with pytest.raises(ValueError, match="phase_rotation"):
         NestedConfig.from_dict({"phase_rotation": True})
     assert NestedConfig.from_dict({"phase_rotation": ["R3"]}).phase_rotation == ("R3",)
+    for bad in (1.0, -0.1):
+        with pytest.raises(ValueError, match="guide_fraction"):
+            NestedConfig.from_dict({"guide_fraction": bad})
+
+
+def test_guided_episodes_feed_the_buffer_but_not_the_curves(quick_plant):
+    from nestrelay.config import load_config
+
+    cfg = load_config()
+    dqn = DQNConfig.from_mapping({**cfg.section("dqn"), "learning_starts": 64})
+    sizes = {}
+    for frac in (0.0, 0.5):
+        ncfg = NestedConfig.from_dict({**cfg.section("nested"), "episodes_per_relay": 16, "parallel_envs": 16,
+                                       "guide_fraction": frac, "select_every": 0})
+        res = train_nested(quick_plant, dqn, ncfg, seed=2, progress=False, only=["R5"])
+        assert len(res.curves["R5"].reward) == 16 - int(frac * 16)   # guided episodes are not curve points
+        sizes[frac] = res.agents["R5"].n_transitions
+    # the guided half stores its transitions too (other actions, so other trip steps and episode ends)
+    assert sizes[0.0] > 0 and sizes[0.5] > 0 and sizes[0.0] != sizes[0.5]
 
 
 def test_phase_rotation_names_known_relays(quick_plant):

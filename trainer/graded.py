@@ -52,6 +52,11 @@ DEFAULTS = {
 }
 
 
+def rule_for_tick(tick: int) -> ResetRule:
+    """The reset rule a counter unit of ``tick`` samples allows: FLAT at 1, DECLINE above."""
+    return ResetRule.FLAT if tick == 1 else ResetRule.DECLINE
+
+
 def noise_delta_pu(plant: Plant, mult: float, episodes: int = 200, seed: int = 5) -> np.ndarray:
     """(R,) ``mult`` times the 99.9th percentile of |i(n) - i(n-1)| (pu) in normal operation."""
     rng = np.random.default_rng(seed)
@@ -143,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     config = load_config(args.config)
     plant = build_plant_or_fail(config)
     names = plant.section.names
-    rule = ResetRule(args.reset) if args.reset else (ResetRule.FLAT if plant.agent.tick == 1 else ResetRule.DECLINE)
+    rule = ResetRule(args.reset) if args.reset else rule_for_tick(plant.agent.tick)
     counters = tuple(int(v) for v in args.counters.split(",")) if args.counters else DEFAULTS[rule]["counters"]
     delta_mult = DEFAULTS[rule]["delta_mult"] if args.delta_mult is None else args.delta_mult
     bank = CallableBank(plant, graded_policies(plant, rule, delta_mult, counters, args.stop_samples, args.rel))

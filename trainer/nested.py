@@ -22,6 +22,8 @@ n-step returns, trainer/buffers.py). A learner's episode ends at its trip (termi
 episode horizon (truncation, bootstrapped); with ``tail_cycles`` (beyond the paper) it is truncated
 earlier, ``tail_cycles`` after the episode's last event (``FeederSim.learning_window``), where the rest
 of the episode is stationary (the learning curves then sum the rewards of that window).
+With ``guide_fraction`` (beyond the paper) some episodes of every batch are demonstrations: the
+learners follow the hand-written graded policy there (trainer/graded.py) and learn from it off-policy.
 A three-phase learner listed in ``phase_rotation`` (beyond the paper) trains on phase-rotated copies of
 its sampled transitions too (symmetry augmentation, trainer/dqn.py).
 Exploration: epsilon decays linearly from ``eps_start`` to ``eps_end`` over ``eps_decay_episodes`` of
@@ -46,6 +48,7 @@ from emulator.plant.scenarios import EvalClass, Scenarios
 from trainer.buffers import NStepAccumulator
 from trainer.dqn import DQNAgent, DQNConfig
 from trainer.failures import Failure, classify
+from trainer.graded import graded_policies, rule_for_tick
 from trainer.networks import ObsNormalizer
 from trainer.plant import Plant
 from trainer.relay import phase_rotations
@@ -85,6 +88,11 @@ class NestedConfig:
     # phase rotation (beyond the paper; empty = off): the relays whose sampled transitions get symmetry
     # augmentation by the cyclic phase rotations, if three-phase (trainer/dqn.py, trainer.relay.phase_rotations)
     phase_rotation: tuple[str, ...] = ()
+    # guided episodes (beyond the paper; 0 = off): in this fraction of each batch's episodes the
+    # stage's learners act by the hand-written graded policy (trainer/graded.py, its reset rule by the
+    # tick) instead of epsilon-greedily; their transitions enter the replay buffer like any other
+    # (DQN learns off-policy), and the learning curves leave those episodes out
+    guide_fraction: float = 0.0
 
     @classmethod
     def from_dict(cls, d: dict) -> NestedConfig:
@@ -101,6 +109,8 @@ class NestedConfig:
                      "select_episodes"):
             if getattr(cfg, name) < 1:
                 raise ValueError(f"nested.{name} must be >= 1, got {getattr(cfg, name)}")
+        if not 0.0 <= cfg.guide_fraction < 1.0:
+            raise ValueError(f"nested.guide_fraction must be in [0, 1), got {cfg.guide_fraction}")
         if not cfg.tail_cycles >= 0:
             raise ValueError(f"nested.tail_cycles must be >= 0, got {cfg.tail_cycles}")
         if cfg.select_every < 0:
@@ -286,6 +296,7 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
                            [names.index(r) for r in agents if names.index(r) not in learners])
     best_score, best_snap = float("inf"), None
     checks: list[tuple[int, float]] = []
+    guides = graded_policies(plant, rule_for_tick(plant.agent.tick)) if cfg.guide_fraction > 0 else {}
 
     def validate() -> None:
         nonlocal best_score, best_snap
@@ -308,6 +319,7 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
         # (freeze_trained = false) explore at the schedule's end value
         eps = {r: agents[names[r]].epsilon(done_eps if r in learners else 10**9) for r in updating}
         nstep = {r: NStepAccumulator(dqn.n_step, dqn.gamma, b) for r in updating}
+        guided = np.arange(b) < int(cfg.guide_fraction * b)     # the batch's first episodes (< b)
         learn = sim.learning_window(tail)
         done = np.zeros((b, R), dtype=bool)
         for _n in range(T):
@@ -318,6 +330,9 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
                 actions[:, r] = agents[names[r]].greedy(obs[:, r])
             for r in updating:
                 actions[:, r] = agents[names[r]].act(obs[:, r], eps[r], rng)
+            if guided.any():
+                for r in learners:
+                    actions[guided, r] = guides[names[r]](obs[guided, r])
             res = sim.step(actions)
             done = res.done
             learn_next = sim.learning_window(tail)
@@ -343,8 +358,8 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
                 agents[names[r]].observe(*done_tr)
         kinds = classify(sim.record())
         for r in learners:
-            curves[names[r]].reward.extend(ep_reward[:, r].tolist())
-            curves[names[r]].failed.extend((kinds[:, r] != Failure.OK).tolist())
+            curves[names[r]].reward.extend(ep_reward[~guided, r].tolist())
+            curves[names[r]].failed.extend((kinds[~guided, r] != Failure.OK).tolist())
         done_eps += b
         bar.update(b)
         last = curves[names[learners[0]]]
