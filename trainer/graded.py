@@ -113,12 +113,21 @@ def graded_policy(height: int, delta_pu: float, counters: tuple[int, ...], rule:
     return act
 
 
-def graded_policies(plant: Plant, rule: ResetRule = ResetRule.FLAT, delta_mult: float | None = None,
-                    counters: tuple[int, ...] | None = None, stop_samples: int = 2,
-                    rel: float = 0.9) -> dict[str, Callable]:
-    """Every relay's graded policy, for ``trainer.evaluate.CallableBank`` (None: ``DEFAULTS[rule]``)."""
+def graded_settings(plant: Plant, rule: ResetRule | None = None, delta_mult: float | None = None,
+                    counters: tuple[int, ...] | None = None) -> tuple[ResetRule, float, tuple[int, ...]]:
+    """The settings left None filled in: the rule by the plant's tick (``rule_for_tick``), then
+    ``DEFAULTS[rule]``."""
+    rule = rule_for_tick(plant.agent.tick) if rule is None else rule
     counters = DEFAULTS[rule]["counters"] if counters is None else tuple(counters)
     delta_mult = DEFAULTS[rule]["delta_mult"] if delta_mult is None else delta_mult
+    return rule, delta_mult, counters
+
+
+def graded_policies(plant: Plant, rule: ResetRule | None = None, delta_mult: float | None = None,
+                    counters: tuple[int, ...] | None = None, stop_samples: int = 2,
+                    rel: float = 0.9) -> dict[str, Callable]:
+    """Every relay's graded policy, for ``trainer.evaluate.CallableBank`` (None: ``graded_settings``)."""
+    rule, delta_mult, counters = graded_settings(plant, rule, delta_mult, counters)
     agent = plant.agent
     if any(not 1 <= c <= agent.counter_max for c in counters):
         raise ValueError(f"counters must be 1..{agent.counter_max}, got {counters}")
@@ -148,9 +157,9 @@ def main(argv: list[str] | None = None) -> int:
     config = load_config(args.config)
     plant = build_plant_or_fail(config)
     names = plant.section.names
-    rule = ResetRule(args.reset) if args.reset else rule_for_tick(plant.agent.tick)
-    counters = tuple(int(v) for v in args.counters.split(",")) if args.counters else DEFAULTS[rule]["counters"]
-    delta_mult = DEFAULTS[rule]["delta_mult"] if args.delta_mult is None else args.delta_mult
+    rule, delta_mult, counters = graded_settings(
+        plant, ResetRule(args.reset) if args.reset else None, args.delta_mult,
+        tuple(int(v) for v in args.counters.split(",")) if args.counters else None)
     bank = CallableBank(plant, graded_policies(plant, rule, delta_mult, counters, args.stop_samples, args.rel))
     out = {"config": args.config, "config_sha256": config.sha256, "episodes_per_class": args.episodes,
            "tick": plant.agent.tick, "reset": rule.value, "counters": counters, "delta_mult": delta_mult,

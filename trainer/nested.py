@@ -48,7 +48,7 @@ from emulator.plant.scenarios import EvalClass, Scenarios
 from trainer.buffers import NStepAccumulator
 from trainer.dqn import DQNAgent, DQNConfig
 from trainer.failures import Failure, classify
-from trainer.graded import graded_policies, rule_for_tick
+from trainer.graded import graded_policies
 from trainer.networks import ObsNormalizer
 from trainer.plant import Plant
 from trainer.relay import phase_rotations
@@ -296,7 +296,7 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
                            [names.index(r) for r in agents if names.index(r) not in learners])
     best_score, best_snap = float("inf"), None
     checks: list[tuple[int, float]] = []
-    guides = graded_policies(plant, rule_for_tick(plant.agent.tick)) if cfg.guide_fraction > 0 else {}
+    guides = graded_policies(plant) if cfg.guide_fraction > 0 else {}   # its reset rule by the tick
 
     def validate() -> None:
         nonlocal best_score, best_snap
