@@ -303,6 +303,7 @@ def _batch(rng, b=4, n_obs=26):
         torch.from_numpy(rng.normal(size=(b, n_obs)).astype(np.float32)),
         torch.from_numpy(np.array([0, 1, 0, 0][:b], dtype=np.float32)),
         torch.from_numpy(np.array([1, 1, 3, 2][:b], dtype=np.float32)),
+        torch.from_numpy(np.array([-1, 4, -1, 7][:b], dtype=np.int64)),
     )
 
 
@@ -340,8 +341,41 @@ def test_td_target_by_hand(backend, double, alpha):
     assert changed
 
 
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_large_margin_loss_by_hand(backend):
+    lam, margin = 2.5, 3.0
+    agent = DQNAgent(DQNConfig(expert_weight=lam, expert_margin=margin), seed=1, backend=backend)
+    plain = DQNAgent(DQNConfig(), seed=1, backend=backend)
+    batch = _batch(np.random.default_rng(2))
+    with torch.no_grad():
+        q = agent.q(batch.obs).numpy().astype(np.float64)
+    excess = 0.0
+    for i, a_e in enumerate(batch.experts.numpy()):
+        if a_e >= 0:   # max_a [Q(s, a) + l (a != a_E)] - Q(s, a_E)
+            excess += max(q[i, a] + (margin if a != a_e else 0.0) for a in range(11)) - q[i, a_e]
+    assert excess > 0
+    loss, loss_td = agent.train_step(batch), plain.train_step(batch)
+    assert loss == pytest.approx(loss_td + lam * excess / 4, rel=1e-5)
+    # labels only where given: with every label -1 the loss is the TD loss
+    unlabelled = batch._replace(experts=torch.full((4,), -1, dtype=torch.int64))
+    again = DQNAgent(DQNConfig(expert_weight=lam, expert_margin=margin), seed=1, backend=backend)
+    assert again.train_step(unlabelled) == pytest.approx(loss_td, rel=1e-6)
+
+
+def test_large_margin_loss_moves_the_greedy_action_to_the_expert():
+    agent = DQNAgent(DQNConfig(expert_weight=10.0, expert_margin=1.0, learning_starts=32, gamma=0.0),
+                     seed=0)
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(64, 26)).astype(np.float32)
+    expert = (obs[:, 0] > 0).astype(np.int64) * 9 + 1   # set 1 or set 10 by the sign of feature 0
+    agent.observe(obs, np.zeros(64, np.int64), np.zeros(64), obs, np.ones(64, bool), expert=expert)
+    for _ in range(400):
+        agent.update()
+    assert (agent.greedy(obs) == expert).mean() > 0.95
+
+
 def test_numpy_backend_matches_torch_autograd_and_adam():
-    cfg = DQNConfig(learning_rate=1e-3)
+    cfg = DQNConfig(learning_rate=1e-3, expert_weight=0.5, expert_margin=0.8)
     a_np = DQNAgent(cfg, seed=3, backend="numpy")
     a_th = DQNAgent(cfg, seed=3, backend="torch")
     rng = np.random.default_rng(0)

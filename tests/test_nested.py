@@ -101,3 +101,51 @@ def test_remote_episodes_fail_the_owners_breaker(quick_plant):
         stuck = scen.breaker_fail[np.flatnonzero(owned), scen.owner[owned]]
         assert stuck.all() if p_fail else not stuck.any()
         assert scen.breaker_fail.sum() == (owned.sum() if p_fail else 0)
+
+
+def test_expert_labels_come_with_the_large_margin_loss(quick_plant):
+    from nestrelay.config import load_config
+
+    cfg = load_config()
+    ncfg = NestedConfig.from_dict({**cfg.section("nested"), "episodes_per_relay": 16, "select_every": 0})
+    for weight in (0.0, 5.0):
+        dqn = DQNConfig.from_mapping({**cfg.section("dqn"), "learning_starts": 64, "expert_weight": weight,
+                                      "expert_margin": 2.0})
+        buf = train_nested(quick_plant, dqn, ncfg, seed=2, progress=False, only=["R5"]).agents["R5"].buffer
+        labels = buf.experts[: buf.size]
+        if weight == 0:
+            assert (labels == -1).all()
+        else:   # every stored transition labelled with the graded policy's action: holds and some sets
+            assert labels.min() >= 0 and labels.max() <= 10 and (labels > 0).any() and (labels == 0).any()
+
+
+def test_untrained_relays_act_by_the_graded_policy(quick_plant):
+    import numpy as np
+
+    from emulator.plant.scenarios import EvalClass
+    from trainer.graded import graded_policies
+    from trainer.nested import Untrained, validation_failure
+
+    assert NestedConfig.from_dict({"untrained": "graded"}).untrained is Untrained.GRADED
+    with pytest.raises(ValueError, match="untrained must be one of null, graded"):
+        NestedConfig.from_dict({"untrained": "greedy"})
+    names = quick_plant.section.names
+    scen = quick_plant.sampler.sample(np.random.default_rng(3), 60, cls=EvalClass.LOCAL_FAULT, relay="R5")
+    everyone = list(range(len(names)))
+    graded = graded_policies(quick_plant)
+    stand_ins = {i: graded[n] for i, n in enumerate(names)}
+    # no agents: with null stand-ins every local fault goes uncleared; the graded relays clear most
+    assert validation_failure(quick_plant, {}, everyone, scen, np.random.default_rng(0)) == 1.0
+    assert validation_failure(quick_plant, {}, everyone, scen, np.random.default_rng(0), stand_ins) < 0.3
+    # in training the stand-ins change what a learner meets (other trips, other episode ends)
+    from nestrelay.config import load_config
+
+    cfg = load_config()
+    dqn = DQNConfig.from_mapping({**cfg.section("dqn"), "learning_starts": 64})
+    sizes = {}
+    for how in ("null", "graded"):
+        ncfg = NestedConfig.from_dict({**cfg.section("nested"), "episodes_per_relay": 16, "select_every": 0,
+                                       "untrained": how})
+        res = train_nested(quick_plant, dqn, ncfg, seed=2, progress=False, only=["R5"])
+        sizes[how] = res.agents["R5"].n_transitions
+    assert sizes["null"] != sizes["graded"]

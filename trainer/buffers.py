@@ -13,7 +13,8 @@ import torch
 class ReplayBatch(NamedTuple):
     """A sampled minibatch: obs (b, n_obs) float32, actions (b,) int64, rewards (b,) float32,
     next_obs (b, n_obs) float32, dones (b,) float32 (1.0 for terminal transitions), steps (b,) float32:
-    the transitions' length k (``rewards`` is the discounted sum of k rewards; bootstrap with gamma^k)."""
+    the transitions' length k (``rewards`` is the discounted sum of k rewards; bootstrap with gamma^k),
+    experts (b,) int64: an expert's action in ``obs`` (the large-margin loss's label; -1: none)."""
 
     obs: torch.Tensor
     actions: torch.Tensor
@@ -21,6 +22,7 @@ class ReplayBatch(NamedTuple):
     next_obs: torch.Tensor
     dones: torch.Tensor
     steps: torch.Tensor
+    experts: torch.Tensor
 
 
 class ReplayBuffer:
@@ -40,13 +42,14 @@ class ReplayBuffer:
         self.rewards = np.zeros(self.capacity, dtype=np.float32)
         self.dones = np.zeros(self.capacity, dtype=np.float32)
         self.steps = np.ones(self.capacity, dtype=np.float32)
+        self.experts = np.full(self.capacity, -1, dtype=np.int64)   # -1: no expert label
         self.pos = 0  # next slot to write
         self.size = 0
 
     def __len__(self) -> int:
         return self.size
 
-    def add(self, obs, act, rew, next_obs, done, steps=1) -> None:
+    def add(self, obs, act, rew, next_obs, done, steps=1, expert=-1) -> None:
         obs = np.asarray(obs, dtype=np.float32).reshape(-1, self.n_obs)
         next_obs = np.asarray(next_obs, dtype=np.float32).reshape(-1, self.n_obs)
         k = obs.shape[0]
@@ -54,11 +57,12 @@ class ReplayBuffer:
         rew = np.broadcast_to(np.asarray(rew, dtype=np.float32).reshape(-1), (k,))
         done = np.broadcast_to(np.asarray(done, dtype=np.float32).reshape(-1), (k,))
         steps = np.broadcast_to(np.asarray(steps, dtype=np.float32).reshape(-1), (k,))
+        expert = np.broadcast_to(np.asarray(expert, dtype=np.int64).reshape(-1), (k,))
         if next_obs.shape[0] != k:
             raise ValueError(f"obs has {k} rows but next_obs has {next_obs.shape[0]}")
         if k > self.capacity:  # only the newest `capacity` survive
-            obs, act, rew, next_obs, done, steps = (a[-self.capacity:] for a in (obs, act, rew, next_obs, done,
-                                                                                   steps))
+            obs, act, rew, next_obs, done, steps, expert = (a[-self.capacity:] for a in (obs, act, rew, next_obs,
+                                                                                           done, steps, expert))
             k = self.capacity
         idx = (self.pos + np.arange(k)) % self.capacity
         self.obs[idx] = obs
@@ -67,6 +71,7 @@ class ReplayBuffer:
         self.next_obs[idx] = next_obs
         self.dones[idx] = done
         self.steps[idx] = steps
+        self.experts[idx] = expert
         self.pos = int((self.pos + k) % self.capacity)
         self.size = min(self.size + k, self.capacity)
 
@@ -81,6 +86,7 @@ class ReplayBuffer:
             torch.from_numpy(self.next_obs[idx]),
             torch.from_numpy(self.dones[idx]),
             torch.from_numpy(self.steps[idx]),
+            torch.from_numpy(self.experts[idx]),
         )
 
 

@@ -19,6 +19,11 @@ Update (one gradient step, repeated ``gradient_steps`` times every ``train_every
   policy is preserved and every suboptimal action's gap to it grows to about ``1 / (1 - alpha)`` times
   its true value, so fewer small errors in the Q-values (int8 quantization) flip the argmax;
 - loss ``mean((Q_online(s, a) - y)^2)`` (MSE); one Adam step;
+- with ``expert_weight = lam > 0`` (beyond the paper: the large-margin loss of DQfD, Hester et al.
+  2018, "Deep Q-learning from demonstrations"), transitions stored with an expert's action ``a_E``
+  (``observe(..., expert=)``; -1: none) add ``lam / b * sum (max_a [Q_online(s, a) + l (a != a_E)]
+  - Q_online(s, a_E))`` over the batch's labelled rows, ``l = expert_margin``: the expert's action
+  must lead every other by ``l`` in Q, while the TD term keeps the values consistent with the reward;
 - soft target update after every gradient step: ``theta_target <- theta_target + tau (theta - theta_target)``.
 
 Observations are normalized by the agent's ``ObsNormalizer`` before they reach the network and before
@@ -89,6 +94,11 @@ class DQNConfig:
     action_gap_alpha: float = 0.0
     """Advantage learning's alpha in [0, 1) (0: the paper's double DQN target; see the module
     docstring)."""
+    expert_weight: float = 0.0
+    """Weight lambda of the large-margin loss on expert-labelled transitions (0: off, the paper's
+    loss; see the module docstring)."""
+    expert_margin: float = 0.0
+    """The margin l (Q units) by which the expert's action must lead every other action."""
 
     def __post_init__(self):
         if isinstance(self.hidden, list):
@@ -118,6 +128,9 @@ class DQNConfig:
         for key in ("eps_start", "eps_end"):
             if not 0 <= num(key) <= 1:
                 raise ValueError(f"[dqn] {key} must be in [0, 1], got {getattr(self, key)!r}")
+        for key in ("expert_weight", "expert_margin"):
+            if not num(key) >= 0:
+                raise ValueError(f"[dqn] {key} must be >= 0, got {getattr(self, key)!r}")
         if not 0 <= num("action_gap_alpha") < 1:
             raise ValueError(f"[dqn] action_gap_alpha must be in [0, 1), got {self.action_gap_alpha!r}")
         if not isinstance(self.double_dqn, bool):
@@ -241,11 +254,12 @@ class DQNAgent:
         return np.where(explore, rand, a)
 
     # ---------------------------------------------------------------- learning
-    def observe(self, obs, act, rew, next_obs, done, steps=1) -> None:
+    def observe(self, obs, act, rew, next_obs, done, steps=1, expert=-1) -> None:
         """Store a transition or a batch of them (``done``: terminal, no bootstrap; ``steps``: the
-        transitions' length k, bootstrapped with gamma^k)."""
+        transitions' length k, bootstrapped with gamma^k; ``expert``: an expert's action in ``obs``,
+        the large-margin loss's label, -1 for none)."""
         o = self.normalizer.apply(obs).reshape(-1, self.n_obs)
-        self.buffer.add(o, act, rew, self.normalizer.apply(next_obs), done, steps)
+        self.buffer.add(o, act, rew, self.normalizer.apply(next_obs), done, steps, expert)
         self.n_transitions += o.shape[0]
 
     def augment(self, obs: np.ndarray, next_obs: np.ndarray) -> None:
@@ -289,10 +303,17 @@ class DQNAgent:
             x[:b] = batch.obs.numpy()
             x[b:] = batch.next_obs.numpy()
             return self._np_step(x, batch.actions.numpy(), batch.rewards.numpy(), batch.dones.numpy(),
-                                 batch.steps.numpy())
+                                 batch.steps.numpy(), batch.experts.numpy())
         y = self.td_target(batch)
-        q = self.q(batch.obs).gather(1, batch.actions.unsqueeze(1)).squeeze(1)
-        loss = F.mse_loss(q, y)
+        q_all = self.q(batch.obs)
+        loss = F.mse_loss(q_all.gather(1, batch.actions.unsqueeze(1)).squeeze(1), y)
+        labelled = batch.experts >= 0
+        if self.cfg.expert_weight and labelled.any():
+            q_l, a_e = q_all[labelled], batch.experts[labelled]
+            margin = torch.full_like(q_l, float(self.cfg.expert_margin))
+            margin.scatter_(1, a_e.unsqueeze(1), 0.0)
+            excess = (q_l + margin).max(dim=1).values - q_l.gather(1, a_e.unsqueeze(1)).squeeze(1)
+            loss = loss + self.cfg.expert_weight * excess.sum() / q_all.shape[0]
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
@@ -317,7 +338,8 @@ class DQNAgent:
                 np.take(buf.obs, idx, axis=0, out=x[: c.batch_size])
                 np.take(buf.next_obs, idx, axis=0, out=x[c.batch_size:])
                 self.augment(x[: c.batch_size], x[c.batch_size:])
-                loss = self._np_step(x, buf.actions[idx], buf.rewards[idx], buf.dones[idx], buf.steps[idx])
+                loss = self._np_step(x, buf.actions[idx], buf.rewards[idx], buf.dones[idx], buf.steps[idx],
+                                     buf.experts[idx])
             else:
                 batch = self.buffer.sample(self.rng, c.batch_size)   # fancy indexing: a copy, own rows
                 self.augment(batch.obs.numpy(), batch.next_obs.numpy())
@@ -326,7 +348,7 @@ class DQNAgent:
 
     # ---------------------------------------------------------------- numpy backend
     def _np_step(self, x: np.ndarray, actions: np.ndarray, rewards: np.ndarray, dones: np.ndarray,
-                 steps: np.ndarray) -> float:
+                 steps: np.ndarray, experts: np.ndarray) -> float:
         """x: (2b, n_obs) = [obs; next_obs] (normalized)."""
         c = self.cfg
         b = x.shape[0] // 2
@@ -349,6 +371,18 @@ class DQNAgent:
         # backward of mean((q - y)^2) through the online network (first b rows only)
         delta = np.zeros((b, self.n_act), dtype=np.float32)
         delta[rows, actions] = diff * np.float32(2.0 / b)
+        if c.expert_weight:
+            lab = np.flatnonzero(experts >= 0)
+            if len(lab):   # large-margin loss: d/dQ = +lam/b at the margin-augmented argmax, -lam/b at a_E
+                a_e = experts[lab]
+                aug = q_all[lab] + np.float32(c.expert_margin)
+                aug[np.arange(len(lab)), a_e] -= np.float32(c.expert_margin)
+                a_max = aug.argmax(axis=1)
+                excess = aug[np.arange(len(lab)), a_max] - q_all[lab, a_e]
+                loss += c.expert_weight * float(excess.sum()) / b
+                w = np.float32(c.expert_weight / b)
+                np.add.at(delta, (lab, a_max), w)
+                np.add.at(delta, (lab, a_e), -w)
         n_layers = len(self._layers)
         for i in range(n_layers - 1, -1, -1):
             w, _ = self._layers[i]

@@ -4,7 +4,10 @@ Stages follow the relay tree's post-order, leaves first (IEEE 34: R1 and R5, the
 stage, the relays being trained explore epsilon-greedily and learn; relays trained at earlier stages
 act greedily with their learned policies and, with ``freeze_trained = false`` (the algorithm box),
 keep learning too, while ``freeze_trained = true`` (the prose, our default) freezes them; relays not
-yet trained take the null action 0 (countdown of an idle counter: they never trip).
+yet trained take the null action 0 (countdown of an idle counter: they never trip). With
+``untrained = "graded"`` (beyond the paper) they act by the hand-written graded policy instead
+(trainer/graded.py), so a learner meets upstream relays that clear faults: the dead line after an
+upstream breaker opens, which null-action upstream relays never show it.
 
 Relays of earlier stages that keep learning explore at ``eps_end``; the stage's learners follow the
 exploration schedule.
@@ -24,6 +27,9 @@ earlier, ``tail_cycles`` after the episode's last event (``FeederSim.learning_wi
 of the episode is stationary (the learning curves then sum the rewards of that window).
 With ``guide_fraction`` (beyond the paper) some episodes of every batch are demonstrations: the
 learners follow the hand-written graded policy there (trainer/graded.py) and learn from it off-policy.
+With ``[dqn] expert_weight > 0`` (beyond the paper) every transition a learner stores is labelled with
+the graded policy's action in its observation, in every episode (DAgger-style: the expert labels the
+states the learner itself visits), and DQN's large-margin loss pulls the greedy policy toward it.
 A three-phase learner listed in ``phase_rotation`` (beyond the paper) trains on phase-rotated copies of
 its sampled transitions too (symmetry augmentation, trainer/dqn.py).
 Exploration: epsilon decays linearly from ``eps_start`` to ``eps_end`` over ``eps_decay_episodes`` of
@@ -37,7 +43,9 @@ moving average of the episodic reward has covered 90% of the way from its first 
 
 from __future__ import annotations
 
+import enum
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -53,6 +61,13 @@ from trainer.networks import ObsNormalizer
 from trainer.plant import Plant
 from trainer.relay import phase_rotations
 from trainer.sim import FeederSim
+
+
+class Untrained(enum.Enum):
+    """How the relays of later stages act while a stage trains."""
+
+    NULL = "null"        # the paper: the null action 0, never a trip
+    GRADED = "graded"    # the hand-written graded policy (trainer/graded.py)
 
 
 @dataclass(frozen=True)
@@ -93,6 +108,8 @@ class NestedConfig:
     # tick) instead of epsilon-greedily; their transitions enter the replay buffer like any other
     # (DQN learns off-policy), and the learning curves leave those episodes out
     guide_fraction: float = 0.0
+    # the relays not trained yet (beyond the paper: "graded"; the paper: "null", see Untrained)
+    untrained: Untrained = Untrained.NULL
 
     @classmethod
     def from_dict(cls, d: dict) -> NestedConfig:
@@ -100,6 +117,13 @@ class NestedConfig:
         bad = set(d) - known
         if bad:
             raise ValueError(f"unknown nested key {sorted(bad)[0]!r}")
+        d = dict(d)
+        if "untrained" in d and not isinstance(d["untrained"], Untrained):
+            try:
+                d["untrained"] = Untrained(d["untrained"])
+            except ValueError:
+                raise ValueError(f"nested.untrained must be one of {', '.join(u.value for u in Untrained)}, "
+                                 f"got {d['untrained']!r}") from None
         cfg = cls(**d)
         if isinstance(cfg.phase_rotation, list):
             object.__setattr__(cfg, "phase_rotation", tuple(cfg.phase_rotation))
@@ -213,9 +237,10 @@ def stages_for(plant: Plant, together: bool) -> list[list[str]]:
 
 
 def validation_failure(plant: Plant, agents: dict[str, DQNAgent], learners: list[int], scen: Scenarios,
-                       rng: np.random.Generator) -> float:
+                       rng: np.random.Generator, stand_ins: dict[int, Callable] | None = None) -> float:
     """Fraction of the validation episodes ``scen`` in which a learner fails, every trained relay
-    acting greedily (untrained ones take the null action), over the training episode length."""
+    acting greedily, untrained ones by ``stand_ins`` (relay index: policy) or else the null action,
+    over the training episode length."""
     names = plant.section.names
     sim = FeederSim(plant, plant.episode_steps, rng)
     obs = sim.reset(scen)
@@ -224,6 +249,8 @@ def validation_failure(plant: Plant, agents: dict[str, DQNAgent], learners: list
         actions = np.zeros((len(scen), len(names)), dtype=np.int64)
         for r in acting:
             actions[:, r] = agents[names[r]].greedy(obs[:, r])
+        for r, policy in (stand_ins or {}).items():
+            actions[:, r] = policy(obs[:, r])
         obs = sim.step(actions).obs
     kinds = classify(sim.record())
     return float((kinds[:, learners] != Failure.OK).any(axis=1).mean())
@@ -246,6 +273,9 @@ def train_nested(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, seed: int,
     curves: dict[str, RelayCurve] = {}
     validation: dict[str, float] = {}
     history: dict[str, list] = {}
+    # the graded policy (its reset rule by the tick), where demonstrations, labels or stand-ins need it
+    needed = cfg.guide_fraction > 0 or dqn.expert_weight > 0 or cfg.untrained is Untrained.GRADED
+    guides = graded_policies(plant) if needed else {}
 
     for stage in stages:
         val_scen, val_seed = None, 0
@@ -256,7 +286,7 @@ def train_nested(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, seed: int,
         for cand in range(cfg.candidates):
             label = "+".join(stage) + (f" #{cand + 1}" if cfg.candidates > 1 else "")
             trained, cand_curves, score, checks = _train_stage(plant, dqn, cfg, rng, stage, agents, val_scen,
-                                                               val_seed, progress, label)
+                                                               val_seed, progress, label, guides)
             for r in stage:
                 history.setdefault(r, []).extend((cand, ep, sc) for ep, sc in checks)
             if best is None or score < best[2]:
@@ -270,8 +300,9 @@ def train_nested(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, seed: int,
 
 def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random.Generator, stage: list[str],
                  trained: dict[str, DQNAgent], val_scen: Scenarios | None, val_seed: int, progress: bool,
-                 label: str) -> tuple[dict, dict, float, list]:
-    """Train one candidate of a stage's learners with the relays of earlier stages in ``trained``.
+                 label: str, guides: dict[str, Callable]) -> tuple[dict, dict, float, list]:
+    """Train one candidate of a stage's learners with the relays of earlier stages in ``trained``
+    (``guides``: the graded policy per relay, for guided episodes, expert labels and stand-ins).
     With ``select_every``, the learners' networks are validated every ``select_every`` episodes (and
     at the end) and the best snapshot is kept. Returns (learner agents, curves, validation score of the
     kept networks, [(episode, score) of every check])."""
@@ -296,13 +327,20 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
                            [names.index(r) for r in agents if names.index(r) not in learners])
     best_score, best_snap = float("inf"), None
     checks: list[tuple[int, float]] = []
-    guides = graded_policies(plant) if cfg.guide_fraction > 0 else {}   # its reset rule by the tick
+    labels = dqn.expert_weight > 0   # the learners' transitions carry the graded policy's action
+    stand_ins = ({i: guides[n] for i, n in enumerate(names) if n not in agents}
+                 if cfg.untrained is Untrained.GRADED else {})
+
+    def store(r: int, transitions: tuple) -> None:
+        if transitions:
+            expert = guides[names[r]](transitions[0]) if labels and r in learners else -1
+            agents[names[r]].observe(*transitions, expert=expert)
 
     def validate() -> None:
         nonlocal best_score, best_snap
         if val_scen is None:
             return
-        score = validation_failure(plant, agents, learners, val_scen, np.random.default_rng(val_seed))
+        score = validation_failure(plant, agents, learners, val_scen, np.random.default_rng(val_seed), stand_ins)
         checks.append((done_eps, score))
         if score < best_score:
             best_score, best_snap = score, {r: agents[names[r]].snapshot() for r in learners}
@@ -330,6 +368,8 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
                 actions[:, r] = agents[names[r]].greedy(obs[:, r])
             for r in updating:
                 actions[:, r] = agents[names[r]].act(obs[:, r], eps[r], rng)
+            for r, policy in stand_ins.items():
+                actions[:, r] = policy(obs[:, r])
             if guided.any():
                 for r in learners:
                     actions[guided, r] = guides[names[r]](obs[guided, r])
@@ -340,22 +380,16 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
             for r in updating:
                 live = res.live[:, r] & learn
                 if live.any():
-                    done_tr = nstep[r].push(np.flatnonzero(live), obs[live, r], actions[live, r],
-                                            res.reward[live, r], res.obs[live, r], res.done[live, r])
-                    if done_tr:
-                        agents[names[r]].observe(*done_tr)
+                    store(r, nstep[r].push(np.flatnonzero(live), obs[live, r], actions[live, r],
+                                           res.reward[live, r], res.obs[live, r], res.done[live, r]))
                 if len(leaving):   # truncation at the window's end: bootstrap the pending n-step returns
-                    done_tr = nstep[r].flush(res.obs[:, r], leaving)
-                    if done_tr:
-                        agents[names[r]].observe(*done_tr)
+                    store(r, nstep[r].flush(res.obs[:, r], leaving))
                 for _ in range(int(live.sum())):   # one call per env transition (train_every inside)
                     agents[names[r]].update()
             ep_reward += res.reward * learn[:, None]
             obs, learn = res.obs, learn_next
         for r in updating:   # truncation at the horizon: bootstrap the pending n-step transitions
-            done_tr = nstep[r].flush(obs[:, r])
-            if done_tr:
-                agents[names[r]].observe(*done_tr)
+            store(r, nstep[r].flush(obs[:, r]))
         kinds = classify(sim.record())
         for r in learners:
             curves[names[r]].reward.extend(ep_reward[~guided, r].tolist())
