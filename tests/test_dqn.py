@@ -253,13 +253,16 @@ def test_buffer_sampling():
 def test_config_matches_paper_and_validates():
     d = tomllib.loads((ROOT / "configs" / "paper.toml").read_text())["dqn"]
     cfg = DQNConfig.from_mapping(d)
-    # Table IV, plus advantage learning as the preset sets it (the default 0 is the paper's target)
-    assert cfg == DQNConfig(action_gap_alpha=d["action_gap_alpha"]) and cfg.hidden == (128, 64)
+    # Table IV, plus advantage learning and the large-margin loss as the preset sets them (the
+    # defaults, 0, are the paper's target and loss)
+    beyond = {k: d[k] for k in ("action_gap_alpha", "expert_weight", "expert_margin")}
+    assert cfg == DQNConfig(**beyond) and cfg.hidden == (128, 64)
     for kw, key in [({"tau": 0.0}, "tau"), ({"gamma": 1.5}, "gamma"), ({"batch_size": 0}, "batch_size"),
                     ({"hidden": [128, -1]}, "hidden"), ({"eps_end": 2.0}, "eps_end"),
                     ({"double_dqn": 1}, "double_dqn"), ({"train_every": 1.5}, "train_every"),
                     ({"learning_rate": float("nan")}, "learning_rate"),
-                    ({"action_gap_alpha": 1.0}, "action_gap_alpha"), ({"action_gap_alpha": -0.1}, "action_gap_alpha")]:
+                    ({"action_gap_alpha": 1.0}, "action_gap_alpha"), ({"action_gap_alpha": -0.1}, "action_gap_alpha"),
+                    ({"expert_weight": -1.0}, "expert_weight"), ({"expert_margin": float("inf")}, "expert_margin")]:
         with pytest.raises(ValueError, match=key):
             DQNConfig(**kw)
     with pytest.raises(ValueError, match="nope"):

@@ -26,8 +26,11 @@ def test_pettingzoo_parallel_env_passes_api_test(quick_plant):
 def test_trip_terminates_and_rewards_follow_table_iii(quick_plant):
     env = RelayEnv(quick_plant, "R5")
     obs, info = env.reset(seed=1)
-    # set 1, then countdown: the trip comes on the second step, before any fault (fault_step >= 16)
+    # set 1, then countdown: the trip comes at the tick-th countdown, before any fault (fault_step >= 8)
+    tick = quick_plant.agent.tick
     _, r0, term0, _, _ = env.step(1)
+    for _ in range(tick - 1):
+        assert not env.step(0)[2]
     _, r1, term1, _, step_info = env.step(0)
     assert not term0 and term1 and step_info["trip"]
     rw = quick_plant.reward

@@ -33,7 +33,8 @@ def test_graded_policy_clears_a_bolted_leaf_fault_alone(quick_plant):
     sim = _run(quick_plant, scen, bank)
     r5 = quick_plant.section.names.index("R5")
     assert np.all(sim.cleared_by == r5)
-    assert np.all(sim.trip_step[:, r5] - scen.fault_step <= 3)        # within 3 samples of inception
+    # armed within 2 samples of inception, tripped one counter unit (tick samples) later
+    assert np.all(sim.trip_step[:, r5] - scen.fault_step <= 2 + quick_plant.agent.tick)
     assert np.all(classify(sim.record()) == Failure.OK)
 
 

@@ -380,7 +380,8 @@ def test_configs_match_paper_toml():
     cfg = tomllib.loads((ROOT / "configs" / "paper.toml").read_text())
     # Table III, plus the beyond-the-paper arm cost the preset sets (the default 0 is the paper)
     assert RewardConfig.from_mapping(cfg["reward"]) == RewardConfig(arm_cost=cfg["reward"]["arm_cost"])
-    assert AgentConfig.from_mapping(cfg["agent"]) == AgentConfig()
+    # Table I/II, plus the counter unit the preset sets (the default tick 1 is the paper's)
+    assert AgentConfig.from_mapping(cfg["agent"]) == AgentConfig(tick=cfg["agent"]["tick"])
     a = AgentConfig()
     assert a.n_obs == 26 and a.n_actions == 11 and a.op_steps(16) == 0
     assert AgentConfig(breaker_op_cycles=3.0).op_steps(16) == 48

@@ -1,7 +1,10 @@
-"""A seeded training run of R5 on configs/quick.toml, then 500 evaluation episodes per check.
+"""Seeded training runs of R5 on configs/quick.toml, then 500 evaluation episodes per check.
 
-A broken learner (no learning, wrong rewards, wrong targets) cannot pass: the null policy never
-trips (fails every local fault), a trip-happy policy fails every no-fault episode.
+The learner checks train as the paper does: the large-margin loss off (``expert_weight = 0``, double
+DQN on the reward alone) and the other relays idle (``untrained = "null"``), so imitation of the
+graded policy cannot hide a broken learner: no learning, wrong rewards or wrong targets cannot pass
+(the null policy never trips and fails every local fault, a trip-happy policy fails every no-fault
+episode). The export check trains with the preset as shipped.
 """
 
 import numpy as np
@@ -14,14 +17,23 @@ from trainer.failures import Failure
 from trainer.nested import NestedConfig, train_nested
 
 
-@pytest.fixture(scope="module")
-def trained_r5(quick_plant):
+def _train_r5(plant, dqn_overrides=None, nested_overrides=None):
     from nestrelay.config import load_config
 
     cfg = load_config()
-    result = train_nested(quick_plant, DQNConfig.from_mapping(cfg.section("dqn")),
-                          NestedConfig.from_dict(cfg.section("nested")), seed=0, progress=False, only=["R5"])
-    return result
+    return train_nested(plant, DQNConfig.from_mapping({**cfg.section("dqn"), **(dqn_overrides or {})}),
+                        NestedConfig.from_dict({**cfg.section("nested"), **(nested_overrides or {})}),
+                        seed=0, progress=False, only=["R5"])
+
+
+@pytest.fixture(scope="module")
+def trained_r5(quick_plant):   # the paper's learner: reward only, the other relays idle
+    return _train_r5(quick_plant, {"expert_weight": 0.0}, {"untrained": "null"})
+
+
+@pytest.fixture(scope="module")
+def preset_r5(quick_plant):
+    return _train_r5(quick_plant)   # configs/quick.toml as shipped
 
 
 def _r5_ok_fraction(plant, agent, cls, seed):
@@ -47,15 +59,16 @@ def test_learning_curve_improves(trained_r5):
     assert r[-25:].mean() > r[:25].mean()
 
 
-def test_export_parity_on_recorded_observations(quick_plant, trained_r5):
+def test_export_parity_on_recorded_observations(quick_plant, preset_r5):
     """The trained R5 policy exported to int8: on >= 10,000 observations recorded from the plant, the C
-    firmware equals the numpy integer reference and onnxruntime's QDQ model on every output."""
+    firmware equals the numpy integer reference and onnxruntime's QDQ model on every output, and the
+    int8 and float policies choose the same action on at least 99.5% of them."""
     import json
 
     from export.pipeline import export_policy
     from nestrelay.export_stage import _tables_from_qdq, c_parity, record_observations
 
-    agent = trained_r5.agents["R5"]
+    agent = preset_r5.agents["R5"]
     loaded = {"R5": (agent.q, agent.normalizer, {})}
     obs = record_observations(quick_plant, loaded, 96, seed=21)["R5"]
     assert len(obs) >= 14000
@@ -65,6 +78,7 @@ def test_export_parity_on_recorded_observations(quick_plant, trained_r5):
                          quick_plant.samples_per_cycle, quick_plant.agent.tick, "test", parity_obs_raw=par)
     summary = json.loads(arts["summary_R5.json"])
     assert summary["parity"]["reference_eq_ort_rows"] == 10000
+    assert summary["parity"]["int8_float_action_agreement"] >= 0.995, summary["parity"]
     tables, params = _tables_from_qdq(arts["policy_R5.int8.onnx"], summary)
     cp = c_parity(tables, params, arts["policy_R5.int8.onnx"], par, agent.normalizer)
     assert cp["c_equals_reference"] and cp["c_equals_ort"] and cp["c_actions_equal_reference"]
@@ -74,7 +88,8 @@ def test_model_selection_keeps_the_best_validated_network(quick_plant):
     """With ``select_every``, every check is recorded and the kept network is the one with the
     lowest validation failure rate; re-validating it on the same episodes gives that rate."""
     from nestrelay.config import load_config
-    from trainer.nested import training_scenarios, validation_failure
+    from trainer.graded import graded_policies
+    from trainer.nested import Untrained, training_scenarios, validation_failure
 
     cfg = load_config()
     ncfg = NestedConfig.from_dict({**cfg.section("nested"), "episodes_per_relay": 96, "select_every": 32,
@@ -89,6 +104,10 @@ def test_model_selection_keeps_the_best_validated_network(quick_plant):
     rng = np.random.default_rng(3)
     val = training_scenarios(quick_plant, rng, 48, ["R5"], ncfg)
     val_seed = int(rng.integers(2**31))
-    r5 = quick_plant.section.names.index("R5")
-    again = validation_failure(quick_plant, result.agents, [r5], val, np.random.default_rng(val_seed))
+    names = quick_plant.section.names
+    r5 = names.index("R5")
+    assert ncfg.untrained is Untrained.GRADED   # as the preset trains: the other relays act graded
+    graded = graded_policies(quick_plant)
+    stand_ins = {i: graded[n] for i, n in enumerate(names) if n != "R5"}
+    again = validation_failure(quick_plant, result.agents, [r5], val, np.random.default_rng(val_seed), stand_ins)
     assert again == result.validation["R5"]
