@@ -81,3 +81,23 @@ def test_graded_rules(rule):
     assert act(_obs([[9, 8, 6, 4]], 4)).tolist() == [10]
     # armed, a small dip (the DFT's, well within rel): the decline rule keeps counting
     assert act(_obs([[9, 9.2, 9.0, 8.9]], 4)).tolist() == ([10] if rule is ResetRule.FLAT else [0])
+
+
+def test_graded_pickup_gates_arming_and_drops_out():
+    act = graded_policy(2, 0.1, (1, 5, 7, 9), ResetRule.DECLINE, pickup_pu=2.0)
+    assert act(_obs([[1, 1, 1, 1.8]], 0)).tolist() == [0]      # a rise below the pickup: no arming
+    assert act(_obs([[1, 1, 1, 3]], 0)).tolist() == [7]        # above it: arm
+    assert act(_obs([[3, 5, 7, 9]], 4)).tolist() == [0]        # armed, above: count down
+    assert act(_obs([[1.2, 1.3, 1.2, 1.3]], 4)).tolist() == [10]   # armed below the pickup: drop out
+    assert act(_obs([[1.2, 1.3, 1.2, 1.3]], 0)).tolist() == [0]    # idle below it: hold
+
+
+def test_graded_pickup_sits_above_normal_operation(quick_plant):
+    from trainer.graded import graded_settings, normal_peak_pu
+
+    peak = normal_peak_pu(quick_plant)
+    assert peak.shape == (5,) and (peak > 0.1).all() and (peak < 10).all()   # load currents, in pu
+    assert graded_settings(quick_plant, ResetRule.DECLINE)[3] == 1.5
+    assert graded_settings(quick_plant, ResetRule.FLAT)[3] == 0.0
+    with pytest.raises(ValueError, match="pickup_mult"):
+        graded_policies(quick_plant, pickup_mult=-1.0)

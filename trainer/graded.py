@@ -20,7 +20,14 @@ definite-time relays, with the counter as the timer:
     takes ``tick > 1`` (counters 1 / 5 / 7 / 9 by height at tick 4: 4, 20, 28 and 36 samples).
 
 ``delta`` per relay is ``delta_mult`` times the 99.9th percentile of the per-sample change of the
-current magnitudes in normal operation (noise and ADC quantization). Run it through the evaluation
+current magnitudes in normal operation (noise and ADC quantization).
+
+With ``pickup_mult`` (the DECLINE rule's default 1.5; 0: off, the FLAT rule's default) the relay has a pickup, as an
+overcurrent element does: ``pickup_mult`` times the largest phase current seen in normal operation
+(``normal_peak_pu``). It arms only above the pickup and resets (drops out) when the current is below
+it. A policy that learns from this one then never needs to tell a noise-level rise from a fault's
+start, a distinction finer than its int8 input grid (docs/relay_agent.md section 3a), and a counter
+armed in normal operation is reset instead of running out. Run it through the evaluation
 classes with ``python -m trainer.graded --config configs/paper.toml --episodes 300``; the rule
 follows the config's tick unless ``--reset`` names one.
 """
@@ -47,8 +54,8 @@ class ResetRule(enum.Enum):
 
 # the settings each rule was tuned with on configs/paper.toml (tick 1 and tick 4)
 DEFAULTS = {
-    ResetRule.FLAT: {"counters": (1, 5, 9, 9), "delta_mult": 5.0},
-    ResetRule.DECLINE: {"counters": (1, 5, 7, 9), "delta_mult": 3.0},
+    ResetRule.FLAT: {"counters": (1, 5, 9, 9), "delta_mult": 5.0, "pickup_mult": 0.0},
+    ResetRule.DECLINE: {"counters": (1, 5, 7, 9), "delta_mult": 3.0, "pickup_mult": 1.5},
 }
 
 
@@ -57,19 +64,21 @@ def rule_for_tick(tick: int) -> ResetRule:
     return ResetRule.FLAT if tick == 1 else ResetRule.DECLINE
 
 
-def noise_delta_pu(plant: Plant, mult: float, episodes: int = 200, seed: int = 5) -> np.ndarray:
-    """(R,) ``mult`` times the 99.9th percentile of |i(n) - i(n-1)| (pu) in normal operation."""
+def _normal_currents(plant: Plant, episodes: int, seed: int) -> np.ndarray:
+    """(T, B, R, 3) phase current magnitudes (pu) of ``episodes`` no-fault episodes, 64 samples."""
     rng = np.random.default_rng(seed)
     sim = FeederSim(plant, 64, rng)
     sim.reset(plant.sampler.sample(rng, episodes, cls=EvalClass.NO_FAULT))
-    steps, prev = [], None
+    mags = []
     for _ in range(64):
         sim.step()
-        mag = sim.mag[:, :, :3].copy()                    # (B, R, 3) phase current magnitudes (pu)
-        if prev is not None:
-            steps.append(np.abs(mag - prev))
-        prev = mag
-    d = np.stack(steps)                                   # (T, B, R, 3)
+        mags.append(sim.mag[:, :, :3].copy())             # (B, R, 3)
+    return np.stack(mags)
+
+
+def noise_delta_pu(plant: Plant, mult: float, episodes: int = 200, seed: int = 5) -> np.ndarray:
+    """(R,) ``mult`` times the 99.9th percentile of |i(n) - i(n-1)| (pu) in normal operation."""
+    d = np.abs(np.diff(_normal_currents(plant, episodes, seed), axis=0))   # (T - 1, B, R, 3)
     out = np.empty(len(plant.section.names))
     for r in range(len(out)):
         v = d[:, :, r][d[:, :, r] > 0]                    # absent phases are exactly 0
@@ -77,10 +86,16 @@ def noise_delta_pu(plant: Plant, mult: float, episodes: int = 200, seed: int = 5
     return mult * out
 
 
+def normal_peak_pu(plant: Plant, episodes: int = 200, seed: int = 5) -> np.ndarray:
+    """(R,) the largest phase current magnitude (pu) of each relay in normal operation (the no-fault
+    episodes span the scenario's load range)."""
+    return _normal_currents(plant, episodes, seed)[16:].max(axis=(0, 1, 3))   # past the DFT's first cycle
+
+
 def graded_policy(height: int, delta_pu: float, counters: tuple[int, ...], rule: ResetRule, *,
                   stop_samples: int = 2, rel: float = 0.9, history: int = 4,
-                  counter_max: int = 9) -> Callable:
-    """obs (B, 6 history + 2) float32 -> actions (B,) of one relay."""
+                  counter_max: int = 9, pickup_pu: float | None = None) -> Callable:
+    """obs (B, 6 history + 2) float32 -> actions (B,) of one relay (``pickup_pu``: None, no pickup)."""
     if history < 2:
         raise ValueError(f"history must be >= 2 for a rise to be seen, got {history}")
     if not 1 <= stop_samples <= history - 1:
@@ -104,6 +119,10 @@ def graded_policy(height: int, delta_pu: float, counters: tuple[int, ...], rule:
             cleared = (m[:, -1] < rel * m[:, 0] - delta_pu) & (m[:, -1] < m[:, -2])
         else:
             raise ValueError(f"unknown reset rule {rule!r}")
+        if pickup_pu is not None:
+            above = i[:, -1].max(axis=1) > pickup_pu
+            start = start & above
+            cleared = cleared | ~above
         idle = obs[:, n_mag + 1] == 0
         a = np.zeros(len(obs), dtype=np.int64)
         a[idle & start] = k
@@ -114,27 +133,33 @@ def graded_policy(height: int, delta_pu: float, counters: tuple[int, ...], rule:
 
 
 def graded_settings(plant: Plant, rule: ResetRule | None = None, delta_mult: float | None = None,
-                    counters: tuple[int, ...] | None = None) -> tuple[ResetRule, float, tuple[int, ...]]:
+                    counters: tuple[int, ...] | None = None, pickup_mult: float | None = None
+                    ) -> tuple[ResetRule, float, tuple[int, ...], float]:
     """The settings left None filled in: the rule by the plant's tick (``rule_for_tick``), then
-    ``DEFAULTS[rule]``."""
+    ``DEFAULTS[rule]`` (``pickup_mult`` 0: no pickup)."""
     rule = rule_for_tick(plant.agent.tick) if rule is None else rule
     counters = DEFAULTS[rule]["counters"] if counters is None else tuple(counters)
     delta_mult = DEFAULTS[rule]["delta_mult"] if delta_mult is None else delta_mult
-    return rule, delta_mult, counters
+    pickup_mult = DEFAULTS[rule]["pickup_mult"] if pickup_mult is None else pickup_mult
+    return rule, delta_mult, counters, pickup_mult
 
 
 def graded_policies(plant: Plant, rule: ResetRule | None = None, delta_mult: float | None = None,
                     counters: tuple[int, ...] | None = None, stop_samples: int = 2,
-                    rel: float = 0.9) -> dict[str, Callable]:
-    """Every relay's graded policy, for ``trainer.evaluate.CallableBank`` (None: ``graded_settings``)."""
-    rule, delta_mult, counters = graded_settings(plant, rule, delta_mult, counters)
+                    rel: float = 0.9, pickup_mult: float | None = None) -> dict[str, Callable]:
+    """Every relay's graded policy, for ``trainer.evaluate.CallableBank`` (unset: ``graded_settings``)."""
+    rule, delta_mult, counters, pickup_mult = graded_settings(plant, rule, delta_mult, counters, pickup_mult)
     agent = plant.agent
     if any(not 1 <= c <= agent.counter_max for c in counters):
         raise ValueError(f"counters must be 1..{agent.counter_max}, got {counters}")
+    if not pickup_mult >= 0:
+        raise ValueError(f"pickup_mult must be >= 0 (0: no pickup), got {pickup_mult}")
     delta = noise_delta_pu(plant, delta_mult)
+    pickup = pickup_mult * normal_peak_pu(plant) if pickup_mult else None
     return {r: graded_policy(plant.section.relays[r].height, float(delta[i]), counters, rule,
                              stop_samples=stop_samples, rel=rel, history=agent.history,
-                             counter_max=agent.counter_max)
+                             counter_max=agent.counter_max,
+                             pickup_pu=None if pickup is None else float(pickup[i]))
             for i, r in enumerate(plant.section.names)}
 
 
@@ -153,17 +178,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--counters", default=None, help="counter value by tree height, e.g. 1,5,7,9")
     ap.add_argument("--stop-samples", type=int, default=2, help="flat rule: samples without a rise")
     ap.add_argument("--rel", type=float, default=0.9, help="decline rule: fraction of the earlier current")
+    ap.add_argument("--pickup-mult", type=float, default=None,
+                    help="pickup over the normal-operation peak current (0: none; default: the rule's DEFAULTS)")
     args = ap.parse_args(argv)
     config = load_config(args.config)
     plant = build_plant_or_fail(config)
     names = plant.section.names
-    rule, delta_mult, counters = graded_settings(
+    rule, delta_mult, counters, pickup_mult = graded_settings(
         plant, ResetRule(args.reset) if args.reset else None, args.delta_mult,
-        tuple(int(v) for v in args.counters.split(",")) if args.counters else None)
-    bank = CallableBank(plant, graded_policies(plant, rule, delta_mult, counters, args.stop_samples, args.rel))
+        tuple(int(v) for v in args.counters.split(",")) if args.counters else None, args.pickup_mult)
+    bank = CallableBank(plant, graded_policies(plant, rule, delta_mult, counters, args.stop_samples, args.rel,
+                                               pickup_mult))
     out = {"config": args.config, "config_sha256": config.sha256, "episodes_per_class": args.episodes,
            "tick": plant.agent.tick, "reset": rule.value, "counters": counters, "delta_mult": delta_mult,
-           "stop_samples": args.stop_samples, "rel": args.rel, "classes": {}}
+           "stop_samples": args.stop_samples, "rel": args.rel, "pickup_mult": pickup_mult, "classes": {}}
     for c, (cname, cls) in enumerate(CLASSES.items()):
         seed = 777 + c
         scen, who = class_scenarios(plant, cls, args.episodes, seed)
