@@ -7,7 +7,7 @@ keep learning too, while ``freeze_trained = true`` (the prose, our default) free
 yet trained take the null action 0 (countdown of an idle counter: they never trip). With
 ``untrained = "graded"`` (beyond the paper) they act by the hand-written graded policy instead
 (trainer/graded.py), so a learner meets upstream relays that clear faults: the dead line after an
-upstream breaker opens, which null-action upstream relays never show it.
+upstream breaker opens, which idle upstream relays never show.
 
 Relays of earlier stages that keep learning explore at ``eps_end``; the stage's learners follow the
 exploration schedule.
