@@ -93,9 +93,9 @@ def test_graded_pickup_gates_arming_and_drops_out():
 
 
 def test_graded_pickup_sits_above_normal_operation(quick_plant):
-    from trainer.graded import graded_settings, normal_peak_pu
+    from trainer.graded import graded_settings, normal_currents_pu, normal_peak_pu
 
-    peak = normal_peak_pu(quick_plant)
+    peak = normal_peak_pu(normal_currents_pu(quick_plant), quick_plant.samples_per_cycle)
     assert peak.shape == (5,) and (peak > 0.1).all() and (peak < 10).all()   # load currents, in pu
     assert graded_settings(quick_plant, ResetRule.DECLINE)[3] == 1.5
     assert graded_settings(quick_plant, ResetRule.FLAT)[3] == 0.0

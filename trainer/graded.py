@@ -64,7 +64,7 @@ def rule_for_tick(tick: int) -> ResetRule:
     return ResetRule.FLAT if tick == 1 else ResetRule.DECLINE
 
 
-def _normal_currents(plant: Plant, episodes: int, seed: int) -> np.ndarray:
+def normal_currents_pu(plant: Plant, episodes: int = 200, seed: int = 5) -> np.ndarray:
     """(T, B, R, 3) phase current magnitudes (pu) of ``episodes`` no-fault episodes, 64 samples."""
     rng = np.random.default_rng(seed)
     sim = FeederSim(plant, 64, rng)
@@ -76,20 +76,21 @@ def _normal_currents(plant: Plant, episodes: int, seed: int) -> np.ndarray:
     return np.stack(mags)
 
 
-def noise_delta_pu(plant: Plant, mult: float, episodes: int = 200, seed: int = 5) -> np.ndarray:
-    """(R,) ``mult`` times the 99.9th percentile of |i(n) - i(n-1)| (pu) in normal operation."""
-    d = np.abs(np.diff(_normal_currents(plant, episodes, seed), axis=0))   # (T - 1, B, R, 3)
-    out = np.empty(len(plant.section.names))
+def noise_delta_pu(currents: np.ndarray, mult: float) -> np.ndarray:
+    """(R,) ``mult`` times the 99.9th percentile of |i(n) - i(n-1)| (pu) over ``normal_currents_pu``."""
+    d = np.abs(np.diff(currents, axis=0))                 # (T - 1, B, R, 3)
+    out = np.empty(currents.shape[2])
     for r in range(len(out)):
         v = d[:, :, r][d[:, :, r] > 0]                    # absent phases are exactly 0
         out[r] = np.percentile(v, 99.9) if len(v) else 0.0
     return mult * out
 
 
-def normal_peak_pu(plant: Plant, episodes: int = 200, seed: int = 5) -> np.ndarray:
-    """(R,) the largest phase current magnitude (pu) of each relay in normal operation (the no-fault
-    episodes span the scenario's load range)."""
-    return _normal_currents(plant, episodes, seed)[16:].max(axis=(0, 1, 3))   # past the DFT's first cycle
+def normal_peak_pu(currents: np.ndarray, skip: int) -> np.ndarray:
+    """(R,) the largest phase current magnitude (pu) of each relay over ``normal_currents_pu`` (the
+    no-fault episodes span the scenario's load range), past the first ``skip`` samples (the DFT's
+    first cycle)."""
+    return currents[skip:].max(axis=(0, 1, 3))
 
 
 def graded_policy(height: int, delta_pu: float, counters: tuple[int, ...], rule: ResetRule, *,
@@ -154,8 +155,9 @@ def graded_policies(plant: Plant, rule: ResetRule | None = None, delta_mult: flo
         raise ValueError(f"counters must be 1..{agent.counter_max}, got {counters}")
     if not pickup_mult >= 0:
         raise ValueError(f"pickup_mult must be >= 0 (0: no pickup), got {pickup_mult}")
-    delta = noise_delta_pu(plant, delta_mult)
-    pickup = pickup_mult * normal_peak_pu(plant) if pickup_mult else None
+    currents = normal_currents_pu(plant)
+    delta = noise_delta_pu(currents, delta_mult)
+    pickup = pickup_mult * normal_peak_pu(currents, plant.samples_per_cycle) if pickup_mult else None
     return {r: graded_policy(plant.section.relays[r].height, float(delta[i]), counters, rule,
                              stop_samples=stop_samples, rel=rel, history=agent.history,
                              counter_max=agent.counter_max,
