@@ -173,7 +173,7 @@ def trained_policy():
     return (net, norm, cal, meta, agent) if ok else None
 
 
-def random_policy(seed: int, obs, normal, clip: float, floor):
+def random_policy(seed: int, obs, normal, clip: float, floor, levels: int = 0):
     """A QNetwork with seeded random initialisation and ObsNormalizer.fit_normal on the streams."""
     import torch
 
@@ -181,7 +181,7 @@ def random_policy(seed: int, obs, normal, clip: float, floor):
 
     torch.manual_seed(seed)
     net = QNetwork(26, 11, (128, 64)).eval()
-    return net, ObsNormalizer.fit_normal(obs, normal, 24, floor, clip)
+    return net, ObsNormalizer.fit_normal(obs, normal, 24, floor, clip, levels)
 
 
 # ------------------------------------------------------------------------------------------ C build
@@ -430,7 +430,7 @@ def run(quick: bool = False, config=None, seed=None) -> dict:
     raw, normal = stream_observations(k_ch, spc, prefill, codes, np.ones(codes.shape[:2], bool), fault_step,
                                       rng)
     if trained is None:
-        net, normalizer = random_policy(seed, raw, normal, agent.obs_clip, agent.std_floors())
+        net, normalizer = random_policy(seed, raw, normal, agent.obs_clip, agent.std_floors(), agent.input_levels)
     t0 = time.perf_counter()
     previous = logging.root.manager.disable
     logging.disable(logging.WARNING)  # onnxruntime's quantizer suggests pre-processing on the root logger
@@ -440,7 +440,7 @@ def run(quick: bool = False, config=None, seed=None) -> dict:
         logging.disable(previous)
     export_s = time.perf_counter() - t0
     qdq = arts[f"policy_{RELAY}.int8.onnx"]
-    mean, inv_std, clip = normalizer_params(normalizer)
+    mean, inv_std, clip, _step = normalizer_params(normalizer)
     fields = tables_fields(qdq_to_params(qdq), mean, inv_std, k_ch, spc, agent.tick, obs_clip=clip)
     tables = rfw.Tables.from_arrays({k: v for k, v in fields.items() if k != "checksum"})
     if int(tables["checksum"]) != int(fields["checksum"]):

@@ -1,7 +1,8 @@
 """One relay's export: float ONNX, QDQ int8 ONNX, C tables and a parity summary (all as bytes).
 
 The network input is normalized and clipped (docs/relay_agent.md section 3a) before calibration,
-quantization and parity; the clip goes into the tables' ``obs_clip``.
+quantization and parity; the clip goes into the tables' ``obs_clip``. A normalizer with an input grid
+(``step`` > 0) fixes the input QuantizeLinear at scale ``step``, zero point 0, instead of calibrating it.
 
 `export_policy` returns {"policy_<r>.onnx", "policy_<r>.int8.onnx", "rfw_tables_<r>.h",
 "rfw_tables_<r>.c", "summary_<r>.json"}; `build_export_manifest` turns several relays' outputs into
@@ -11,6 +12,7 @@ the one manifest.json. Nothing here writes files (the CLI does, with export.comm
 from __future__ import annotations
 
 import json
+from typing import NamedTuple
 
 import numpy as np
 
@@ -22,24 +24,33 @@ from export.quantize import QuantParams, qdq_to_params, quantize_int8
 from export.reference import greedy_actions, normalize_obs, reference_q, same_operation
 
 
-def normalizer_params(normalizer) -> tuple[np.ndarray, np.ndarray, float]:
-    """(mean, inv_std, clip): float32 (26,) arrays and the clip (a float > 0, inf = no clip) of the
-    network input (docs/relay_agent.md section 3a), from an ObsNormalizer-like object (``.mean``,
-    ``.inv_std``, ``.clip`` if it has one), a dict (``"mean"``, ``"inv_std"``, optional ``"clip"``) or a
-    ``(mean, inv_std)`` / ``(mean, inv_std, clip)`` tuple. Without a clip: inf."""
-    clip = np.inf
+class InputNorm(NamedTuple):
+    """The network input's parameters (docs/relay_agent.md section 3a): float32 (26,) ``mean`` and
+    ``inv_std``, the ``clip`` (> 0, inf = no clip) and the int8 input grid's ``step`` (0: no grid)."""
+
+    mean: np.ndarray
+    inv_std: np.ndarray
+    clip: float
+    step: float
+
+
+def normalizer_params(normalizer) -> InputNorm:
+    """The ``InputNorm`` of an ObsNormalizer-like object (``.mean``, ``.inv_std``, ``.clip`` and
+    ``.step`` if it has them), a dict (``"mean"``, ``"inv_std"``, optional ``"clip"``, ``"step"``) or a
+    ``(mean, inv_std[, clip[, step]])`` tuple. Without a clip: inf; without a step: 0."""
+    clip, step = np.inf, 0.0
     if isinstance(normalizer, dict):
         mean, inv_std = normalizer["mean"], normalizer["inv_std"]
-        clip = normalizer.get("clip", np.inf)
+        clip, step = normalizer.get("clip", np.inf), normalizer.get("step", 0.0)
     elif isinstance(normalizer, tuple | list):
-        if len(normalizer) not in (2, 3):
-            raise ExportError(f"normalizer tuple must be (mean, inv_std[, clip]), got {len(normalizer)} items")
+        if len(normalizer) not in (2, 3, 4):
+            raise ExportError(f"normalizer tuple must be (mean, inv_std[, clip[, step]]), got {len(normalizer)} items")
         mean, inv_std = normalizer[0], normalizer[1]
-        if len(normalizer) == 3:
-            clip = normalizer[2]
+        clip = normalizer[2] if len(normalizer) > 2 else clip
+        step = normalizer[3] if len(normalizer) > 3 else step
     else:
         mean, inv_std = normalizer.mean, normalizer.inv_std
-        clip = getattr(normalizer, "clip", np.inf)
+        clip, step = getattr(normalizer, "clip", np.inf), getattr(normalizer, "step", 0.0)
     conv = [
         np.asarray(v.detach().cpu().numpy() if hasattr(v, "detach") else v, np.float32).reshape(-1)
         for v in (mean, inv_std)
@@ -47,16 +58,19 @@ def normalizer_params(normalizer) -> tuple[np.ndarray, np.ndarray, float]:
     for name, v in zip(("mean", "inv_std"), conv, strict=True):
         if v.shape != (N_OBS,) or not np.isfinite(v).all():
             raise ExportError(f"normalizer {name} must be {N_OBS} finite values, got shape {v.shape}")
-    if hasattr(clip, "detach"):
-        clip = clip.detach().cpu().numpy()
+    clip, step = (v.detach().cpu().numpy() if hasattr(v, "detach") else v for v in (clip, step))
     table_clip(clip)  # > 0, not NaN (ExportError otherwise)
-    return conv[0], conv[1], float(np.float32(clip))
+    if isinstance(step, bool | str | bytes) or np.ndim(step) != 0 or not (np.isfinite(step) and step >= 0):
+        raise ExportError(f"normalizer step must be a finite number >= 0 (0: no grid), got {step!r}")
+    if step > 0 and not np.isfinite(np.float32(clip)):
+        raise ExportError("normalizer step > 0 (the int8 input grid) needs a finite clip")
+    return InputNorm(conv[0], conv[1], float(np.float32(clip)), float(np.float32(step)))
 
 
 def normalizer_arrays(normalizer) -> tuple[np.ndarray, np.ndarray]:
-    """(mean, inv_std) float32 (26,) (see ``normalizer_params``, which also gives the clip)."""
-    mean, inv_std, _clip = normalizer_params(normalizer)
-    return mean, inv_std
+    """(mean, inv_std) float32 (26,) (see ``normalizer_params``, which also gives the clip and step)."""
+    p = normalizer_params(normalizer)
+    return p.mean, p.inv_std
 
 
 def float_q(net, xn: np.ndarray) -> np.ndarray:
@@ -132,13 +146,16 @@ def export_policy(
     raw = np.asarray(calibration_obs_raw, dtype=np.float32)
     if raw.ndim != 2 or raw.shape[1] != N_OBS or len(raw) == 0:
         raise ExportError(f"calibration observations must be (n, {N_OBS}), got {raw.shape}")
-    mean, inv_std, clip = normalizer_params(normalizer)
-    xn = normalize_obs(raw, mean, inv_std, clip)
+    mean, inv_std, clip, step = normalizer_params(normalizer)
+    xn = normalize_obs(raw, mean, inv_std, clip, step)
     float_onnx = export_float_onnx(net, n_obs=N_OBS)
     check_onnx(float_onnx)
-    qdq = quantize_int8(float_onnx, xn)
+    qdq = quantize_int8(float_onnx, xn, in_scale=step if step > 0 else None)
     check_onnx(qdq)
     params = qdq_to_params(qdq)
+    if step > 0 and (params.in_scale != np.float32(step) or params.in_zp != 0):
+        raise ExportError(f"QDQ model: input scale {params.in_scale} zero point {params.in_zp}, not the "
+                          f"trained input grid (step {step}, zero point 0)")
     versions = tool_versions()
     prov = f"{provenance}; " + ", ".join(f"{k} {v}" for k, v in sorted(versions.items()))
     header, source = generate_tables_c(
@@ -146,7 +163,7 @@ def export_policy(
     )
     fields = tables_fields(params, mean, inv_std, k_ch, samples_per_cycle, tick, obs_clip=clip)
     p_raw = raw if parity_obs_raw is None else np.asarray(parity_obs_raw, dtype=np.float32)
-    px = xn if parity_obs_raw is None else normalize_obs(p_raw, mean, inv_std, clip)
+    px = xn if parity_obs_raw is None else normalize_obs(p_raw, mean, inv_std, clip, step)
     summary = {
         "relay": relay,
         "provenance": provenance,
@@ -157,6 +174,7 @@ def export_policy(
             "mean": [float(v) for v in mean],
             "inv_std": [float(v) for v in inv_std],
             "clip": float(fields["obs_clip"]),
+            "step": step,  # the trained input grid (0: none); then in_scale = step, in_zp = 0
         },
         "quantization": {
             "in_scale": float(params.in_scale),

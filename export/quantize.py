@@ -102,9 +102,11 @@ class _ObsReader:
         self._i = 0
 
 
-def quantize_int8(float_onnx: bytes, calib_xn: np.ndarray) -> bytes:
+def quantize_int8(float_onnx: bytes, calib_xn: np.ndarray, in_scale: float | None = None) -> bytes:
     """QDQ int8 model (bytes) of a float policy model, calibrated on normalized observations, with the
-    last layer's output left in float (``strip_output_qdq``)."""
+    last layer's output left in float (``strip_output_qdq``). ``in_scale`` given: the input
+    QuantizeLinear is fixed at that scale with zero point 0 (the trained input grid, ORT's
+    ``TensorQuantOverrides``) instead of calibrated; None: MinMax-calibrated like every activation."""
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
     xn = np.ascontiguousarray(calib_xn, dtype=np.float32)
@@ -112,6 +114,11 @@ def quantize_int8(float_onnx: bytes, calib_xn: np.ndarray) -> bytes:
         raise ExportError(f"calibration observations must be a non-empty (n, n_obs) array, got {xn.shape}")
     if not np.isfinite(xn).all():
         raise ExportError("calibration observations contain NaN or Inf")
+    overrides = {}
+    if in_scale is not None:
+        if not (np.isfinite(in_scale) and in_scale > 0):
+            raise ExportError(f"input scale must be a finite number > 0, got {in_scale!r}")
+        overrides = {INPUT_NAME: [{"scale": np.array(in_scale, np.float32), "zero_point": np.array(0, np.int8)}]}
     model = load_onnx(float_onnx)
     with tempfile.TemporaryDirectory(prefix="nestrelay_q_") as d:
         src, dst = os.path.join(d, "float.onnx"), os.path.join(d, "int8.onnx")
@@ -135,6 +142,7 @@ def quantize_int8(float_onnx: bytes, calib_xn: np.ndarray) -> bytes:
                     "WeightSymmetric": True,
                     "ActivationSymmetric": False,
                     "QuantizeBias": True,
+                    "TensorQuantOverrides": overrides,
                 },
             )
         except Exception as e:

@@ -24,13 +24,17 @@ from export.common import N_ACT
 from export.quantize import QuantParams
 
 
-def normalize_obs(obs: np.ndarray, mean: np.ndarray, inv_std: np.ndarray, clip=np.inf) -> np.ndarray:
+def normalize_obs(obs: np.ndarray, mean: np.ndarray, inv_std: np.ndarray, clip=np.inf, step=0.0) -> np.ndarray:
     """xn = (obs - mean) * inv_std in float32 (subtract, then multiply), then clipped to [-clip, clip]
-    in float32 (clip = inf: no clip), as the firmware does."""
+    in float32 (clip = inf: no clip), as the firmware does; with ``step`` > 0 then put on the input grid
+    ``rint(xn / step) * step`` (float32), the float network's input (trainer.networks.ObsNormalizer).
+    The firmware does not grid: its QuantizeLinear at scale ``step``, zero point 0, gives the same codes."""
     obs = np.asarray(obs, dtype=np.float32)
     xn = ((obs - np.asarray(mean, np.float32)) * np.asarray(inv_std, np.float32)).astype(np.float32)
     c = np.float32(clip)
-    return np.minimum(np.maximum(xn, -c), c).astype(np.float32)
+    xn = np.minimum(np.maximum(xn, -c), c).astype(np.float32)
+    s = np.float32(step)
+    return (np.rint(xn / s) * s).astype(np.float32) if s > 0 else xn
 
 
 def quantize_input(xn: np.ndarray, params: QuantParams) -> np.ndarray:

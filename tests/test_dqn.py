@@ -127,6 +127,10 @@ def test_checkpoint_round_trip(tmp_path):
     x = torch.from_numpy(nz.apply(np.random.default_rng(0).normal(size=(7, 26))))
     with torch.no_grad():
         assert torch.equal(net(x), net2(x))
+    assert nz2.step == 0.0
+    # the input grid round-trips
+    save_checkpoint(tmp_path / "grid" / "R5", net, ObsNormalizer(nz.mean, nz.inv_std, 24.0, 24.0 / 127), {})
+    assert load_checkpoint(tmp_path / "grid" / "R5")[1].step == np.float32(24.0 / 127)
     # no clip (inf) round-trips too
     save_checkpoint(tmp_path / "inf" / "R5", net, ObsNormalizer.identity(26), {})
     assert load_checkpoint(tmp_path / "inf" / "R5")[1].clip == np.inf
@@ -140,13 +144,41 @@ def test_checkpoint_without_clip_loads_unclipped(tmp_path):
     stem = tmp_path / "old"
     pt, js = save_checkpoint(stem, QNetwork(), ObsNormalizer(np.zeros(26), np.full(26, 2.0), 5.0), {"a": 1})
     state = torch.load(pt, weights_only=True)
-    del state["normalizer.clip"]
+    del state["normalizer.clip"], state["normalizer.step"]
     torch.save(state, pt)
     doc = json.loads(js.read_text())
     doc["sha256"] = hashlib.sha256(pt.read_bytes()).hexdigest()
     js.write_text(json.dumps(doc))
     _, nz, meta = load_checkpoint(stem)
-    assert nz.clip == np.inf and meta == {"a": 1} and np.all(nz.inv_std == 2.0)
+    assert nz.clip == np.inf and nz.step == 0 and meta == {"a": 1} and np.all(nz.inv_std == 2.0)
+
+
+def test_normalizer_input_grid():
+    """docs/relay_agent.md section 3a: with step > 0, xn = rint(clip(xn) / step) * step in float32
+    (round half to even), the int8 input codes k = -127..127 at step = clip / 127."""
+    from trainer.networks import input_step
+
+    step = input_step(24.0, 127)
+    assert step == np.float32(24.0 / 127) and input_step(24.0, 0) == 0
+    nz = ObsNormalizer(np.zeros(26), np.ones(26), 24.0, step)
+    x = np.random.default_rng(1).normal(scale=10, size=(500, 26)).astype(np.float32)
+    x[0, :4] = [100.0, -100.0, 0.5 * step, -0.5 * step]  # beyond the clip; exact half-way points
+    y = nz.apply(x)
+    k = np.rint(np.clip(x, -24, 24) / step)
+    assert y.dtype == np.float32 and np.array_equal(y, (k * step).astype(np.float32))
+    assert np.array_equal(k[0, :4], [127, -127, 0, 0])  # ties to even
+    assert np.abs(y - np.clip(x, -24, 24)).max() <= step / 2 * (1 + 1e-6)
+    assert np.array_equal(ObsNormalizer(np.zeros(26), np.ones(26), 24.0).apply(x), np.clip(x, -24, 24))
+    for bad in (-0.1, np.nan, np.inf, "a"):
+        with pytest.raises(ValueError, match="step"):
+            ObsNormalizer(np.zeros(26), np.ones(26), 24.0, bad)
+    with pytest.raises(ValueError, match="finite clip"):
+        ObsNormalizer(np.zeros(26), np.ones(26), np.inf, 0.1)
+    for bad in (-1, 128, 2.5, True):
+        with pytest.raises(ValueError, match="levels"):
+            input_step(24.0, bad)
+    fitted = ObsNormalizer.fit_normal(x, np.ones(500, bool), 24, 0.05, 24.0, levels=127)
+    assert fitted.step == step
 
 
 def test_checkpoint_corruption_refused(tmp_path):

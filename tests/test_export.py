@@ -514,9 +514,43 @@ def test_normalizer_params_carry_the_clip(setup):
     assert normalizer_params([m, s])[2] == np.inf
     got = normalizer_arrays(Like())
     assert len(got) == 2 and np.array_equal(got[0], m) and np.array_equal(got[1], s)
-    for bad in ((m, s, 0.0), (m, s, np.nan), (m, s, -1.0), (m,), {"mean": m, "inv_std": s, "clip": "x"}):
+    assert normalizer_params(Like()).step == 0.0 and normalizer_params((m, s, 2.0, 0.25)).step == 0.25
+    assert normalizer_params({"mean": m, "inv_std": s, "clip": 7.0, "step": np.float32(0.5)}).step == 0.5
+    for bad in ((m, s, 0.0), (m, s, np.nan), (m, s, -1.0), (m,), {"mean": m, "inv_std": s, "clip": "x"},
+                (m, s, 2.0, -0.1), (m, s, 2.0, np.nan), (m, s, np.inf, 0.1), (m, s, 2.0, 0.1, 0)):
         with pytest.raises(ExportError):
             normalizer_params(bad)
+
+
+def test_input_grid_fixes_the_input_quantization(setup):
+    """A normalizer with the int8 input grid (step = clip / 127): the export fixes the input
+    QuantizeLinear at scale step, zero point 0, and the float network's input is then exactly the
+    dequantized int8 input, on every observation; the C firmware (no grid of its own) gives the same
+    Q-values as the reference and ORT fed the gridded input."""
+    from trainer.networks import ObsNormalizer, input_step
+
+    step = input_step(CLIP, 127)
+    assert step == np.float32(6.0 / 127)
+    norm = ObsNormalizer(setup["mean"], setup["inv_std"], CLIP, step)
+    raw = setup["raw"]
+    arts = export_policy("R5", setup["net"], norm, raw[:6000], K_CH, 16, 1, "test", parity_obs_raw=raw)
+    qdq = arts["policy_R5.int8.onnx"]
+    params = qdq_to_params(qdq)
+    assert params.in_scale == step and params.in_zp == 0
+    summary = json.loads(arts["summary_R5.json"])
+    assert summary["normalization"]["step"] == float(step)
+    xn_grid = norm.apply(raw)
+    np.testing.assert_array_equal(xn_grid, normalize_obs(raw, setup["mean"], setup["inv_std"], CLIP, step))
+    x_q = quantize_input(normalize_obs(raw, setup["mean"], setup["inv_std"], CLIP), params)  # the firmware's
+    assert x_q.min() >= -127 and x_q.max() <= 127 and (np.abs(x_q) == 127).any()
+    np.testing.assert_array_equal(quantize_input(xn_grid, params), x_q)
+    np.testing.assert_array_equal(xn_grid, x_q.astype(np.float32) * step)  # equal values (-0 == 0)
+    q_ref = reference_q(xn_grid, params)
+    np.testing.assert_array_equal(q_ref.view(np.uint32), run_onnx(qdq, xn_grid).view(np.uint32))
+    rfw = pytest.importorskip("firmware.rfw")
+    f = tables_fields(params, setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP)
+    q_c, _ = rfw.policy(rfw.Tables.from_arrays({k: v for k, v in f.items() if k != "checksum"}), raw)
+    np.testing.assert_array_equal(q_c.view(np.uint32), q_ref.view(np.uint32))
 
 
 @pytest.mark.parametrize("clip", [CLIP, np.inf])

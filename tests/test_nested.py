@@ -149,3 +149,32 @@ def test_untrained_relays_act_by_the_graded_policy(quick_plant):
         res = train_nested(quick_plant, dqn, ncfg, seed=2, progress=False, only=["R5"])
         sizes[how] = res.agents["R5"].n_transitions
     assert sizes["null"] != sizes["graded"]
+
+
+def test_through_fault_floor_keeps_the_through_fault_below_the_clip(quick_plant):
+    """docs/relay_agent.md section 3a: with through_fault_clip_frac the current floor of a relay with
+    downstream relays rises so its largest through-fault current (local faults in the zones below it)
+    sits at that fraction of the clip; leaves keep norm_std_floor_i_pu."""
+    import dataclasses
+
+    import numpy as np
+
+    from trainer.nested import fit_normalizer, through_fault_peak_pu
+    from trainer.networks import input_step
+
+    names = quick_plant.section.names
+    peak = {r: through_fault_peak_pu(quick_plant, np.random.default_rng(0), 16, names.index(r)) for r in names}
+    assert peak["R1"] == peak["R5"] == 0.0  # leaves
+    # R4 sees R5's faults, R2 those of R1, R4 and R5; the feeder's fault levels: tens of pu
+    assert peak["R4"] > peak["R2"] > peak["R3"] > 10.0
+    agent = dataclasses.replace(quick_plant.agent, through_fault_clip_frac=0.9)
+    assert agent.current_floor_pu(0.0) == agent.norm_std_floor_i_pu
+    assert agent.current_floor_pu(peak["R4"]) == pytest.approx(peak["R4"] / (0.9 * agent.obs_clip))
+    assert dataclasses.replace(agent, through_fault_clip_frac=0.0).current_floor_pu(peak["R4"]) == 1.0
+    plant = dataclasses.replace(quick_plant, agent=agent)
+    r4 = names.index("R4")
+    norm = fit_normalizer(plant, np.random.default_rng(3), 16, r4)
+    floor = through_fault_peak_pu(plant, np.random.default_rng(3), 16, r4) / (0.9 * agent.obs_clip)
+    i_std = 1.0 / norm.inv_std[[0, 1, 2]]
+    assert np.allclose(i_std, floor, rtol=1e-6)  # the floor binds: normal-operation spread is far below
+    assert norm.step == input_step(agent.obs_clip, agent.input_levels)  # and the configured input grid

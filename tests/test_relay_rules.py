@@ -380,8 +380,9 @@ def test_configs_match_paper_toml():
     cfg = tomllib.loads((ROOT / "configs" / "paper.toml").read_text())
     # Table III, plus the beyond-the-paper arm cost the preset sets (the default 0 is the paper)
     assert RewardConfig.from_mapping(cfg["reward"]) == RewardConfig(arm_cost=cfg["reward"]["arm_cost"])
-    # Table I/II, plus the counter unit the preset sets (the default tick 1 is the paper's)
-    assert AgentConfig.from_mapping(cfg["agent"]) == AgentConfig(tick=cfg["agent"]["tick"])
+    # Table I/II, plus the counter unit and input grid the preset sets (the defaults are the paper's)
+    assert AgentConfig.from_mapping(cfg["agent"]) == AgentConfig(tick=cfg["agent"]["tick"],
+                                                                 input_levels=cfg["agent"]["input_levels"])
     a = AgentConfig()
     assert a.n_obs == 26 and a.n_actions == 11 and a.op_steps(16) == 0
     assert AgentConfig(breaker_op_cycles=3.0).op_steps(16) == 48
@@ -403,6 +404,11 @@ def test_configs_match_paper_toml():
     ({"obs_clip": True}, "obs_clip"), ({"obs_clip": "24"}, "obs_clip"),
     ({"norm_std_floor_i_pu": 0.0}, "norm_std_floor_i_pu"), ({"norm_std_floor_v_pu": -0.05}, "norm_std_floor_v_pu"),
     ({"norm_std_floor_i_pu": float("inf")}, "norm_std_floor_i_pu"),
+    ({"input_levels": 128}, "input_levels"), ({"input_levels": -1}, "input_levels"),
+    ({"input_levels": 12.0}, "input_levels"), ({"input_levels": True}, "input_levels"),
+    ({"through_fault_clip_frac": -0.1}, "through_fault_clip_frac"),
+    ({"through_fault_clip_frac": 1.5}, "through_fault_clip_frac"),
+    ({"through_fault_clip_frac": "x"}, "through_fault_clip_frac"),
 ])
 def test_agent_config_validation(kw, key):
     with pytest.raises(ValueError, match=key):

@@ -183,11 +183,39 @@ class NestedResult:
     validation_history: dict[str, list]   # per relay: (candidate, episode, failure rate) of every check
 
 
+def through_fault_peak_pu(plant: Plant, rng: np.random.Generator, episodes: int, relay_index: int) -> float:
+    """The largest phase current (pu) relay ``relay_index`` measures in null-action episodes of
+    ``episodes`` local faults in each of its downstream relays' zones (children, grandchildren, ...;
+    the evaluation's fault distribution): the through-fault current it must see fall when the
+    downstream relay clears. 0 for a relay without children."""
+    section = plant.section
+    names = section.names
+    below, todo = [], list(section.relay(names[relay_index]).children)
+    while todo:
+        below.append(todo.pop())
+        todo.extend(section.relay(below[-1]).children)
+    if not below:
+        return 0.0
+    scen = Scenarios.concat([plant.sampler.sample(rng, episodes, cls=EvalClass.LOCAL_FAULT, relay=d)
+                             for d in sorted(below)])
+    sim = FeederSim(plant, plant.episode_steps, rng)
+    sim.reset(scen)
+    peak = 0.0
+    for _ in range(plant.episode_steps - 1):
+        sim.step()
+        peak = max(peak, float(sim.mag[:, relay_index, :3].max()))
+    return peak
+
+
 def fit_normalizer(plant: Plant, rng: np.random.Generator, episodes: int, relay_index: int) -> ObsNormalizer:
     """Normalization of one relay's observation from null-action episodes of the training mix: the
     mean and spread of normal operation (samples before any fault), the magnitudes' spread floored
-    at ``norm_std_floor_i_pu`` (currents) and ``norm_std_floor_v_pu`` (voltages), and a clip at
-    ``obs_clip`` (docs/relay_agent.md, network input)."""
+    at ``norm_std_floor_i_pu`` (currents; with ``through_fault_clip_frac`` raised to keep the relay's
+    through-fault current below the clip, ``through_fault_peak_pu`` on ``episodes`` faults per
+    downstream zone) and ``norm_std_floor_v_pu`` (voltages), and a clip at ``obs_clip``, on the grid
+    of ``input_levels`` (docs/relay_agent.md section 3a, network input)."""
+    agent = plant.agent
+    through = through_fault_peak_pu(plant, rng, episodes, relay_index) if agent.through_fault_clip_frac > 0 else 0.0
     sim = FeederSim(plant, plant.episode_steps, rng)
     scen = plant.sampler.sample(rng, episodes)
     obs = [sim.reset(scen)[:, relay_index]]
@@ -195,8 +223,8 @@ def fit_normalizer(plant: Plant, rng: np.random.Generator, episodes: int, relay_
     for _ in range(plant.episode_steps - 1):
         obs.append(sim.step().obs[:, relay_index])
         normal.append(~sim.faulted)
-    return ObsNormalizer.fit_normal(np.concatenate(obs), np.concatenate(normal), 6 * plant.agent.history,
-                                    plant.agent.std_floors(), plant.agent.obs_clip)
+    return ObsNormalizer.fit_normal(np.concatenate(obs), np.concatenate(normal), 6 * agent.history,
+                                    agent.std_floors(through), agent.obs_clip, agent.input_levels)
 
 
 def training_scenarios(plant: Plant, rng: np.random.Generator, n: int, learners: list[str],

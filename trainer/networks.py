@@ -48,15 +48,21 @@ class ObsNormalizer:
 
         xn = (obs - mean) * inv_std          # subtract, then multiply
         xn = min(max(xn, -clip), clip)
+        xn = rint(xn / step) * step           # only with step > 0: the int8 input grid
 
     ``mean``/``inv_std`` are float32 arrays of length n_obs, ``clip`` a float32 scalar > 0 (``inf``, the
-    default, is no clip). ``fit`` takes the mean and standard deviation over all samples in float64
-    and rounds them to float32; ``inv_std = float32(1 / std)`` where ``std > min_std`` and 1 elsewhere
-    (constant features such as absent channels pass through centred). ``fit_normal`` is the trainer's
-    fit: normal-operation rows only, floored magnitude spread, status features passed through.
+    default, is no clip), ``step`` a float32 scalar >= 0 (0, the default, is no grid; > 0 needs a finite
+    clip). With ``step = clip / levels`` (``input_step``) the network is trained on the grid the int8
+    firmware's input QuantizeLinear uses (scale ``step``, zero point 0): the float network's input is
+    exactly the dequantized int8 input (``rint`` is round half to even, as QuantizeLinear).
+
+    ``fit`` takes the mean and standard deviation over all samples in float64 and rounds them to
+    float32; ``inv_std = float32(1 / std)`` where ``std > min_std`` and 1 elsewhere (constant features
+    such as absent channels pass through centred). ``fit_normal`` is the trainer's fit:
+    normal-operation rows only, floored magnitude spread, status features passed through.
     """
 
-    def __init__(self, mean, inv_std, clip: float = float("inf")):
+    def __init__(self, mean, inv_std, clip: float = float("inf"), step: float = 0.0):
         self.mean = np.ascontiguousarray(mean, dtype=np.float32)
         self.inv_std = np.ascontiguousarray(inv_std, dtype=np.float32)
         if self.mean.ndim != 1 or self.mean.shape != self.inv_std.shape:
@@ -69,6 +75,12 @@ class ObsNormalizer:
             raise ValueError(f"normalizer clip must be a number > 0 (inf: no clip), got {clip!r}")
         with np.errstate(over="ignore"):  # float64 values above FLT_MAX round to inf (no clip)
             self.clip = np.float32(c)
+        st = np.asarray(step)
+        if st.shape != () or st.dtype.kind not in "iuf" or not (np.isfinite(st) and float(st) >= 0):
+            raise ValueError(f"normalizer step must be a finite number >= 0 (0: no grid), got {step!r}")
+        self.step = np.float32(st)
+        if self.step > 0 and not np.isfinite(self.clip):
+            raise ValueError("normalizer step > 0 (the int8 input grid) needs a finite clip")
 
     @classmethod
     def identity(cls, n_obs: int) -> ObsNormalizer:
@@ -85,14 +97,16 @@ class ObsNormalizer:
         return cls(mean.astype(np.float32), inv.astype(np.float32), clip)
 
     @classmethod
-    def fit_normal(cls, obs, normal_mask, n_magnitudes: int, std_floor, clip: float) -> ObsNormalizer:
+    def fit_normal(cls, obs, normal_mask, n_magnitudes: int, std_floor, clip: float,
+                   levels: int = 0) -> ObsNormalizer:
         """The network-input normalization of docs/relay_agent.md section 3a.
 
         ``obs`` (n, n_obs), ``normal_mask`` (n,) bool: the rows of normal operation (before any fault).
         Over those rows, in float64: ``mean`` and ``std`` per feature; for the first ``n_magnitudes``
         features ``std = max(std, std_floor)`` (``std_floor``: one number, or one per magnitude); the
         remaining features (breaker status, counter) get mean 0 and inv_std 1; ``inv_std = 1 / std``
-        (1 where ``std`` is 0); both rounded to float32.
+        (1 where ``std`` is 0); both rounded to float32. ``levels`` > 0: the input grid
+        ``step = input_step(clip, levels)``; 0: no grid.
         """
         x = np.asarray(obs, dtype=np.float64)
         m = np.asarray(normal_mask)
@@ -114,7 +128,7 @@ class ObsNormalizer:
         std[:k] = np.maximum(std[:k], floor)
         mean[k:], std[k:] = 0.0, 1.0
         inv = np.where(std > 0, 1.0 / np.where(std > 0, std, 1.0), 1.0)
-        return cls(mean.astype(np.float32), inv.astype(np.float32), clip)
+        return cls(mean.astype(np.float32), inv.astype(np.float32), clip, input_step(clip, levels))
 
     @property
     def n_obs(self) -> int:
@@ -126,7 +140,17 @@ class ObsNormalizer:
         y = (x - self.mean) * self.inv_std
         if np.isfinite(self.clip):  # inf: the clip is the identity (NaN stays NaN either way)
             np.minimum(np.maximum(y, -self.clip, out=y), self.clip, out=y)
+        if self.step > 0:
+            y = (np.rint(y / self.step) * self.step).astype(np.float32)
         return y
+
+
+def input_step(clip: float, levels: int) -> np.float32:
+    """The int8 input grid's step ``float32(clip / levels)`` (float64 division), 0 for ``levels = 0``
+    (no grid): ``levels = 127`` puts ``±clip`` on the codes ``±127`` (zero point 0)."""
+    if isinstance(levels, bool) or not isinstance(levels, int | np.integer) or not 0 <= levels <= 127:
+        raise ValueError(f"input levels must be an integer in 0..127 (0: no grid), got {levels!r}")
+    return np.float32(float(clip) / int(levels)) if levels else np.float32(0.0)
 
 
 def _sha256(path: Path) -> str:
@@ -142,6 +166,7 @@ def save_checkpoint(path_stem, net: QNetwork, normalizer: ObsNormalizer, metadat
     state["normalizer.mean"] = torch.from_numpy(normalizer.mean.copy())
     state["normalizer.inv_std"] = torch.from_numpy(normalizer.inv_std.copy())
     state["normalizer.clip"] = torch.tensor(float(normalizer.clip), dtype=torch.float32)
+    state["normalizer.step"] = torch.tensor(float(normalizer.step), dtype=torch.float32)
     torch.save(state, pt)
     doc = {
         "format": CHECKPOINT_FORMAT,
@@ -178,8 +203,11 @@ def load_checkpoint(path_stem) -> tuple[QNetwork, ObsNormalizer, dict]:
         net = QNetwork(arch["n_obs"], arch["n_act"], arch["hidden"])
         net.load_state_dict({k[4:]: v for k, v in state.items() if k.startswith("net.")})
         # checkpoints written before the clip existed have no "normalizer.clip": no clip (inf)
+        # ... and those written before the input grid no "normalizer.step": no grid (0)
         clip = state["normalizer.clip"].item() if "normalizer.clip" in state else float("inf")
-        normalizer = ObsNormalizer(state["normalizer.mean"].numpy(), state["normalizer.inv_std"].numpy(), clip)
+        step = state["normalizer.step"].item() if "normalizer.step" in state else 0.0
+        normalizer = ObsNormalizer(state["normalizer.mean"].numpy(), state["normalizer.inv_std"].numpy(),
+                                   clip, step)
     except Exception as e:  # noqa: BLE001 - any failure here means a bad file
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise ValueError(f"checkpoint {pt}: cannot load weights ({msg})") from None

@@ -439,8 +439,11 @@ class AgentConfig:
     """``configs/paper.toml`` [agent]: observation history ``m``, counter range, tick, breaker time, and
     the network-input normalization (doc section 3a): the clip ``obs_clip`` and the floors of the
     normal-operation spread of the current and voltage magnitudes, ``norm_std_floor_i_pu`` and
-    ``norm_std_floor_v_pu``; and ``primary_deadline_cycles``, the time after inception by which a
-    primary relay that has not tripped counts as failed (its backup is then due)."""
+    ``norm_std_floor_v_pu`` (the current floor raised per relay with ``through_fault_clip_frac``, see
+    ``std_floors``), and ``input_levels``, the int8 input grid the network is trained on
+    (``obs_clip / input_levels`` per code, zero point 0; 0: no grid, the float input); and
+    ``primary_deadline_cycles``, the time after inception by which a primary relay that has not
+    tripped counts as failed (its backup is then due)."""
 
     history: int = 4
     counter_max: int = 9
@@ -449,6 +452,8 @@ class AgentConfig:
     obs_clip: float = 24.0
     norm_std_floor_i_pu: float = 1.0
     norm_std_floor_v_pu: float = 0.05
+    input_levels: int = 0
+    through_fault_clip_frac: float = 0.0
     primary_deadline_cycles: float = 2.0
 
     def __post_init__(self):
@@ -463,6 +468,12 @@ class AgentConfig:
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
                 raise ValueError(f"[agent] {key} must be a finite number > 0, got {v!r}")
+        v = self.input_levels
+        if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= 127:
+            raise ValueError(f"[agent] input_levels must be an integer in 0..127 (0: no grid), got {v!r}")
+        v = self.through_fault_clip_frac
+        if isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v <= 1:
+            raise ValueError(f"[agent] through_fault_clip_frac must be a number in 0..1 (0: off), got {v!r}")
 
     @classmethod
     def from_mapping(cls, data: Mapping) -> AgentConfig:
@@ -476,10 +487,21 @@ class AgentConfig:
     def n_actions(self) -> int:
         return self.counter_max + 2
 
-    def std_floors(self) -> np.ndarray:
+    def current_floor_pu(self, through_fault_pu: float = 0.0) -> float:
+        """The current magnitudes' spread floor of a relay whose largest through-fault current (faults
+        in its downstream relays' zones) is ``through_fault_pu``: ``norm_std_floor_i_pu``, raised with
+        ``through_fault_clip_frac > 0`` to ``through_fault_pu / (through_fault_clip_frac * obs_clip)``,
+        so the normalized through-fault current stays below the clip and the relay sees it fall when
+        its downstream relay clears (doc section 3a)."""
+        if self.through_fault_clip_frac <= 0:
+            return self.norm_std_floor_i_pu
+        return max(self.norm_std_floor_i_pu, float(through_fault_pu) / (self.through_fault_clip_frac * self.obs_clip))
+
+    def std_floors(self, through_fault_pu: float = 0.0) -> np.ndarray:
         """(6 * history,) float64: the spread floor of each magnitude feature (``i_a, i_b, i_c`` get
-        the current floor, ``v_a, v_b, v_c`` the voltage floor, in every history step)."""
-        step = [self.norm_std_floor_i_pu] * 3 + [self.norm_std_floor_v_pu] * 3
+        the current floor ``current_floor_pu(through_fault_pu)``, ``v_a, v_b, v_c`` the voltage floor,
+        in every history step)."""
+        step = [self.current_floor_pu(through_fault_pu)] * 3 + [self.norm_std_floor_v_pu] * 3
         return np.tile(np.asarray(step, dtype=np.float64), self.history)
 
     def deadline_steps(self, samples_per_cycle: int) -> int:
