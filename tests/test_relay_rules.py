@@ -380,9 +380,10 @@ def test_configs_match_paper_toml():
     cfg = tomllib.loads((ROOT / "configs" / "paper.toml").read_text())
     # Table III, plus the beyond-the-paper arm cost the preset sets (the default 0 is the paper)
     assert RewardConfig.from_mapping(cfg["reward"]) == RewardConfig(arm_cost=cfg["reward"]["arm_cost"])
-    # Table I/II, plus the counter unit and input grid the preset sets (the defaults are the paper's)
-    assert AgentConfig.from_mapping(cfg["agent"]) == AgentConfig(tick=cfg["agent"]["tick"],
-                                                                 input_levels=cfg["agent"]["input_levels"])
+    # Table I/II, plus the counter unit, input grid and through-fault floor the preset sets (the
+    # defaults are the paper's)
+    beyond = {k: cfg["agent"][k] for k in ("tick", "input_levels", "through_fault_clip_frac")}
+    assert AgentConfig.from_mapping(cfg["agent"]) == AgentConfig(**beyond)
     a = AgentConfig()
     assert a.n_obs == 26 and a.n_actions == 11 and a.op_steps(16) == 0
     assert AgentConfig(breaker_op_cycles=3.0).op_steps(16) == 48
