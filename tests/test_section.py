@@ -88,6 +88,8 @@ def test_ieee34_tree_and_order(sec34):
                                                    "R5": "R4"}
     assert r["R2"].children == ("R1", "R4") and r["R4"].children == ("R5",) and r["R5"].children == ()
     assert {n: x.height for n, x in r.items()} == {"R1": 0, "R5": 0, "R4": 1, "R2": 2, "R3": 3}
+    assert {n: sec34.descendants(n) for n in r} == {"R1": [], "R2": ["R1", "R4", "R5"],
+                                                    "R3": ["R1", "R2", "R4", "R5"], "R4": ["R5"], "R5": []}
     assert sec34.groups == [["R1", "R5"], ["R4"], ["R2"], ["R3"]]
     assert sec34.order == ["R1", "R5", "R4", "R2", "R3"]
 

@@ -25,9 +25,10 @@ current magnitudes in normal operation (noise and ADC quantization).
 With ``pickup_mult`` (the DECLINE rule's default 1.5; 0: off, the FLAT rule's default) the relay
 has a pickup, as an overcurrent element does: ``pickup_mult`` times the largest phase current seen
 in normal operation (``normal_peak_pu``). It arms only above the pickup and resets (drops out) when
-the current is below it. A policy that learns from this one then never needs to tell a noise-level rise from a fault's
-start, a distinction finer than its int8 input grid (docs/relay_agent.md section 3a), and a counter
-armed in normal operation is reset instead of running out. Run it through the evaluation
+the current is below it. A policy that learns from this one then never needs to tell a
+noise-level rise from a fault's start, a distinction finer than its int8 input grid
+(docs/relay_agent.md section 3a), and a counter armed in normal operation is reset instead of
+running out. Run it through the evaluation
 classes with ``python -m trainer.graded --config configs/paper.toml --episodes 300``; the rule
 follows the config's tick unless ``--reset`` names one.
 """

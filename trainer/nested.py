@@ -188,16 +188,11 @@ def through_fault_peak_pu(plant: Plant, rng: np.random.Generator, episodes: int,
     ``episodes`` local faults in each of its downstream relays' zones (children, grandchildren, ...;
     the evaluation's fault distribution): the through-fault current it must see fall when the
     downstream relay clears. 0 for a relay without children."""
-    section = plant.section
-    names = section.names
-    below, todo = [], list(section.relay(names[relay_index]).children)
-    while todo:
-        below.append(todo.pop())
-        todo.extend(section.relay(below[-1]).children)
+    below = plant.section.descendants(plant.section.names[relay_index])
     if not below:
         return 0.0
     scen = Scenarios.concat([plant.sampler.sample(rng, episodes, cls=EvalClass.LOCAL_FAULT, relay=d)
-                             for d in sorted(below)])
+                             for d in below])
     sim = FeederSim(plant, plant.episode_steps, rng)
     sim.reset(scen)
     peak = 0.0

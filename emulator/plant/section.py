@@ -90,6 +90,14 @@ class RelaySection:
             raise PlantError(f"unknown relay {relay!r} (section has {', '.join(self.names)})")
         return self.relays[relay]
 
+    def descendants(self, relay: str) -> list[str]:
+        """The relays below ``relay`` in the relay tree (children, grandchildren, ...), sorted."""
+        below, todo = [], list(self.relay(relay).children)
+        while todo:
+            below.append(todo.pop())
+            todo.extend(self.relays[below[-1]].children)
+        return sorted(below)
+
     def backup_buses(self, relay: str) -> frozenset[str]:
         """Buses of relay's backup zone (primary zones of its children)."""
         r = self.relay(relay)
