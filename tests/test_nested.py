@@ -45,6 +45,11 @@ def test_nested_config_validation():
     for bad in (1.0, -0.1):
         with pytest.raises(ValueError, match="guide_fraction"):
             NestedConfig.from_dict({"guide_fraction": bad})
+    for bad in (-1.0, "1.25", True, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="guide_pickup_mult"):
+            NestedConfig.from_dict({"guide_pickup_mult": bad})
+    assert NestedConfig.from_dict({}).guide_pickup_mult is None      # the graded rule's own default
+    assert NestedConfig.from_dict({"guide_pickup_mult": 0}).guide_pickup_mult == 0
 
 
 def test_guided_episodes_feed_the_buffer_but_not_the_curves(quick_plant):

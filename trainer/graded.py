@@ -182,14 +182,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--stop-samples", type=int, default=2, help="flat rule: samples without a rise")
     ap.add_argument("--rel", type=float, default=0.9, help="decline rule: fraction of the earlier current")
     ap.add_argument("--pickup-mult", type=float, default=None,
-                    help="pickup over the normal-operation peak current (0: none; default: the rule's DEFAULTS)")
+                    help="pickup over the normal-operation peak current (0: none; default: the config's "
+                         "[nested] guide_pickup_mult, else the rule's DEFAULTS)")
     args = ap.parse_args(argv)
     config = load_config(args.config)
     plant = build_plant_or_fail(config)
     names = plant.section.names
+    pickup_arg = config.section("nested").get("guide_pickup_mult") if args.pickup_mult is None else args.pickup_mult
     rule, delta_mult, counters, pickup_mult = graded_settings(
         plant, ResetRule(args.reset) if args.reset else None, args.delta_mult,
-        tuple(int(v) for v in args.counters.split(",")) if args.counters else None, args.pickup_mult)
+        tuple(int(v) for v in args.counters.split(",")) if args.counters else None, pickup_arg)
     bank = CallableBank(plant, graded_policies(plant, rule, delta_mult, counters, args.stop_samples, args.rel,
                                                pickup_mult))
     out = {"config": args.config, "config_sha256": config.sha256, "episodes_per_class": args.episodes,

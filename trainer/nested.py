@@ -110,6 +110,9 @@ class NestedConfig:
     guide_fraction: float = 0.0
     # the relays not trained yet (beyond the paper: "graded"; the paper: "null", see Untrained)
     untrained: Untrained = Untrained.NULL
+    # the graded policy's pickup (beyond the paper; None: its reset rule's default, trainer.graded.DEFAULTS;
+    # 0: no pickup), in times the largest normal-operation phase current the relay sees
+    guide_pickup_mult: float | None = None
 
     @classmethod
     def from_dict(cls, d: dict) -> NestedConfig:
@@ -135,6 +138,9 @@ class NestedConfig:
                 raise ValueError(f"nested.{name} must be >= 1, got {getattr(cfg, name)}")
         if not 0.0 <= cfg.guide_fraction < 1.0:
             raise ValueError(f"nested.guide_fraction must be in [0, 1), got {cfg.guide_fraction}")
+        p = cfg.guide_pickup_mult
+        if p is not None and (isinstance(p, bool) or not isinstance(p, (int, float)) or not 0 <= p < float("inf")):
+            raise ValueError(f"nested.guide_pickup_mult must be a number >= 0 (0: no pickup), got {p!r}")
         if not cfg.tail_cycles >= 0:
             raise ValueError(f"nested.tail_cycles must be >= 0, got {cfg.tail_cycles}")
         if cfg.select_every < 0:
@@ -298,7 +304,7 @@ def train_nested(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, seed: int,
     history: dict[str, list] = {}
     # the graded policy (its reset rule by the tick), where demonstrations, labels or stand-ins need it
     needed = cfg.guide_fraction > 0 or dqn.expert_weight > 0 or cfg.untrained is Untrained.GRADED
-    guides = graded_policies(plant) if needed else {}
+    guides = graded_policies(plant, pickup_mult=cfg.guide_pickup_mult) if needed else {}
 
     for stage in stages:
         val_scen, val_seed = None, 0
