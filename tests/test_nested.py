@@ -1,8 +1,9 @@
 """The nested schedule: stage order from the relay tree, equal-height stages, frozen or updating."""
 
 import pytest
+import torch
 
-from trainer.dqn import DQNConfig
+from trainer.dqn import DQNAgent, DQNConfig
 from trainer.nested import NestedConfig, stages_for, train_nested
 
 
@@ -136,12 +137,20 @@ def test_untrained_relays_act_by_the_graded_policy(quick_plant):
         NestedConfig.from_dict({"untrained": "greedy"})
     names = quick_plant.section.names
     scen = quick_plant.sampler.sample(np.random.default_rng(3), 60, cls=EvalClass.LOCAL_FAULT, relay="R5")
-    everyone = list(range(len(names)))
     graded = graded_policies(quick_plant)
     stand_ins = {i: graded[n] for i, n in enumerate(names)}
     # no agents: with null stand-ins every local fault goes uncleared; the graded relays clear most
-    assert validation_failure(quick_plant, {}, everyone, scen, np.random.default_rng(0)) == 1.0
-    assert validation_failure(quick_plant, {}, everyone, scen, np.random.default_rng(0), stand_ins) < 0.3
+    assert validation_failure(quick_plant, {}, scen, np.random.default_rng(0)) == 1.0
+    assert validation_failure(quick_plant, {}, scen, np.random.default_rng(0), stand_ins) < 0.3
+    # a learner that never trips fails the episodes where its upstream stand-in backs it up early: the
+    # rules blame the stand-in (FP_EARLY_BACKUP), the validation counts the episode
+    dead = DQNAgent(DQNConfig(), quick_plant.agent.n_obs, quick_plant.agent.n_actions)
+    with torch.no_grad():
+        for prm in dead.q.parameters():
+            prm.zero_()
+        dead.q.net[-1].bias[0] = 1.0                  # action 0 (count down, idle: nothing) everywhere
+    others = {i: p for i, p in stand_ins.items() if names[i] != "R5"}
+    assert validation_failure(quick_plant, {"R5": dead}, scen, np.random.default_rng(0), others) > 0.5
     # in training the stand-ins change what a learner meets (other trips, other episode ends)
     from nestrelay.config import load_config
 

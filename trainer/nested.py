@@ -15,8 +15,9 @@ exploration schedule.
 Model selection (beyond the paper, ``candidates`` / ``select_every``): a stage trains ``candidates``
 independent learners; every ``select_every`` episodes (and at the end) the learners act greedily on
 ``select_episodes`` fixed validation episodes of the stage's mix, and the network with the lowest
-failure rate of the stage's learners is kept (``NestedResult.validation``). DQN's greedy policy swings
-from one check to the next; the kept network is the best one seen, not the last.
+failure rate of those episodes (any relay failing; the later network on a tie) is kept
+(``NestedResult.validation``). DQN's greedy policy swings from one check to the next; the kept network
+is the best one seen, not the last.
 
 Episodes run ``parallel_envs`` at a time on the batched plant (trainer/sim.py). Every vector step
 adds each live learner's transitions to its replay buffer and calls its ``update()`` once per
@@ -35,10 +36,10 @@ its sampled transitions too (symmetry augmentation, trainer/dqn.py).
 Exploration: epsilon decays linearly from ``eps_start`` to ``eps_end`` over ``eps_decay_episodes`` of
 the relay's own stage (trainer/dqn.py).
 
-Learning curves: per relay, the episodic reward and whether the relay failed (trainer/failures.py)
-for every training episode. ``episodes_to_converge``: the first episode at which the 25-episode
-moving average of the episodic reward has covered 90% of the way from its first to its final level
-(mean of the last 10% of episodes).
+Learning curves: per relay, the episodic reward and whether the episode failed (any relay failing,
+trainer/failures.py; as the validation counts) for every training episode. ``episodes_to_converge``:
+the first episode at which the 25-episode moving average of the episodic reward has covered 90% of
+the way from its first to its final level (mean of the last 10% of episodes).
 """
 
 from __future__ import annotations
@@ -55,7 +56,7 @@ from tqdm.auto import tqdm
 from emulator.plant.scenarios import EvalClass, Scenarios
 from trainer.buffers import NStepAccumulator
 from trainer.dqn import DQNAgent, DQNConfig
-from trainer.failures import Failure, classify
+from trainer.failures import classify, episode_failed
 from trainer.graded import graded_policies
 from trainer.networks import ObsNormalizer
 from trainer.plant import Plant
@@ -92,7 +93,7 @@ class NestedConfig:
     mix_none: float = 0.15
     # model selection (beyond the paper; 0 / 1 = off): train ``candidates`` independent learners per
     # stage, validate each every ``select_every`` episodes on ``select_episodes`` fixed episodes of the
-    # stage's mix, keep the best network seen (lowest failure rate of the stage's learners)
+    # stage's mix, keep the best network seen (lowest episode failure rate, any relay failing)
     candidates: int = 1
     select_every: int = 50
     select_episodes: int = 256
@@ -265,11 +266,16 @@ def stages_for(plant: Plant, together: bool) -> list[list[str]]:
     return [list(g) for g in plant.section.groups] if together else [[r] for r in plant.section.order]
 
 
-def validation_failure(plant: Plant, agents: dict[str, DQNAgent], learners: list[int], scen: Scenarios,
+def validation_failure(plant: Plant, agents: dict[str, DQNAgent], scen: Scenarios,
                        rng: np.random.Generator, stand_ins: dict[int, Callable] | None = None) -> float:
-    """Fraction of the validation episodes ``scen`` in which a learner fails, every trained relay
-    acting greedily, untrained ones by ``stand_ins`` (relay index: policy) or else the null action,
-    over the training episode length."""
+    """Fraction of the validation episodes ``scen`` that fail (any relay failing, as the evaluation
+    counts them), every trained relay acting greedily, untrained ones by ``stand_ins`` (relay index:
+    policy) or else the null action, over the training episode length.
+
+    Every relay counts, not only the stage's learners: a learner too slow for a fault in its own zone
+    is not blamed by the failure rules when an upstream stand-in backs it up before the primary
+    deadline (the stand-in's FP_EARLY_BACKUP). Counting learners only, a learner that never trips
+    validated at 0 there and was kept."""
     names = plant.section.names
     sim = FeederSim(plant, plant.episode_steps, rng)
     obs = sim.reset(scen)
@@ -281,8 +287,7 @@ def validation_failure(plant: Plant, agents: dict[str, DQNAgent], learners: list
         for r, policy in (stand_ins or {}).items():
             actions[:, r] = policy(obs[:, r])
         obs = sim.step(actions).obs
-    kinds = classify(sim.record())
-    return float((kinds[:, learners] != Failure.OK).any(axis=1).mean())
+    return float(episode_failed(classify(sim.record())).mean())
 
 
 def train_nested(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, seed: int,
@@ -369,9 +374,9 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
         nonlocal best_score, best_snap
         if val_scen is None:
             return
-        score = validation_failure(plant, agents, learners, val_scen, np.random.default_rng(val_seed), stand_ins)
+        score = validation_failure(plant, agents, val_scen, np.random.default_rng(val_seed), stand_ins)
         checks.append((done_eps, score))
-        if score < best_score:
+        if score <= best_score:   # on a tie the later, longer-trained network
             best_score, best_snap = score, {r: agents[names[r]].snapshot() for r in learners}
 
     sim = FeederSim(plant, T, rng)
@@ -419,10 +424,10 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
             obs, learn = res.obs, learn_next
         for r in updating:   # truncation at the horizon: bootstrap the pending n-step transitions
             store(r, nstep[r].flush(obs[:, r]))
-        kinds = classify(sim.record())
+        failed = episode_failed(classify(sim.record()))
         for r in learners:
             curves[names[r]].reward.extend(ep_reward[~guided, r].tolist())
-            curves[names[r]].failed.extend((kinds[~guided, r] != Failure.OK).tolist())
+            curves[names[r]].failed.extend(failed[~guided].tolist())
         done_eps += b
         bar.update(b)
         last = curves[names[learners[0]]]
