@@ -3,6 +3,12 @@
 The network input is normalized and clipped (docs/relay_agent.md section 3a) before calibration,
 quantization and parity; the clip goes into the tables' ``obs_clip``. A normalizer with an input grid
 (``step`` > 0) fixes the input QuantizeLinear at scale ``step``, zero point 0, instead of calibrating it.
+A quantization-aware network (``net.qat``, trainer/networks.py) fixes every hidden output's
+QuantizeLinear at its trained scale (``net.act_scales()``), zero point -128. Its float ONNX model holds
+the plain float weights (the "float shadow": ``net.net``, the network with fake quantization off);
+"float" in the parity figures is the network's own forward pass, the policy that was trained and that
+the float evaluation runs (fake-quantized with QAT), so ``int8_float_action_agreement`` measures int8
+against the trained policy; the float ONNX model is checked against the shadow.
 
 `export_policy` returns {"policy_<r>.onnx", "policy_<r>.int8.onnx", "rfw_tables_<r>.h",
 "rfw_tables_<r>.c", "summary_<r>.json"}; `build_export_manifest` turns several relays' outputs into
@@ -20,7 +26,7 @@ from export.common import N_OBS, ExportError
 from export.ctables import generate_tables_c, table_clip, tables_fields
 from export.manifest import build_manifest, calibration_summary, default_obs_spec, tool_versions
 from export.onnx_export import check_onnx, export_float_onnx, run_onnx
-from export.quantize import QuantParams, qdq_to_params, quantize_int8
+from export.quantize import HIDDEN_ZP, QuantParams, qdq_to_params, quantize_int8
 from export.reference import greedy_actions, normalize_obs, reference_q, same_operation
 
 
@@ -74,6 +80,7 @@ def normalizer_arrays(normalizer) -> tuple[np.ndarray, np.ndarray]:
 
 
 def float_q(net, xn: np.ndarray) -> np.ndarray:
+    """Q values of ``net``'s own forward pass (a QAT network: fake-quantized) on normalized observations."""
     import torch
 
     with torch.no_grad():
@@ -85,6 +92,16 @@ def float_q(net, xn: np.ndarray) -> np.ndarray:
         finally:
             net.train(was)
     return out
+
+
+def float_shadow(net):
+    """The plain float Linear/ReLU module of ``net`` (a module with a ``.net`` MLP, e.g. QNetwork, or the
+    MLP itself): what the float ONNX export contains; for a QAT network its forward with fake
+    quantization off."""
+    import torch.nn as nn
+
+    inner = getattr(net, "net", None)
+    return inner if isinstance(inner, nn.Module) else net
 
 
 def _ulp_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -108,6 +125,7 @@ def parity(net, float_onnx: bytes, qdq: bytes, params: QuantParams, xn: np.ndarr
     eq = ref_q.view(np.uint32) == ort_q.view(np.uint32)
     fl_onnx = run_onnx(float_onnx, xn)
     fl_torch = float_q(net, xn)
+    fl_shadow = float_q(float_shadow(net), xn)   # == fl_torch without QAT
     a_int8 = greedy_actions(ref_q)
     a_float = greedy_actions(fl_torch)
     top2 = np.sort(ref_q, axis=1)[:, -2:]
@@ -120,7 +138,10 @@ def parity(net, float_onnx: bytes, qdq: bytes, params: QuantParams, xn: np.ndarr
         # where ORT's kernel differs (if ever): per-action mismatch counts and the size in float32 ULPs
         "mismatch_per_action": [int(v) for v in (~eq).sum(axis=0)],
         "max_mismatch_ulp": int(_ulp_distance(ort_q, ref_q).max(initial=0)),
-        "float_onnx_max_abs_vs_torch": float(np.abs(fl_onnx - fl_torch).max(initial=0.0)),
+        # the float ONNX model vs torch's forward of the same plain float weights (the float shadow)
+        "float_onnx_max_abs_vs_torch": float(np.abs(fl_onnx - fl_shadow).max(initial=0.0)),
+        # int8 vs the float shadow (equal to int8_float_action_agreement without QAT)
+        "int8_shadow_action_agreement": float(np.mean(a_int8 == greedy_actions(fl_shadow))),
         "int8_float_action_agreement": float(np.mean(a_int8 == a_float)),
         # the same counter operation (0 and 10 on an idle counter are one operation)
         "int8_float_operation_agreement": float(np.mean(same_operation(a_int8, a_float, counter))),
@@ -150,12 +171,14 @@ def export_policy(
     xn = normalize_obs(raw, mean, inv_std, clip, step)
     float_onnx = export_float_onnx(net, n_obs=N_OBS)
     check_onnx(float_onnx)
-    qdq = quantize_int8(float_onnx, xn, in_scale=step if step > 0 else None)
+    act_scales = net.act_scales() if getattr(net, "qat", False) else None   # QAT: the trained ranges
+    qdq = quantize_int8(float_onnx, xn, in_scale=step if step > 0 else None, act_scales=act_scales)
     check_onnx(qdq)
     params = qdq_to_params(qdq)
     if step > 0 and (params.in_scale != np.float32(step) or params.in_zp != 0):
         raise ExportError(f"QDQ model: input scale {params.in_scale} zero point {params.in_zp}, not the "
                           f"trained input grid (step {step}, zero point 0)")
+    check_hidden_scales(params, act_scales)
     versions = tool_versions()
     prov = f"{provenance}; " + ", ".join(f"{k} {v}" for k, v in sorted(versions.items()))
     header, source = generate_tables_c(
@@ -167,6 +190,7 @@ def export_policy(
     summary = {
         "relay": relay,
         "provenance": provenance,
+        "qat": act_scales is not None,   # quantization-aware network: hidden scales from training
         "parity": parity(net, float_onnx, qdq, params, px, counter=p_raw[:, 25]),
         "calibration": calibration_summary(raw),
         # clip: the tables' obs_clip (FLT_MAX when the normalizer has none), so the JSON stays finite
@@ -182,6 +206,9 @@ def export_policy(
             # per layer; null for the last layer, whose output stays float (doc section 3b)
             "y_scale": [None if lp.float_output else float(lp.y_scale) for lp in params.layers],
             "y_zp": [None if lp.float_output else lp.y_zp for lp in params.layers],
+            # QAT: the trained hidden scales the QDQ model was fixed at (null: calibrated); no QAT: null
+            "trained_y_scale": None if act_scales is None else
+            [None if s is None else float(s) for s in act_scales],
             "tables_checksum": int(fields["checksum"]),
         },
         "k_ch": [float(v) for v in np.asarray(k_ch, np.float64)],
@@ -197,15 +224,30 @@ def export_policy(
     }
 
 
+def check_hidden_scales(params: QuantParams, act_scales) -> None:
+    """ExportError unless every hidden layer with a trained scale (``act_scales``, None: none) has that
+    scale and zero point -128 in the QDQ model."""
+    if act_scales is None:
+        return
+    hidden = [lp for lp in params.layers if not lp.float_output]
+    if len(hidden) != len(act_scales):
+        raise ExportError(f"QDQ model has {len(hidden)} hidden layers, the network {len(act_scales)} trained scales")
+    for i, (lp, s) in enumerate(zip(hidden, act_scales, strict=True), start=1):
+        if s is not None and (lp.y_scale != np.float32(s) or lp.y_zp != HIDDEN_ZP):
+            raise ExportError(f"QDQ model: hidden layer {i} output scale {lp.y_scale} zero point {lp.y_zp}, "
+                              f"not the trained {np.float32(s)} (zero point {HIDDEN_ZP})")
+
+
 def build_export_manifest(exports: dict[str, dict[str, bytes]], obs_spec: dict | None = None) -> str:
     """manifest.json text for several relays' `export_policy` outputs (hashes of every artifact,
-    per-relay normalization and calibration summaries, parity, versions)."""
+    per-relay normalization and calibration summaries, parity, QAT flags, versions)."""
     artifacts: dict[str, bytes] = {}
-    norm, calib, par = {}, {}, {}
+    norm, calib, par, qat = {}, {}, {}, {}
     for relay, arts in sorted(exports.items()):
         artifacts.update(arts)
         s = json.loads(arts[f"summary_{relay}.json"])
         norm[relay], calib[relay], par[relay] = s["normalization"], s["calibration"], s["parity"]
+        qat[relay] = bool(s.get("qat", False))
     return build_manifest(
-        artifacts, obs_spec or default_obs_spec(), norm, calib, tool_versions(), extra={"parity": par}
+        artifacts, obs_spec or default_obs_spec(), norm, calib, tool_versions(), extra={"parity": par, "qat": qat}
     )

@@ -14,6 +14,13 @@ multiplier (x_scale * w_scale[n]) / y_scale, clamp, round half to even, + zero p
 the last layer into a QGemm with float output: q[n] = float32(acc[n]) * float32(x_scale * w_scale[n]),
 no clamp, no rounding. An int8 output code would be ~0.7 Q-value units wide, more than the gaps
 between near-equal actions; in float the argmax follows the float network's.
+
+A quantization-aware network (trainer.networks, ``[dqn] qat``) brings its own hidden output scales:
+``quantize_int8(..., act_scales=)`` fixes each ReLU output's QuantizeLinear at the trained scale and
+zero point -128 (``TensorQuantOverrides`` on the Relu's output tensor, ``relu<i>_out``, which the Gemm
+writes once ORT has removed the Relu); calibration then only sets the tensors not overridden. The
+weights need nothing: ORT's per-channel symmetric rounding of the float weights is the one the
+network trained with.
 """
 
 from __future__ import annotations
@@ -31,6 +38,8 @@ from export.common import ExportError, one_line
 from export.onnx_export import INPUT_NAME, OUTPUT_NAME, load_onnx
 
 CALIB_BATCH = 1024
+HIDDEN_ZP = -128
+"""The zero point of every hidden (ReLU, range [0, max]) output."""
 
 
 @dataclass(frozen=True)
@@ -102,11 +111,14 @@ class _ObsReader:
         self._i = 0
 
 
-def quantize_int8(float_onnx: bytes, calib_xn: np.ndarray, in_scale: float | None = None) -> bytes:
+def quantize_int8(float_onnx: bytes, calib_xn: np.ndarray, in_scale: float | None = None,
+                  act_scales=None) -> bytes:
     """QDQ int8 model (bytes) of a float policy model, calibrated on normalized observations, with the
     last layer's output left in float (``strip_output_qdq``). ``in_scale`` given: the input
     QuantizeLinear is fixed at that scale with zero point 0 (the trained input grid, ORT's
-    ``TensorQuantOverrides``) instead of calibrated; None: MinMax-calibrated like every activation."""
+    ``TensorQuantOverrides``) instead of calibrated; None: MinMax-calibrated like every activation.
+    ``act_scales`` (one per hidden layer, i.e. per Relu of the float model, in order; an entry None is
+    calibrated): the trained output scales of a quantization-aware network, fixed with zero point -128."""
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
     xn = np.ascontiguousarray(calib_xn, dtype=np.float32)
@@ -120,6 +132,16 @@ def quantize_int8(float_onnx: bytes, calib_xn: np.ndarray, in_scale: float | Non
             raise ExportError(f"input scale must be a finite number > 0, got {in_scale!r}")
         overrides = {INPUT_NAME: [{"scale": np.array(in_scale, np.float32), "zero_point": np.array(0, np.int8)}]}
     model = load_onnx(float_onnx)
+    if act_scales is not None:
+        relus = [n.output[0] for n in model.graph.node if n.op_type == "Relu"]
+        if len(act_scales) != len(relus):
+            raise ExportError(f"{len(act_scales)} hidden output scales for a model with {len(relus)} Relu layers")
+        for name, s in zip(relus, act_scales, strict=True):
+            if s is None:
+                continue
+            if not (np.isfinite(s) and s > 0):
+                raise ExportError(f"hidden output scale of {name} must be a finite number > 0, got {s!r}")
+            overrides[name] = [{"scale": np.array(s, np.float32), "zero_point": np.array(HIDDEN_ZP, np.int8)}]
     with tempfile.TemporaryDirectory(prefix="nestrelay_q_") as d:
         src, dst = os.path.join(d, "float.onnx"), os.path.join(d, "int8.onnx")
         onnx.save_model(model, src)
@@ -353,7 +375,7 @@ def qdq_to_params(qdq: bytes | onnx.ModelProto) -> QuantParams:
                 f"DequantizeLinear -> '{OUTPUT_NAME}'); the policy keeps it in float "
                 "(export.quantize.strip_output_qdq)"
             )
-        if y_zp != -128:
+        if y_zp != HIDDEN_ZP:
             raise ExportError(f"QDQ model: hidden output zero point {y_zp}, expected -128 (fused ReLU)")
         layers.append(
             LayerParams(

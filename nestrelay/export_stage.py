@@ -134,7 +134,8 @@ def run_export(config, policies_dir: Path, out: Path, progress: bool = True, par
         arts[f"summary_{relay}.json"] = (json.dumps(summary, indent=2, sort_keys=True) + "\n").encode()
         exports[relay] = arts
         # C == reference / ORT: every float32 Q-value bit for bit and every action
-        section[relay] = {"c_equals_reference": cp["c_equals_reference"] and cp["c_actions_equal_reference"],
+        section[relay] = {"qat": summary["qat"],   # quantization-aware network: trained hidden scales
+                          "c_equals_reference": cp["c_equals_reference"] and cp["c_actions_equal_reference"],
                           "c_equals_ort": cp["c_equals_ort"] and cp["c_actions_equal_ort"],
                           "int8_float_action_agreement": round(summary["parity"]["int8_float_action_agreement"], 6),
                           "int8_float_operation_agreement":

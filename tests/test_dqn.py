@@ -137,6 +137,164 @@ def test_checkpoint_round_trip(tmp_path):
     assert torch.load(pt, weights_only=True)["normalizer.clip"].dtype == torch.float32
 
 
+@pytest.fixture
+def one_thread():
+    """torch on one thread (batch-32 steps gain nothing from two; on a busy machine they lose a lot)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _qat_net(seed: int = 0, a_max=(2.0, 5.0)) -> QNetwork:
+    torch.manual_seed(seed)
+    net = QNetwork(qat=True)
+    net.act_max.copy_(torch.tensor(a_max))
+    return net
+
+
+def test_qat_formulas_are_onnxruntimes():
+    """The fake quantizer's scales and codes are those of onnxruntime's quant_utils (the installed
+    version): per-channel symmetric int8 weights, and a ReLU output range [0, a_max] (scale, zero point
+    -128), quantized by quantize_nparray."""
+    from onnx import TensorProto
+    from onnxruntime.quantization.quant_utils import compute_data_quant_params, quantize_nparray
+
+    from trainer.networks import act_scale, fake_quant, fake_quant_weight, weight_scales
+
+    rng = np.random.default_rng(0)
+    w = (rng.normal(size=(64, 128)) * rng.uniform(1e-3, 2, (64, 1))).astype(np.float32)
+    w[3] = 0.0   # an all-zero channel: ORT's scale 1
+    s = weight_scales(w)
+    for n in range(w.shape[0]):
+        zp, s_ort = compute_data_quant_params(w[n], TensorProto.INT8, symmetric=True)
+        assert int(zp) == 0 and s_ort.dtype == np.float32 and s[n] == s_ort, n
+        codes = quantize_nparray(TensorProto.INT8, w[n], s_ort, zp)
+        assert np.array_equal(fake_quant_weight(w)[n], (codes.astype(np.float32) * s_ort).astype(np.float32))
+    assert s[3] == 1.0
+    h = rng.normal(0, 3, (500, 64)).astype(np.float32)
+    h[0, :3] = [-0.5 * act_scale(7.3), 255.5 * act_scale(7.3), 1e9]   # half-way points, far above
+    for a_max in (np.float32(7.3), np.float32(0.1234567), np.float32(161.9)):
+        relu = np.maximum(h, 0) * np.float32(a_max / np.abs(h).max())
+        zp, s_ort = compute_data_quant_params(relu.ravel(), TensorProto.INT8, symmetric=False,
+                                              rmax_override=a_max)
+        assert int(zp) == -128 and act_scale(a_max) == s_ort   # float32(a_max / 255)
+        codes = quantize_nparray(TensorProto.INT8, h.ravel(), s_ort, zp).reshape(h.shape)
+        y, inside = fake_quant(h, act_scale(a_max), -128, -128, 127, mask=True)
+        assert np.array_equal(y, ((codes.astype(np.float32) + 128) * s_ort).astype(np.float32))
+        code = np.rint(h / s_ort)
+        assert np.array_equal(inside, (code >= 0) & (code <= 255)) and (~inside).any() and inside.any()
+
+
+def test_qat_straight_through_gradient_is_zero_outside_the_clamp(one_thread):
+    """torch (autograd) and numpy (the mask) STE: gradient 1 where the activation code is inside
+    -128..127 (rint(h / s) in 0..255), 0 outside; a hidden unit saturated on every row passes no
+    gradient to its weights, in both backends."""
+    from trainer.networks import _fake_quant_t, act_scale, fake_quant
+
+    s = act_scale(2.0)
+    v = torch.linspace(-3 * float(s), 258 * float(s), 5000, requires_grad=True)
+    _fake_quant_t(v, torch.tensor(s), -128, -128, 127).sum().backward()
+    code = torch.round(v.detach() / torch.tensor(s))
+    want = ((code >= 0) & (code <= 255)).float()
+    assert torch.equal(v.grad, want) and (want == 0).sum() > 50 and (want == 1).sum() > 4000
+    assert np.array_equal(fake_quant(v.detach().numpy(), s, -128, -128, 127, mask=True)[1], want.numpy() == 1)
+    # network level: layer 1 range so small that units 0..9 (bias +50) saturate on every row
+    x = torch.from_numpy(np.random.default_rng(0).normal(size=(32, 26)).astype(np.float32))
+    for backend in ("numpy", "torch"):
+        agent = DQNAgent(DQNConfig(qat=True, learning_rate=1e-3), seed=0, backend=backend)
+        with torch.no_grad():
+            agent.q.net[0].bias[:10] = 50.0
+            agent.q.act_max.copy_(torch.tensor([1.0, 5.0]))
+        w0 = agent.q.net[0].weight.detach().clone()
+        rng = np.random.default_rng(1)
+        batch = ReplayBatch(x, torch.from_numpy(rng.integers(0, 11, 32)), torch.ones(32), x, torch.zeros(32),
+                            torch.ones(32), torch.full((32,), -1, dtype=torch.int64))
+        agent.train_step(batch)
+        moved = (agent.q.net[0].weight.detach() != w0).any(dim=1)
+        assert not moved[:10].any() and moved[10:].sum() > 50, backend   # Adam moves only unsaturated rows
+
+
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_qat_forward_paths_agree(backend, one_thread):
+    """Every inference path runs the same fake-quantized network: QNetwork.forward, DQNAgent.q_values
+    (both backends), the evaluation's greedy policy; before any range is observed the hidden layers
+    are plain ReLUs (weights rounded), and observe=True changes only the online ranges."""
+    from trainer.evaluate import greedy_policy
+    from trainer.networks import fake_quant_weight
+
+    rng = np.random.default_rng(0)
+    norm = ObsNormalizer(np.zeros(26), np.full(26, 0.5), 6.0, 6.0 / 127)
+    agent = DQNAgent(DQNConfig(qat=True), seed=2, normalizer=norm, backend=backend)
+    obs = rng.normal(0, 4, (400, 26)).astype(np.float32)
+    xn = torch.from_numpy(norm.apply(obs))
+    # not observed yet: ReLU hidden layers on the rounded weights
+    with torch.no_grad():
+        w = [torch.from_numpy(fake_quant_weight(m.weight.numpy())) for m in agent.q.net[0::2]]
+        b = [m.bias for m in agent.q.net[0::2]]
+        plain = torch.relu(torch.relu(xn @ w[0].T + b[0]) @ w[1].T + b[1]) @ w[2].T + b[2]
+        assert torch.allclose(agent.q(xn), plain, atol=1e-5)
+        agent.q(xn[:32], observe=True)
+    a_max = agent.q.act_max.clone()
+    assert (a_max > 0).all() and (agent.q_target.act_max == 0).all()
+    with torch.no_grad():
+        q_t = agent.q(xn).numpy()
+        assert torch.equal(agent.q.act_max, a_max)   # observe=False leaves the ranges
+        assert not np.allclose(q_t, agent.q.net(xn).numpy(), atol=1e-3)   # not the float shadow
+    np.testing.assert_allclose(agent.q_values(obs), q_t, atol=1e-5)
+    assert (agent.greedy(obs) == q_t.argmax(axis=1)).mean() > 0.99
+    assert np.array_equal(greedy_policy(agent.q, norm)(obs), q_t.argmax(axis=1))
+
+
+def test_qat_ranges_follow_deepcopy_snapshot_and_restore():
+    """The numpy backend writes the ranges through views of ``act_max``: a deep copy trains its own,
+    and snapshot / restore put them back with the weights."""
+    cfg = DQNConfig(learning_starts=0, batch_size=8, buffer_size=64, qat=True)
+    agent = DQNAgent(cfg, 4, 11, seed=0)
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(32, 4)).astype(np.float32)
+    agent.observe(obs, rng.integers(0, 11, 32), rng.normal(size=32), obs, np.zeros(32, bool))
+    agent.update()
+    snap, a0 = agent.snapshot(), agent.q.act_max.clone()
+    clone = copy.deepcopy(agent)
+    for _ in range(5):
+        clone.update()
+    assert torch.equal(agent.q.act_max, a0) and not torch.equal(clone.q.act_max, a0)
+    assert torch.equal(clone.q_target.act_max, clone.q.act_max)
+    for _ in range(5):
+        agent.update()
+    agent.restore(snap)
+    assert torch.equal(agent.q.act_max, a0)
+    agent.update()
+    assert not torch.equal(agent.q.act_max, a0)   # the restored buffer is still the one trained
+
+
+def test_qat_checkpoint_round_trip(tmp_path):
+    """The ranges go into the checkpoint ("net.act_max") and come back; the architecture records qat;
+    checkpoints without ranges load as plain networks."""
+    net = _qat_net(3, (2.5, 7.25))
+    nz = ObsNormalizer(np.zeros(26), np.ones(26), 6.0, 6.0 / 127)
+    pt, js = save_checkpoint(tmp_path / "R1", net, nz, {})
+    assert json.loads(js.read_text())["architecture"]["qat"] is True
+    assert torch.load(pt, weights_only=True)["net.act_max"].tolist() == [2.5, 7.25]
+    net2, _, _ = load_checkpoint(tmp_path / "R1")
+    assert net2.qat and torch.equal(net2.act_max, net.act_max) and net2.act_scales() == net.act_scales()
+    x = torch.from_numpy(nz.apply(np.random.default_rng(0).normal(0, 3, (50, 26))))
+    with torch.no_grad():
+        assert torch.equal(net(x), net2(x))
+    plain, _, _ = load_checkpoint(save_checkpoint(tmp_path / "R2", QNetwork(), nz, {})[0].with_suffix(""))
+    assert not plain.qat and plain.act_scales() is None and "act_max" not in plain.state_dict()
+    # weights and architecture disagreeing about the ranges: refused
+    import hashlib
+
+    doc = json.loads(js.read_text())
+    doc["architecture"]["qat"] = False
+    js.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match="activation ranges"):
+        load_checkpoint(tmp_path / "R1")
+    assert doc["sha256"] == hashlib.sha256(pt.read_bytes()).hexdigest()
+
+
 def test_checkpoint_without_clip_loads_unclipped(tmp_path):
     """Checkpoints written before the clip existed (no "normalizer.clip" tensor) load with clip = inf."""
     import hashlib
@@ -294,11 +452,23 @@ def test_config_matches_paper_and_validates():
                     ({"double_dqn": 1}, "double_dqn"), ({"train_every": 1.5}, "train_every"),
                     ({"learning_rate": float("nan")}, "learning_rate"),
                     ({"action_gap_alpha": 1.0}, "action_gap_alpha"), ({"action_gap_alpha": -0.1}, "action_gap_alpha"),
-                    ({"expert_weight": -1.0}, "expert_weight"), ({"expert_margin": float("inf")}, "expert_margin")]:
+                    ({"expert_weight": -1.0}, "expert_weight"), ({"expert_margin": float("inf")}, "expert_margin"),
+                    ({"qat": 1}, "qat"), ({"qat": "true"}, "qat")]:
         with pytest.raises(ValueError, match=key):
             DQNConfig(**kw)
     with pytest.raises(ValueError, match="nope"):
         DQNConfig.from_mapping({"nope": 1})
+
+
+def test_qat_config_key():
+    """[dqn] qat: false in both presets (the paper's float training), a bool, and it makes QAT networks."""
+    for name in ("paper.toml", "quick.toml"):
+        d = tomllib.loads((ROOT / "configs" / name).read_text())["dqn"]
+        assert d["qat"] is False and DQNConfig.from_mapping(d).qat is False
+    assert DQNConfig().qat is False and DQNConfig.from_mapping({"qat": True}).qat is True
+    agent = DQNAgent(DQNConfig(qat=True), seed=0)
+    assert agent.q.qat and agent.q_target.qat and not DQNAgent(DQNConfig(), seed=0).q.qat
+    assert "act_max" not in DQNAgent(DQNConfig(), seed=0).q.state_dict()   # plain state dicts unchanged
 
 
 def test_epsilon_schedule():
@@ -427,6 +597,39 @@ def test_numpy_backend_matches_torch_autograd_and_adam():
     # the numpy backend trains the torch module's own parameters
     with torch.no_grad():
         assert np.allclose(a_np.q(torch.from_numpy(x)).numpy(), a_np.q_values(x), atol=1e-6)
+
+
+def test_numpy_backend_matches_torch_with_qat(one_thread):
+    """QAT on: the numpy backend (fake_quant, STE masks) and torch's autograd take the same steps; the
+    ranges move identically (moving average of the batch maxima) and the target network copies them."""
+    from trainer.networks import fake_quant_weight
+
+    cfg = DQNConfig(learning_rate=1e-3, expert_weight=0.5, expert_margin=0.8, action_gap_alpha=0.5, qat=True)
+    a_np = DQNAgent(cfg, seed=3, backend="numpy")
+    a_th = DQNAgent(cfg, seed=3, backend="torch")
+    rng = np.random.default_rng(0)
+    for k in range(30):
+        b = _batch(rng, 4)
+        b = ReplayBatch(*(torch.cat([t] * 8) for t in b))  # batch 32
+        if k == 0:   # layer 1's ReLU output maximum, with the rounded weights
+            w0 = torch.from_numpy(fake_quant_weight(a_th.q.net[0].weight.detach().numpy()))
+            first = torch.relu(b.obs @ w0.T + a_th.q.net[0].bias.detach()).max().item()
+        l_np, l_th = a_np.train_step(b), a_th.train_step(b)
+        assert l_np == pytest.approx(l_th, rel=1e-4, abs=1e-6)
+        if k == 0:   # the first observation initialises the average ...
+            assert a_np.q.act_max[0].item() == pytest.approx(first, rel=1e-6)
+            a0 = a_np.q.act_max.clone()
+    assert not torch.equal(a_np.q.act_max, a0)   # ... which then moves
+    torch.testing.assert_close(a_np.q.act_max, a_th.q.act_max, rtol=1e-6, atol=0)
+    for a in (a_np, a_th):
+        assert torch.equal(a.q_target.act_max, a.q.act_max)
+    for net_a, net_b in ((a_np.q, a_th.q), (a_np.q_target, a_th.q_target)):
+        for p, r in zip(net_a.parameters(), net_b.parameters(), strict=True):
+            assert torch.allclose(p, r, atol=2e-5), (p - r).abs().max()
+    x = rng.normal(size=(200, 26)).astype(np.float32)
+    assert np.allclose(a_np.q_values(x), a_th.q_values(x), atol=1e-4)
+    with torch.no_grad():
+        assert np.allclose(a_np.q(torch.from_numpy(x)).numpy(), a_np.q_values(x), atol=1e-5)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -670,3 +670,109 @@ def test_same_operation_joins_countdown_and_reset_on_an_idle_counter():
     b = np.array([10, 0, 10, 10, 3, 4, 0])
     counter = np.array([0, 0, 5, 2, 0, 0, 1])
     assert same_operation(a, b, counter).tolist() == [True, True, False, True, True, False, True]
+
+
+# --------------------------------------------------------------------------------------------- QAT
+
+
+@pytest.fixture(scope="module")
+def qat_policy():
+    """A quantization-aware QNetwork (trainer/networks.py) trained briefly with autograd on relay-like
+    target Q-values over the int8 input grid, exported through ``export_policy``; parity measured on
+    held-out observations."""
+    networks = pytest.importorskip("trainer.networks")
+    n_threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        raw = synth_obs(20_000, seed=3)
+        mean, inv_std = make_normalizer(raw[:8000])
+        norm = networks.ObsNormalizer(mean, inv_std, CLIP, networks.input_step(CLIP, 127))
+        xn = norm.apply(raw)
+        target = torch.from_numpy(_teacher_q(raw))
+        torch.manual_seed(1)
+        net = networks.QNetwork(26, 11, (128, 64), qat=True)
+        opt = torch.optim.Adam(net.parameters(), 3e-3)
+        x_t = torch.from_numpy(xn[:12_000])
+        gen = torch.Generator().manual_seed(0)
+        for _ in range(250):
+            idx = torch.randint(0, 12_000, (256,), generator=gen)
+            loss = ((net(x_t[idx], observe=True) - target[idx]) ** 2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        net.eval()
+        arts = export_policy("R5", net, norm, raw[:12_000], K_CH, 16, 1, "qat", parity_obs_raw=raw[12_000:])
+    finally:
+        torch.set_num_threads(n_threads)
+    return dict(net=net, norm=norm, raw=raw, xn=xn, arts=arts)
+
+
+def test_qat_int8_model_equals_the_fake_quantized_network(qat_policy):
+    """The int8 QDQ model (ORT, hidden scales fixed at the trained ones) computes what the QAT network's
+    own forward pass computes: >= 99.9% equal greedy actions on held-out observations, and Q-values
+    within 2e-3 on 90% of the outputs and 0.1 on 98% (what remains: ORT's int32 bias rounding and
+    float32 sums near a rounding boundary flip single hidden codes; one layer-2 code moves a Q-value by
+    up to y_scale * max|w3|). The plain export of the same float weights (calibrated scales) is far
+    from the trained network."""
+    net, arts = qat_policy["net"], qat_policy["arts"]
+    xn = qat_policy["xn"][12_000:]
+    qdq = arts["policy_R5.int8.onnx"]
+    params = qdq_to_params(qdq)
+    scales = net.act_scales()
+    assert [lp.y_scale for lp in params.layers[:2]] == scales and all(s is not None for s in scales)
+    assert [lp.y_zp for lp in params.layers[:2]] == [-128, -128]
+    q8, q_fq = run_onnx(qdq, xn), float_q(net, xn)
+    assert np.array_equal(q8.view(np.uint32), reference_q(xn, params).view(np.uint32))
+    agree = float(np.mean(np.argmax(q8, axis=1) == np.argmax(q_fq, axis=1)))
+    d = np.abs(q8 - q_fq)
+    print(f"QAT int8 vs fake-quantized forward: argmax {agree:.5f}, |dQ| quantiles 50/90/98/100% "
+          f"{np.quantile(d, [0.5, 0.9, 0.98, 1.0]).round(5).tolist()}")
+    assert agree >= 0.999
+    assert np.quantile(d, 0.9) <= 2e-3 and np.quantile(d, 0.98) <= 0.1
+    summary = json.loads(arts["summary_R5.json"])
+    assert summary["qat"] is True and summary["quantization"]["trained_y_scale"] == [float(s) for s in scales]
+    assert summary["parity"]["int8_float_action_agreement"] == agree
+    # without the trained scales (calibrated on the same observations) int8 is much further away
+    plain = quantize_int8(export_float_onnx(net), qat_policy["xn"][:12_000], in_scale=qat_policy["norm"].step)
+    d_plain = np.abs(run_onnx(plain, xn) - q_fq)
+    assert [lp.y_scale for lp in qdq_to_params(plain).layers[:2]] != scales
+    assert np.quantile(d_plain, 0.9) > 5 * np.quantile(d, 0.9)
+
+
+def test_qat_float_onnx_is_the_float_shadow(qat_policy):
+    """A QAT network's float ONNX model holds the plain float weights: equal to torch's forward with
+    fake quantization off (``net.net``) within 1e-5; the manifest flags the relay as QAT."""
+    from export.pipeline import float_shadow
+
+    net, arts = qat_policy["net"], qat_policy["arts"]
+    xn = qat_policy["xn"][12_000:]
+    assert float_shadow(net) is net.net and arts["policy_R5.onnx"] == export_float_onnx(net.net)
+    assert np.abs(run_onnx(arts["policy_R5.onnx"], xn) - float_q(net.net, xn)).max() <= 1e-5
+    par = json.loads(arts["summary_R5.json"])["parity"]
+    assert par["float_onnx_max_abs_vs_torch"] <= 1e-5
+    assert par["int8_shadow_action_agreement"] < par["int8_float_action_agreement"]
+    manifest = json.loads(build_export_manifest({"R5": arts}))
+    assert manifest["qat"] == {"R5": True}
+    assert json.loads(build_export_manifest({"R5": export_policy(
+        "R5", make_net(0), (np.zeros(26), np.ones(26), CLIP), synth_obs(500), K_CH, 16, 1, "t")}))["qat"] == {
+        "R5": False}
+
+
+def test_qat_export_refuses_other_hidden_scales(qat_policy, monkeypatch):
+    """export_policy refuses a QDQ model whose hidden scales are not the checkpoint's (here: the
+    quantizer ignoring the trained scales); quantize_int8 checks the scales it is given."""
+    import export.pipeline as pipeline
+
+    real = pipeline.quantize_int8
+    monkeypatch.setattr(pipeline, "quantize_int8", lambda f, xn, in_scale=None, act_scales=None: real(f, xn, in_scale))
+    with pytest.raises(ExportError, match="not the trained") as ei:
+        export_policy("R5", qat_policy["net"], qat_policy["norm"], qat_policy["raw"][:3000], K_CH, 16, 1, "t")
+    assert "\n" not in str(ei.value)
+    f = export_float_onnx(qat_policy["net"])
+    xn = qat_policy["xn"][:2000]
+    for bad in ([0.1], [0.1, 0.0], [np.nan, 0.2], [0.1, 0.2, 0.3]):
+        with pytest.raises(ExportError, match="scale"):
+            real(f, xn, act_scales=bad)
+    # None entries are calibrated: only the other layer is fixed
+    p = qdq_to_params(real(f, xn, act_scales=[None, np.float32(0.75)]))
+    assert p.layers[1].y_scale == np.float32(0.75) and p.layers[0].y_scale != qat_policy["net"].act_scales()[0]

@@ -37,6 +37,20 @@ fault on phase b; without it a policy can be blind to one phase's faults. On an 
 though, the phases a fault involves also tell where it is (laterals carry different phases), and the
 rotation erases that cue: the presets leave it off.
 
+Quantization-aware training (beyond the paper, ``qat``; trainer/networks.py and docs/relay_agent.md
+section 3b): both networks are ``QNetwork(qat=True)``, every forward pass (acting, targets, the
+gradient pass) is the fake-quantized network the int8 export will reproduce, and the gradient is the
+straight-through estimator's. The activation ranges (``act_max``) are observed only in the online
+network's gradient pass on the batch's observations, which runs first in a step (so the double-DQN
+argmax and the gradient use the same, updated ranges). QAT starts with the first gradient step (at
+``learning_starts``): the ranges need training forward passes, so until then each hidden layer runs as a
+plain ReLU (weights already rounded); the first batch's maxima initialise the moving averages, and the
+network is never trained in float, so there is no float solution for the rounding to spoil later.
+The target network gets the online network's ranges copied after every gradient step (not
+Polyak-averaged): they are statistics of the activations, already smoothed by the 0.01 moving
+average, and a copy gives the target network valid ranges from the first step on (a soft update
+would start it from 0, unquantized, for ~1 / tau steps).
+
 Exploration schedule (``epsilon(episode)``, episode counted from 0): linear in episodes from
 ``eps_start`` at episode 0 to ``eps_end`` at episode ``eps_decay_episodes``, constant ``eps_end`` after
 (``eps_decay_episodes = 0``: ``eps_end`` throughout).
@@ -53,7 +67,17 @@ import torch
 import torch.nn.functional as F
 
 from trainer.buffers import ReplayBatch, ReplayBuffer
-from trainer.networks import ObsNormalizer, QNetwork
+from trainer.networks import (
+    ACT_QMAX,
+    ACT_QMIN,
+    ACT_ZP,
+    ObsNormalizer,
+    QNetwork,
+    act_scale,
+    fake_quant,
+    fake_quant_weight,
+    observe_max,
+)
 
 
 @dataclass(frozen=True)
@@ -99,6 +123,8 @@ class DQNConfig:
     loss; see the module docstring)."""
     expert_margin: float = 0.0
     """The margin l (Q units) by which the expert's action must lead every other action."""
+    qat: bool = False
+    """Quantization-aware training (False: the paper's float training; see the module docstring)."""
 
     def __post_init__(self):
         if isinstance(self.hidden, list):
@@ -133,8 +159,9 @@ class DQNConfig:
                 raise ValueError(f"[dqn] {key} must be >= 0, got {getattr(self, key)!r}")
         if not 0 <= num("action_gap_alpha") < 1:
             raise ValueError(f"[dqn] action_gap_alpha must be in [0, 1), got {self.action_gap_alpha!r}")
-        if not isinstance(self.double_dqn, bool):
-            raise ValueError(f"[dqn] double_dqn must be true or false, got {self.double_dqn!r}")
+        for key in ("double_dqn", "qat"):
+            if not isinstance(getattr(self, key), bool):
+                raise ValueError(f"[dqn] {key} must be true or false, got {getattr(self, key)!r}")
         if self.batch_size > self.buffer_size:
             raise ValueError(f"[dqn] batch_size {self.batch_size} exceeds buffer_size {self.buffer_size}")
 
@@ -180,8 +207,8 @@ class DQNAgent:
             raise ValueError(f"normalizer has {self.normalizer.n_obs} features, expected {self.n_obs}")
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
-            self.q = QNetwork(self.n_obs, self.n_act, cfg.hidden)
-            self.q_target = QNetwork(self.n_obs, self.n_act, cfg.hidden)
+            self.q = QNetwork(self.n_obs, self.n_act, cfg.hidden, qat=cfg.qat)
+            self.q_target = QNetwork(self.n_obs, self.n_act, cfg.hidden, qat=cfg.qat)
         self.q_target.load_state_dict(self.q.state_dict())
         self.q_target.requires_grad_(False)
         self.buffer = ReplayBuffer(cfg.buffer_size, self.n_obs)
@@ -205,6 +232,7 @@ class DQNAgent:
             self._tmp = np.zeros_like(self._flat)
             self._x = np.empty((2 * cfg.batch_size, self.n_obs), dtype=np.float32)
             self._rows = np.arange(cfg.batch_size)
+            self._link_ranges()
 
     def __setstate__(self, state):
         # copy.deepcopy / pickle copy the torch parameters and the flat arrays separately: relink the
@@ -214,6 +242,17 @@ class DQNAgent:
             self._flat, self._layers = _flatten_params(self.q)
             self._flat_t, self._layers_t = _flatten_params(self.q_target)
             _, self._glayers = _views(self._grad, self.q)
+            self._link_ranges()
+
+    def _link_ranges(self) -> None:
+        """numpy views of the networks' activation ranges (None without QAT)."""
+        qat = self.cfg.qat
+        self._amax = self.q.act_max.numpy() if qat else None
+        self._amax_t = self.q_target.act_max.numpy() if qat else None
+
+    def _weights(self, layers):
+        """The layers the forward pass uses: fake-quantized weights with QAT, else ``layers`` itself."""
+        return [(fake_quant_weight(w), b) for w, b in layers] if self.cfg.qat else layers
 
     # ---------------------------------------------------------------- acting
     def epsilon(self, episode: int) -> float:
@@ -228,7 +267,7 @@ class DQNAgent:
         """Q values (B, n_act) float32 of raw observations (B, n_obs)."""
         x = self.normalizer.apply(obs).reshape(-1, self.n_obs)
         if self.backend == "numpy":
-            return _mlp(self._layers, x)[-1]
+            return _mlp(self._weights(self._layers), x, self._amax)[0][-1]
         with torch.inference_mode():
             return self.q(torch.from_numpy(x)).numpy()
 
@@ -304,8 +343,8 @@ class DQNAgent:
             x[b:] = batch.next_obs.numpy()
             return self._np_step(x, batch.actions.numpy(), batch.rewards.numpy(), batch.dones.numpy(),
                                  batch.steps.numpy(), batch.experts.numpy())
+        q_all = self.q(batch.obs, observe=True)   # first: it updates the QAT ranges (module docstring)
         y = self.td_target(batch)
-        q_all = self.q(batch.obs)
         loss = F.mse_loss(q_all.gather(1, batch.actions.unsqueeze(1)).squeeze(1), y)
         labelled = batch.experts >= 0
         if self.cfg.expert_weight and labelled.any():
@@ -319,6 +358,8 @@ class DQNAgent:
         self.optimizer.step()
         with torch.no_grad():
             torch._foreach_lerp_(self._target_params, self._online_params, self.cfg.tau)
+            if self.cfg.qat:
+                self.q_target.act_max.copy_(self.q.act_max)
         self.last_target = y
         self.n_updates += 1
         return loss.item()
@@ -355,16 +396,17 @@ class DQNAgent:
         rows = self._rows if b == c.batch_size else np.arange(b)
         # three separate (b, .) forward passes rather than one (2b, .): keeps every matmul at batch 32
         # under OpenBLAS's multithreading threshold (threads cost more than they save at this size)
-        acts = _mlp(self._layers, x[:b])
+        online, target = self._weights(self._layers), self._weights(self._layers_t)
+        acts, masks = _mlp(online, x[:b], self._amax, train=True)   # first: it updates the QAT ranges
         q_all = acts[-1]
-        q_next_t = _mlp(self._layers_t, x[b:])[-1]
+        q_next_t = _mlp(target, x[b:], self._amax_t)[0][-1]
         if c.double_dqn:
-            v_next = q_next_t[rows, _mlp(self._layers, x[b:])[-1].argmax(axis=1)]
+            v_next = q_next_t[rows, _mlp(online, x[b:], self._amax)[0][-1].argmax(axis=1)]
         else:
             v_next = q_next_t.max(axis=1)
         y = rewards + np.float32(c.gamma) ** steps * (np.float32(1.0) - dones) * v_next
         if c.action_gap_alpha:
-            q_t = _mlp(self._layers_t, x[:b])[-1]
+            q_t = _mlp(target, x[:b], self._amax_t)[0][-1]
             y = y - np.float32(c.action_gap_alpha) * (q_t.max(axis=1) - q_t[rows, actions])
         diff = q_all[rows, actions] - y
         loss = float(diff @ diff) / b
@@ -383,17 +425,20 @@ class DQNAgent:
                 w = np.float32(c.expert_weight / b)
                 np.add.at(delta, (lab, a_max), w)
                 np.add.at(delta, (lab, a_e), -w)
-        n_layers = len(self._layers)
+        n_layers = len(online)
         for i in range(n_layers - 1, -1, -1):
-            w, _ = self._layers[i]
+            w, _ = online[i]   # with QAT the fake-quantized weights (straight through to the float ones)
             gw, gb = self._glayers[i]
             inp = x[:b] if i == 0 else acts[i - 1]
             np.matmul(delta.T, inp, out=gw)
             np.sum(delta, axis=0, out=gb)
             if i > 0:
                 delta = delta @ w
-                delta *= inp > 0  # ReLU derivative (inp is the ReLU output)
+                # ReLU derivative (inp is the ReLU output), or the fake quantizer's straight-through mask
+                delta *= inp > 0 if masks[i - 1] is None else masks[i - 1]
         self._adam()
+        if self._amax is not None:
+            self._amax_t[...] = self._amax   # the target network takes the online ranges
         self.last_target = torch.from_numpy(y)
         self.n_updates += 1
         return loss
@@ -450,15 +495,29 @@ def _flatten_params(net: QNetwork):
     return flat, layers
 
 
-def _mlp(layers, x: np.ndarray) -> list[np.ndarray]:
-    """Forward pass; returns every layer's output (ReLU applied to all but the last)."""
-    outs = []
+def _mlp(layers, x: np.ndarray, a_max: np.ndarray | None = None,
+         train: bool = False) -> tuple[list[np.ndarray], list[np.ndarray | None]]:
+    """Forward pass; returns (every layer's output, one gradient mask per hidden layer). ``a_max`` None:
+    ReLU after all but the last layer (mask None: the backward uses ``output > 0``). With ``a_max`` (QAT,
+    the hidden layers' ranges, a view of ``QNetwork.act_max``) each hidden output is fake-quantized
+    (trainer.networks.fake_quant), or where ``a_max`` is still 0 passed through a ReLU; ``train`` (the
+    gradient pass) first updates ``a_max`` with this batch (trainer.networks.observe_max) and returns the
+    straight-through masks."""
+    outs, masks = [], []
     h = x
     last = len(layers) - 1
     for i, (w, b) in enumerate(layers):
         h = h @ w.T
         h += b
         if i < last:
-            np.maximum(h, 0.0, out=h)
+            if a_max is not None and train:
+                observe_max(a_max, i, h.max())
+            if a_max is not None and a_max[i] > 0:
+                q = fake_quant(h, act_scale(a_max[i]), ACT_ZP, ACT_QMIN, ACT_QMAX, mask=train)
+                h, mask = q if train else (q, None)
+            else:
+                np.maximum(h, 0.0, out=h)
+                mask = None
+            masks.append(mask)
         outs.append(h)
-    return outs
+    return outs, masks

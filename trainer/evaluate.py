@@ -4,7 +4,8 @@ Every method runs through the same sampled episodes (same seeds), the same plant
 breakers and failure rules (trainer/sim.py, trainer/failures.py). Methods are *banks* that decide,
 per step, for all relays of B episodes at once:
 
-* ``RLBank``: greedy float policies (Q network on the normalized observation).
+* ``RLBank``: greedy float policies (Q network on the normalized observation; a quantization-aware
+  network, ``[dqn] qat``, runs its fake-quantized forward pass, the policy it was trained as).
 * ``FirmwareBank``: the int8 C firmware policies through cffi (``rl_int8``), given as callables.
 * ``ThresholdBank``: the paper's pickup threshold with definite-time coordination.
 * ``InverseTimeBank``: IEEE C37.112 very inverse, coordinated.
@@ -79,7 +80,8 @@ class CallableBank:
 
 
 def greedy_policy(net, normalizer) -> Callable:
-    """The greedy action of a float Q network on the normalized observation."""
+    """The greedy action of a Q network (its own forward pass: fake-quantized with QAT) on the
+    normalized observation."""
     def act(obs: np.ndarray) -> np.ndarray:
         with torch.inference_mode():
             return net(torch.from_numpy(normalizer.apply(obs))).argmax(dim=1).numpy()

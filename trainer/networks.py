@@ -7,6 +7,34 @@
 - ``save_checkpoint`` / ``load_checkpoint``: ``<stem>.pt`` holds only tensors (network state dict and
   the normalizer arrays and clip) and loads with ``torch.load(weights_only=True)``; ``<stem>.json`` holds the
   architecture, the caller's metadata and the sha256 of the ``.pt``, verified on load.
+
+Quantization-aware training (``QNetwork(qat=True)``, ``[dqn] qat``; docs/relay_agent.md section 3b):
+the network computes what onnxruntime's QDQ int8 model of it will compute (quant_utils
+``compute_scale_zp`` / ``quantize_nparray`` of onnxruntime 1.32, with ``export.quantize.quantize_int8``'s
+options), in float32:
+
+- weights, per output channel n, symmetric: ``s_w[n] = float32(2 max|W[n]| / 254)`` (float64 division;
+  1 if below float32's smallest normal), ``W_fq = s_w * clamp(rint(W / s_w), -128, 127)``; the bias stays
+  float (ORT rounds it to int32 at scale ``x_scale * s_w[n]``, at most half an accumulator unit: it
+  flips the odd hidden code that sits at a rounding boundary, the one difference left; rare for the
+  greedy action, not always negligible in closed loop: docs/relay_agent.md section 3b);
+- each hidden ReLU output (ReLU fused into the clamp, as ORT's requantization):
+  ``y = s * (clamp(rint(h / s) + zp, -128, 127) - zp)``, ``zp = -128``, ``s = float32(a_max / 255)``
+  (float64 division), with ``h`` the layer's pre-activation;
+- ``a_max`` per hidden layer (buffer ``act_max``, in the state dict and so in the checkpoint): a moving
+  average of each observed batch's ReLU output maximum, ``a <- a + 0.01 (max - a)`` in float32, the
+  first observation taken as it is (torch's MovingAverageMinMaxObserver). It changes only in a forward
+  pass called with ``observe=True`` (the trainer's gradient pass); 0 means not observed yet, and that
+  layer runs as a plain ReLU;
+- gradients are straight-through: 1 inside the clamp range of the activation codes and 0 outside (so 0
+  below ``h = -s / 2``, the fused ReLU, and above the range); the weights' gradient passes unchanged
+  (a symmetric absmax scale clamps nothing), the scales are constants.
+
+``fake_quant`` is the one numpy implementation (the numpy DQN backend uses it); ``QNetwork.forward``
+computes the same float32 operations in torch (``/`` is a division, as ORT's QuantizeLinear, not
+torch.fake_quantize's multiply by ``1 / s``). The plain Linear weights (``QNetwork.net``, the "float
+shadow") are what the float ONNX export contains; ``export.quantize`` recovers the same int8 weights from
+them and takes the activation scales from ``act_scales()``.
 """
 
 from __future__ import annotations
@@ -18,17 +46,80 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 CHECKPOINT_FORMAT = "nestrelay-qnet-v1"
+QAT_AVERAGING = np.float32(0.01)
+"""Averaging constant of the activation ranges' moving average (torch's MovingAverageMinMaxObserver)."""
+ACT_ZP, ACT_QMIN, ACT_QMAX = -128, -128, 127
+"""int8 hidden activations: the zero point of a [0, a_max] range and the clamp (ORT, asymmetric int8)."""
+W_QMIN, W_QMAX = -128, 127
+"""int8 weights: ORT's quantize_nparray clamp (the symmetric scale maps max |w| to 127)."""
+_F32_TINY = float(np.finfo(np.float32).tiny)
+
+
+def act_scale(a_max) -> np.float32:
+    """The int8 scale of a ReLU output range [0, a_max]: ``float32(a_max / 255)`` in float64, as ORT's
+    compute_scale_zp (rmin 0, qmin -128, qmax 127; its zero point is then -128)."""
+    return np.float32(np.float64(np.float32(a_max)) / 255.0)
+
+
+def weight_scales(w: np.ndarray) -> np.ndarray:
+    """Per output channel (row) symmetric int8 scales of ``w`` (out, in), as ORT's compute_scale_zp with
+    symmetric qmin/qmax -127/127: ``float32((absmax - (-absmax)) / 254)`` in float64, 1 where that is
+    below float32's smallest normal number."""
+    absmax = np.abs(np.asarray(w, np.float32)).max(axis=1).astype(np.float64)
+    s = (absmax + absmax) / 254.0
+    s[s < _F32_TINY] = 1.0
+    return s.astype(np.float32)
+
+
+def fake_quant(v: np.ndarray, s, zp: int, qmin: int, qmax: int, mask: bool = False):
+    """``s * (clamp(rint(v / s) + zp, qmin, qmax) - zp)`` in float32 (``rint``: half to even; ``s`` a
+    scalar or broadcastable, e.g. (out, 1)). ``mask``: also return ``inside`` (bool, v's shape), the codes
+    inside the clamp range, where the straight-through gradient is 1 (0 elsewhere)."""
+    code = np.rint(np.asarray(v, np.float32) / s)
+    code += np.float32(zp)
+    inside = (code >= qmin) & (code <= qmax) if mask else None
+    np.clip(code, np.float32(qmin), np.float32(qmax), out=code)
+    code -= np.float32(zp)
+    code *= s
+    return (code, inside) if mask else code
+
+
+def fake_quant_weight(w: np.ndarray) -> np.ndarray:
+    """``w`` (out, in) with the int8 per-channel symmetric rounding ORT applies (float32)."""
+    return fake_quant(w, weight_scales(w)[:, None], 0, W_QMIN, W_QMAX)
+
+
+def observe_max(a_max: np.ndarray, i: int, batch_max) -> None:
+    """Moving average of hidden layer ``i``'s ReLU output maximum, in place in float32: the first
+    observation (``a_max[i] == 0``) is taken as it is, then ``a <- a + 0.01 (max(batch_max, 0) - a)``."""
+    m = np.float32(max(np.float32(batch_max), np.float32(0.0)))
+    a = np.float32(a_max[i])
+    a_max[i] = m if a == 0 else a + QAT_AVERAGING * (m - a)
+
+
+def _fake_quant_t(v: torch.Tensor, s: torch.Tensor, zp: int, qmin: int, qmax: int) -> torch.Tensor:
+    """torch twin of ``fake_quant`` (the same float32 operations) with the straight-through gradient."""
+    code = torch.round(v.detach() / s) + zp
+    inside = (code >= qmin) & (code <= qmax)
+    y = (code.clamp(qmin, qmax) - zp) * s
+    return y + (v - v.detach()) * inside
 
 
 class QNetwork(nn.Module):
-    """``Linear-ReLU-...-Linear`` MLP mapping a normalized observation (B, n_obs) to Q values (B, n_act)."""
+    """``Linear-ReLU-...-Linear`` MLP mapping a normalized observation (B, n_obs) to Q values (B, n_act).
 
-    def __init__(self, n_obs: int = 26, n_act: int = 11, hidden: Sequence[int] = (128, 64)):
+    ``qat``: the quantization-aware network of the module docstring (weights and hidden activations
+    fake-quantized, ranges in the buffer ``act_max``); ``self.net`` stays the plain float network (the
+    float shadow, ``forward`` with fake quantization off)."""
+
+    def __init__(self, n_obs: int = 26, n_act: int = 11, hidden: Sequence[int] = (128, 64), qat: bool = False):
         super().__init__()
         self.n_obs, self.n_act, self.hidden = int(n_obs), int(n_act), tuple(int(h) for h in hidden)
+        self.qat = bool(qat)
         if self.n_obs < 1 or self.n_act < 1 or any(h < 1 for h in self.hidden):
             raise ValueError(f"bad QNetwork shape n_obs={n_obs} n_act={n_act} hidden={hidden}")
         layers: list[nn.Module] = []
@@ -38,9 +129,37 @@ class QNetwork(nn.Module):
             width = h
         layers.append(nn.Linear(width, self.n_act))
         self.net = nn.Sequential(*layers)
+        if self.qat:  # only QAT networks carry it: plain checkpoints keep their state dict
+            self.register_buffer("act_max", torch.zeros(len(self.hidden), dtype=torch.float32))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x)
+    def forward(self, x: torch.Tensor, observe: bool = False) -> torch.Tensor:
+        """Q values; with ``qat`` the fake-quantized network, and ``observe=True`` first updates each
+        hidden layer's range with this batch (``observe_max``) before quantizing with it."""
+        if not self.qat:
+            return self.net(x)
+        a_max = self.act_max.numpy()   # a view: observe_max writes the buffer
+        linears = list(self.net)[0::2]
+        h = x
+        for i, lin in enumerate(linears):
+            w = lin.weight
+            s_w = torch.from_numpy(weight_scales(w.detach().numpy()))[:, None]
+            h = F.linear(h, _fake_quant_t(w, s_w, 0, W_QMIN, W_QMAX), lin.bias)
+            if i == len(linears) - 1:
+                break
+            if observe:
+                observe_max(a_max, i, h.detach().max().item())
+            if a_max[i] > 0:
+                h = _fake_quant_t(h, torch.tensor(act_scale(a_max[i])), ACT_ZP, ACT_QMIN, ACT_QMAX)
+            else:
+                h = torch.relu(h)
+        return h
+
+    def act_scales(self) -> list[np.float32 | None] | None:
+        """The hidden layers' trained int8 output scales ``act_scale(a_max)`` (zero point -128; None for a
+        layer not observed yet), or None without QAT."""
+        if not self.qat:
+            return None
+        return [act_scale(a) if a > 0 else None for a in self.act_max.numpy()]
 
 
 class ObsNormalizer:
@@ -172,7 +291,7 @@ def save_checkpoint(path_stem, net: QNetwork, normalizer: ObsNormalizer, metadat
         "format": CHECKPOINT_FORMAT,
         "weights_file": pt.name,
         "sha256": _sha256(pt),
-        "architecture": {"n_obs": net.n_obs, "n_act": net.n_act, "hidden": list(net.hidden)},
+        "architecture": {"n_obs": net.n_obs, "n_act": net.n_act, "hidden": list(net.hidden), "qat": net.qat},
         "metadata": metadata,
     }
     js.write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
@@ -200,7 +319,12 @@ def load_checkpoint(path_stem) -> tuple[QNetwork, ObsNormalizer, dict]:
                          f"{str(expected)[:12]}... (corrupted or replaced weights)")
     try:
         state = torch.load(pt, map_location="cpu", weights_only=True)
-        net = QNetwork(arch["n_obs"], arch["n_act"], arch["hidden"])
+        # QAT networks carry their activation ranges ("net.act_max"); checkpoints without: no QAT
+        qat = "net.act_max" in state
+        if bool(arch.get("qat", False)) != qat:
+            raise ValueError(f"architecture qat={arch.get('qat')} but the weights "
+                             f"{'carry' if qat else 'lack'} activation ranges")
+        net = QNetwork(arch["n_obs"], arch["n_act"], arch["hidden"], qat=qat)
         net.load_state_dict({k[4:]: v for k, v in state.items() if k.startswith("net.")})
         # checkpoints written before the clip existed have no "normalizer.clip": no clip (inf)
         # ... and those written before the input grid no "normalizer.step": no grid (0)
