@@ -19,8 +19,8 @@ A quantization-aware network (trainer.networks, ``[dqn] qat``) brings its own hi
 ``quantize_int8(..., act_scales=)`` fixes each ReLU output's QuantizeLinear at the trained scale and
 zero point -128 (``TensorQuantOverrides`` on the Relu's output tensor, ``relu<i>_out``, which the Gemm
 writes once ORT has removed the Relu); calibration then only sets the tensors not overridden. The
-weights need nothing: ORT's per-channel symmetric rounding of the float weights is the one the
-network trained with.
+weights and biases need nothing: ORT's per-channel symmetric rounding of the float weights and its
+int32 rounding of the biases are the ones the network trained with.
 """
 
 from __future__ import annotations

@@ -221,17 +221,22 @@ def test_qat_forward_paths_agree(backend, one_thread):
     (both backends), the evaluation's greedy policy; before any range is observed the hidden layers
     are plain ReLUs (weights rounded), and observe=True changes only the online ranges."""
     from trainer.evaluate import greedy_policy
-    from trainer.networks import fake_quant_weight
+    from trainer.networks import fake_quant_bias, fake_quant_weight, weight_scales
 
     rng = np.random.default_rng(0)
     norm = ObsNormalizer(np.zeros(26), np.full(26, 0.5), 6.0, 6.0 / 127)
     agent = DQNAgent(DQNConfig(qat=True), seed=2, normalizer=norm, backend=backend)
+    assert agent.q.in_scale.item() == norm.step == agent.q_target.in_scale.item()
     obs = rng.normal(0, 4, (400, 26)).astype(np.float32)
     xn = torch.from_numpy(norm.apply(obs))
-    # not observed yet: ReLU hidden layers on the rounded weights
+    # not observed yet: ReLU hidden layers on the rounded weights; only the first layer's input scale
+    # (the grid) is known, so only its bias is rounded
     with torch.no_grad():
-        w = [torch.from_numpy(fake_quant_weight(m.weight.numpy())) for m in agent.q.net[0::2]]
-        b = [m.bias for m in agent.q.net[0::2]]
+        lins = agent.q.net[0::2]
+        w = [torch.from_numpy(fake_quant_weight(m.weight.numpy())) for m in lins]
+        b = [m.bias for m in lins]
+        b[0] = torch.from_numpy(fake_quant_bias(b[0].numpy(), norm.step, weight_scales(lins[0].weight.numpy())))
+        assert not torch.equal(b[0], lins[0].bias)
         plain = torch.relu(torch.relu(xn @ w[0].T + b[0]) @ w[1].T + b[1]) @ w[2].T + b[2]
         assert torch.allclose(agent.q(xn), plain, atol=1e-5)
         agent.q(xn[:32], observe=True)
@@ -274,11 +279,18 @@ def test_qat_checkpoint_round_trip(tmp_path):
     checkpoints without ranges load as plain networks."""
     net = _qat_net(3, (2.5, 7.25))
     nz = ObsNormalizer(np.zeros(26), np.ones(26), 6.0, 6.0 / 127)
+    net.in_scale.fill_(float(nz.step))
     pt, js = save_checkpoint(tmp_path / "R1", net, nz, {})
     assert json.loads(js.read_text())["architecture"]["qat"] is True
     assert torch.load(pt, weights_only=True)["net.act_max"].tolist() == [2.5, 7.25]
     net2, _, _ = load_checkpoint(tmp_path / "R1")
     assert net2.qat and torch.equal(net2.act_max, net.act_max) and net2.act_scales() == net.act_scales()
+    assert net2.in_scale.item() == nz.step
+    # the first bias's input scale must be the normalizer's grid
+    other = ObsNormalizer(np.zeros(26), np.ones(26), 6.0, 6.0 / 100)
+    save_checkpoint(tmp_path / "R3", net, other, {})
+    with pytest.raises(ValueError, match="grid step"):
+        load_checkpoint(tmp_path / "R3")
     x = torch.from_numpy(nz.apply(np.random.default_rng(0).normal(0, 3, (50, 26))))
     with torch.no_grad():
         assert torch.equal(net(x), net2(x))

@@ -691,6 +691,7 @@ def qat_policy():
         target = torch.from_numpy(_teacher_q(raw))
         torch.manual_seed(1)
         net = networks.QNetwork(26, 11, (128, 64), qat=True)
+        net.in_scale.fill_(float(norm.step))   # as DQNAgent sets it: the first bias rounds on the grid
         opt = torch.optim.Adam(net.parameters(), 3e-3)
         x_t = torch.from_numpy(xn[:12_000])
         gen = torch.Generator().manual_seed(0)
@@ -710,10 +711,10 @@ def qat_policy():
 def test_qat_int8_model_equals_the_fake_quantized_network(qat_policy):
     """The int8 QDQ model (ORT, hidden scales fixed at the trained ones) computes what the QAT network's
     own forward pass computes: >= 99.9% equal greedy actions on held-out observations, and Q-values
-    within 2e-3 on 90% of the outputs and 0.1 on 98% (what remains: ORT's int32 bias rounding and
-    float32 sums near a rounding boundary flip single hidden codes; one layer-2 code moves a Q-value by
-    up to y_scale * max|w3|). The plain export of the same float weights (calibrated scales) is far
-    from the trained network."""
+    within 1e-4 on 99.9% of the outputs (the bias is rounded in training as ORT rounds it to int32;
+    what remains is float32 summation: a pre-activation within an ulp of a rounding boundary flips a
+    single hidden code, and one layer-2 code moves a Q-value by up to y_scale * max|w3|). The plain
+    export of the same float weights (calibrated scales) is far from the trained network."""
     net, arts = qat_policy["net"], qat_policy["arts"]
     xn = qat_policy["xn"][12_000:]
     qdq = arts["policy_R5.int8.onnx"]
@@ -721,14 +722,22 @@ def test_qat_int8_model_equals_the_fake_quantized_network(qat_policy):
     scales = net.act_scales()
     assert [lp.y_scale for lp in params.layers[:2]] == scales and all(s is not None for s in scales)
     assert [lp.y_zp for lp in params.layers[:2]] == [-128, -128]
+    # the bias codes training rounded to are ORT's int32 biases, layer by layer
+    from trainer.networks import fake_quant_bias, layer_in_scales, weight_scales
+
+    for lp, lin, s_x in zip(params.layers, net.net[0::2], layer_in_scales(net.in_scale, net.act_max), strict=True):
+        s_w = weight_scales(lin.weight.detach().numpy())
+        assert s_x == lp.x_scale and np.array_equal(s_w, lp.w_scale)
+        b_fq = fake_quant_bias(lin.bias.detach().numpy(), s_x, s_w)
+        assert np.array_equal(np.rint(b_fq / (np.float32(s_x) * s_w)).astype(np.int64), lp.b.astype(np.int64))
     q8, q_fq = run_onnx(qdq, xn), float_q(net, xn)
     assert np.array_equal(q8.view(np.uint32), reference_q(xn, params).view(np.uint32))
     agree = float(np.mean(np.argmax(q8, axis=1) == np.argmax(q_fq, axis=1)))
     d = np.abs(q8 - q_fq)
-    print(f"QAT int8 vs fake-quantized forward: argmax {agree:.5f}, |dQ| quantiles 50/90/98/100% "
-          f"{np.quantile(d, [0.5, 0.9, 0.98, 1.0]).round(5).tolist()}")
+    print(f"QAT int8 vs fake-quantized forward: argmax {agree:.5f}, |dQ| quantiles 50/99/99.9/100% "
+          f"{np.quantile(d, [0.5, 0.99, 0.999, 1.0]).round(5).tolist()}")
     assert agree >= 0.999
-    assert np.quantile(d, 0.9) <= 2e-3 and np.quantile(d, 0.98) <= 0.1
+    assert np.quantile(d, 0.999) <= 1e-4
     summary = json.loads(arts["summary_R5.json"])
     assert summary["qat"] is True and summary["quantization"]["trained_y_scale"] == [float(s) for s in scales]
     assert summary["parity"]["int8_float_action_agreement"] == agree
@@ -736,7 +745,7 @@ def test_qat_int8_model_equals_the_fake_quantized_network(qat_policy):
     plain = quantize_int8(export_float_onnx(net), qat_policy["xn"][:12_000], in_scale=qat_policy["norm"].step)
     d_plain = np.abs(run_onnx(plain, xn) - q_fq)
     assert [lp.y_scale for lp in qdq_to_params(plain).layers[:2]] != scales
-    assert np.quantile(d_plain, 0.9) > 5 * np.quantile(d, 0.9)
+    assert np.quantile(d_plain, 0.9) > 100 * max(np.quantile(d, 0.9), 1e-6)
 
 
 def test_qat_float_onnx_is_the_float_shadow(qat_policy):

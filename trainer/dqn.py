@@ -71,12 +71,16 @@ from trainer.networks import (
     ACT_QMAX,
     ACT_QMIN,
     ACT_ZP,
+    W_QMAX,
+    W_QMIN,
     ObsNormalizer,
     QNetwork,
     act_scale,
     fake_quant,
-    fake_quant_weight,
+    fake_quant_bias,
+    layer_in_scales,
     observe_max,
+    weight_scales,
 )
 
 
@@ -209,6 +213,8 @@ class DQNAgent:
             torch.manual_seed(seed)
             self.q = QNetwork(self.n_obs, self.n_act, cfg.hidden, qat=cfg.qat)
             self.q_target = QNetwork(self.n_obs, self.n_act, cfg.hidden, qat=cfg.qat)
+        if cfg.qat:   # the first layer's bias rounds at the input grid's scale (0: no grid, float bias)
+            self.q.in_scale.fill_(float(self.normalizer.step))
         self.q_target.load_state_dict(self.q.state_dict())
         self.q_target.requires_grad_(False)
         self.buffer = ReplayBuffer(cfg.buffer_size, self.n_obs)
@@ -249,10 +255,15 @@ class DQNAgent:
         qat = self.cfg.qat
         self._amax = self.q.act_max.numpy() if qat else None
         self._amax_t = self.q_target.act_max.numpy() if qat else None
+        self._in_scale = np.float32(self.q.in_scale.item()) if qat else np.float32(0.0)
 
     def _weights(self, layers):
-        """The layers the forward pass uses: fake-quantized weights with QAT, else ``layers`` itself."""
-        return [(fake_quant_weight(w), b) for w, b in layers] if self.cfg.qat else layers
+        """The layers the forward pass uses: with QAT (fake-quantized weights, float bias, weight scales)
+        per layer, ``_mlp`` rounds the bias once the layer's input scale is known; else ``layers`` itself."""
+        if not self.cfg.qat:
+            return layers
+        return [(fake_quant(w, s_w[:, None], 0, W_QMIN, W_QMAX), b, s_w)
+                for w, b in layers for s_w in (weight_scales(w),)]
 
     # ---------------------------------------------------------------- acting
     def epsilon(self, episode: int) -> float:
@@ -267,7 +278,7 @@ class DQNAgent:
         """Q values (B, n_act) float32 of raw observations (B, n_obs)."""
         x = self.normalizer.apply(obs).reshape(-1, self.n_obs)
         if self.backend == "numpy":
-            return _mlp(self._weights(self._layers), x, self._amax)[0][-1]
+            return _mlp(self._weights(self._layers), x, self._amax, in_scale=self._in_scale)[0][-1]
         with torch.inference_mode():
             return self.q(torch.from_numpy(x)).numpy()
 
@@ -397,16 +408,18 @@ class DQNAgent:
         # three separate (b, .) forward passes rather than one (2b, .): keeps every matmul at batch 32
         # under OpenBLAS's multithreading threshold (threads cost more than they save at this size)
         online, target = self._weights(self._layers), self._weights(self._layers_t)
-        acts, masks = _mlp(online, x[:b], self._amax, train=True)   # first: it updates the QAT ranges
+        # first: it updates the QAT ranges
+        acts, masks = _mlp(online, x[:b], self._amax, train=True, in_scale=self._in_scale)
         q_all = acts[-1]
-        q_next_t = _mlp(target, x[b:], self._amax_t)[0][-1]
+        q_next_t = _mlp(target, x[b:], self._amax_t, in_scale=self._in_scale)[0][-1]
         if c.double_dqn:
-            v_next = q_next_t[rows, _mlp(online, x[b:], self._amax)[0][-1].argmax(axis=1)]
+            a_next = _mlp(online, x[b:], self._amax, in_scale=self._in_scale)[0][-1].argmax(axis=1)
+            v_next = q_next_t[rows, a_next]
         else:
             v_next = q_next_t.max(axis=1)
         y = rewards + np.float32(c.gamma) ** steps * (np.float32(1.0) - dones) * v_next
         if c.action_gap_alpha:
-            q_t = _mlp(target, x[:b], self._amax_t)[0][-1]
+            q_t = _mlp(target, x[:b], self._amax_t, in_scale=self._in_scale)[0][-1]
             y = y - np.float32(c.action_gap_alpha) * (q_t.max(axis=1) - q_t[rows, actions])
         diff = q_all[rows, actions] - y
         loss = float(diff @ diff) / b
@@ -427,7 +440,7 @@ class DQNAgent:
                 np.add.at(delta, (lab, a_e), -w)
         n_layers = len(online)
         for i in range(n_layers - 1, -1, -1):
-            w, _ = online[i]   # with QAT the fake-quantized weights (straight through to the float ones)
+            w = online[i][0]   # with QAT the fake-quantized weights (straight through to the float ones)
             gw, gb = self._glayers[i]
             inp = x[:b] if i == 0 else acts[i - 1]
             np.matmul(delta.T, inp, out=gw)
@@ -495,18 +508,22 @@ def _flatten_params(net: QNetwork):
     return flat, layers
 
 
-def _mlp(layers, x: np.ndarray, a_max: np.ndarray | None = None,
-         train: bool = False) -> tuple[list[np.ndarray], list[np.ndarray | None]]:
+def _mlp(layers, x: np.ndarray, a_max: np.ndarray | None = None, train: bool = False,
+         in_scale: float = 0.0) -> tuple[list[np.ndarray], list[np.ndarray | None]]:
     """Forward pass; returns (every layer's output, one gradient mask per hidden layer). ``a_max`` None:
     ReLU after all but the last layer (mask None: the backward uses ``output > 0``). With ``a_max`` (QAT,
     the hidden layers' ranges, a view of ``QNetwork.act_max``) each hidden output is fake-quantized
     (trainer.networks.fake_quant), or where ``a_max`` is still 0 passed through a ReLU; ``train`` (the
     gradient pass) first updates ``a_max`` with this batch (trainer.networks.observe_max) and returns the
-    straight-through masks."""
+    straight-through masks. QAT layers are (w_fq, b, s_w) (``DQNAgent._weights``): the bias is rounded
+    at its int32 scale (trainer.networks.fake_quant_bias) from the layer's input scale, ``in_scale`` for
+    the first layer, the previous output's (this pass's range) for the others."""
     outs, masks = [], []
     h = x
     last = len(layers) - 1
-    for i, (w, b) in enumerate(layers):
+    for i, (w, b, *s_w) in enumerate(layers):
+        if a_max is not None:
+            b = fake_quant_bias(b, layer_in_scales(in_scale, a_max)[i], s_w[0])
         h = h @ w.T
         h += b
         if i < last:

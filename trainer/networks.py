@@ -14,10 +14,11 @@ the network computes what onnxruntime's QDQ int8 model of it will compute (quant
 options), in float32:
 
 - weights, per output channel n, symmetric: ``s_w[n] = float32(2 max|W[n]| / 254)`` (float64 division;
-  1 if below float32's smallest normal), ``W_fq = s_w * clamp(rint(W / s_w), -128, 127)``; the bias stays
-  float (ORT rounds it to int32 at scale ``x_scale * s_w[n]``, at most half an accumulator unit: it
-  flips the odd hidden code that sits at a rounding boundary, the one difference left; rare for the
-  greedy action, not always negligible in closed loop: docs/relay_agent.md section 3b);
+  1 if below float32's smallest normal), ``W_fq = s_w * clamp(rint(W / s_w), -128, 127)``;
+- the bias as ORT rounds it to int32 (``quantize_bias_static``): scale ``s_b = float32(s_x * s_w[n])``
+  with ``s_x`` the layer's input scale (``layer_in_scales``: the input grid's step ``in_scale`` for the
+  first layer, the previous hidden output's ``s`` for the others), ``b_fq = float32(rint(b / s_b)) *
+  s_b`` (``fake_quant_bias``; an input scale not known yet: float bias);
 - each hidden ReLU output (ReLU fused into the clamp, as ORT's requantization):
   ``y = s * (clamp(rint(h / s) + zp, -128, 127) - zp)``, ``zp = -128``, ``s = float32(a_max / 255)``
   (float64 division), with ``h`` the layer's pre-activation;
@@ -27,8 +28,8 @@ options), in float32:
   pass called with ``observe=True`` (the trainer's gradient pass); 0 means not observed yet, and that
   layer runs as a plain ReLU;
 - gradients are straight-through: 1 inside the clamp range of the activation codes and 0 outside (so 0
-  below ``h = -s / 2``, the fused ReLU, and above the range); the weights' gradient passes unchanged
-  (a symmetric absmax scale clamps nothing), the scales are constants.
+  below ``h = -s / 2``, the fused ReLU, and above the range); the weights' and the bias's gradients
+  pass unchanged (a symmetric absmax scale clamps nothing), the scales are constants.
 
 ``fake_quant`` is the one numpy implementation (the numpy DQN backend uses it); ``QNetwork.forward``
 computes the same float32 operations in torch (``/`` is a division, as ORT's QuantizeLinear, not
@@ -101,6 +102,26 @@ def observe_max(a_max: np.ndarray, i: int, batch_max) -> None:
     a_max[i] = m if a == 0 else a + QAT_AVERAGING * (m - a)
 
 
+def layer_in_scales(in_scale, a_max) -> list[np.float32 | None]:
+    """The int8 input scale of every layer, for its bias: the network input's (``in_scale``, the input
+    grid's step; 0: none) for the first, the previous hidden output's (``act_scale(a_max[i - 1])``;
+    a_max 0: none) for the others. None: that layer's input scale is not known, its bias stays float."""
+    first = np.float32(in_scale)
+    return [first if first > 0 else None] + [act_scale(a) if a > 0 else None for a in np.asarray(a_max)]
+
+
+def fake_quant_bias(b: np.ndarray, s_x, s_w: np.ndarray) -> np.ndarray:
+    """``b`` (out,) as ORT's quantize_bias_static rounds it to int32, dequantized in float32: scale
+    ``s_b = float32(s_x) * s_w`` (float32), code ``rint(float64(b) / float64(s_b))`` clipped to int32,
+    ``float32(code) * s_b``. ``s_x`` None: ``b`` unchanged (its input scale is not known)."""
+    if s_x is None:
+        return b
+    s_b = (np.float32(s_x) * np.asarray(s_w, np.float32)).astype(np.float32)
+    code = np.rint(np.asarray(b, np.float64) / s_b.astype(np.float64))
+    code = np.clip(code, np.iinfo(np.int32).min, np.iinfo(np.int32).max)
+    return (code.astype(np.float32) * s_b).astype(np.float32)
+
+
 def _fake_quant_t(v: torch.Tensor, s: torch.Tensor, zp: int, qmin: int, qmax: int) -> torch.Tensor:
     """torch twin of ``fake_quant`` (the same float32 operations) with the straight-through gradient."""
     code = torch.round(v.detach() / s) + zp
@@ -129,8 +150,10 @@ class QNetwork(nn.Module):
             width = h
         layers.append(nn.Linear(width, self.n_act))
         self.net = nn.Sequential(*layers)
-        if self.qat:  # only QAT networks carry it: plain checkpoints keep their state dict
+        if self.qat:  # only QAT networks carry them: plain checkpoints keep their state dict
             self.register_buffer("act_max", torch.zeros(len(self.hidden), dtype=torch.float32))
+            # the network input's int8 scale (the normalizer's grid step; 0: none), for the first bias
+            self.register_buffer("in_scale", torch.zeros((), dtype=torch.float32))
 
     def forward(self, x: torch.Tensor, observe: bool = False) -> torch.Tensor:
         """Q values; with ``qat`` the fake-quantized network, and ``observe=True`` first updates each
@@ -141,9 +164,12 @@ class QNetwork(nn.Module):
         linears = list(self.net)[0::2]
         h = x
         for i, lin in enumerate(linears):
-            w = lin.weight
-            s_w = torch.from_numpy(weight_scales(w.detach().numpy()))[:, None]
-            h = F.linear(h, _fake_quant_t(w, s_w, 0, W_QMIN, W_QMAX), lin.bias)
+            w, b = lin.weight, lin.bias
+            s_w = weight_scales(w.detach().numpy())
+            # the bias at its int32 rounding (straight through); a_max[i - 1] is this pass's range
+            b_fq = fake_quant_bias(b.detach().numpy(), layer_in_scales(self.in_scale, a_max)[i], s_w)
+            b = torch.from_numpy(np.array(b_fq, np.float32)) + (b - b.detach())
+            h = F.linear(h, _fake_quant_t(w, torch.from_numpy(s_w)[:, None], 0, W_QMIN, W_QMAX), b)
             if i == len(linears) - 1:
                 break
             if observe:
@@ -325,13 +351,19 @@ def load_checkpoint(path_stem) -> tuple[QNetwork, ObsNormalizer, dict]:
             raise ValueError(f"architecture qat={arch.get('qat')} but the weights "
                              f"{'carry' if qat else 'lack'} activation ranges")
         net = QNetwork(arch["n_obs"], arch["n_act"], arch["hidden"], qat=qat)
-        net.load_state_dict({k[4:]: v for k, v in state.items() if k.startswith("net.")})
+        weights = {k[4:]: v for k, v in state.items() if k.startswith("net.")}
+        if qat and "in_scale" not in weights:   # QAT checkpoints before the bias rounding: no input scale
+            weights["in_scale"] = torch.zeros((), dtype=torch.float32)
+        net.load_state_dict(weights)
         # checkpoints written before the clip existed have no "normalizer.clip": no clip (inf)
         # ... and those written before the input grid no "normalizer.step": no grid (0)
         clip = state["normalizer.clip"].item() if "normalizer.clip" in state else float("inf")
         step = state["normalizer.step"].item() if "normalizer.step" in state else 0.0
         normalizer = ObsNormalizer(state["normalizer.mean"].numpy(), state["normalizer.inv_std"].numpy(),
                                    clip, step)
+        if qat and net.in_scale.item() not in (0.0, normalizer.step):
+            raise ValueError(f"network input scale {net.in_scale.item()} is not the normalizer's grid step "
+                             f"{normalizer.step}")
     except Exception as e:  # noqa: BLE001 - any failure here means a bad file
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise ValueError(f"checkpoint {pt}: cannot load weights ({msg})") from None
