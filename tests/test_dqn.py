@@ -601,14 +601,19 @@ def test_numpy_backend_matches_torch_autograd_and_adam():
         b = ReplayBatch(*(torch.cat([t] * 8) for t in b))  # batch 32
         l_np, l_th = a_np.train_step(b), a_th.train_step(b)
         assert l_np == pytest.approx(l_th, rel=1e-4, abs=1e-6)
-    for net_a, net_b in ((a_np.q, a_th.q), (a_np.q_target, a_th.q_target)):
-        for p, r in zip(net_a.parameters(), net_b.parameters(), strict=True):
-            assert torch.allclose(p, r, atol=2e-5), (p - r).abs().max()
+    _assert_same_networks(a_np, a_th)
     x = rng.normal(size=(5, 26)).astype(np.float32)
     assert np.allclose(a_np.q_values(x), a_th.q_values(x), atol=1e-4)
     # the numpy backend trains the torch module's own parameters
     with torch.no_grad():
         assert np.allclose(a_np.q(torch.from_numpy(x)).numpy(), a_np.q_values(x), atol=1e-6)
+
+
+def _assert_same_networks(a_np, a_th):
+    """The numpy- and torch-backend agents' online and target networks hold the same parameters."""
+    for net_a, net_b in ((a_np.q, a_th.q), (a_np.q_target, a_th.q_target)):
+        for p, r in zip(net_a.parameters(), net_b.parameters(), strict=True):
+            assert torch.allclose(p, r, atol=2e-5), (p - r).abs().max()
 
 
 def test_numpy_backend_matches_torch_with_qat(one_thread):
@@ -635,9 +640,7 @@ def test_numpy_backend_matches_torch_with_qat(one_thread):
     torch.testing.assert_close(a_np.q.act_max, a_th.q.act_max, rtol=1e-6, atol=0)
     for a in (a_np, a_th):
         assert torch.equal(a.q_target.act_max, a.q.act_max)
-    for net_a, net_b in ((a_np.q, a_th.q), (a_np.q_target, a_th.q_target)):
-        for p, r in zip(net_a.parameters(), net_b.parameters(), strict=True):
-            assert torch.allclose(p, r, atol=2e-5), (p - r).abs().max()
+    _assert_same_networks(a_np, a_th)
     x = rng.normal(size=(200, 26)).astype(np.float32)
     assert np.allclose(a_np.q_values(x), a_th.q_values(x), atol=1e-4)
     with torch.no_grad():
