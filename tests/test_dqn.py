@@ -251,6 +251,28 @@ def test_qat_forward_paths_agree(backend, one_thread):
     assert np.array_equal(greedy_policy(agent.q, norm)(obs), q_t.argmax(axis=1))
 
 
+def test_qat_inference_cache_is_the_training_forward():
+    """Without gradients QNetwork rounds its layers once and reuses them: bit-equal to the gradient
+    pass, and rounded anew after any in-place write (numpy views too) or a change of range."""
+    net = _qat_net(3)
+    net.in_scale.fill_(6.0 / 127)
+    x = torch.randn(300, 26) * 4
+
+    def same():
+        with torch.no_grad():
+            cached = net(x)
+        return torch.equal(cached, net(x).detach())
+
+    assert same() and same()
+    with torch.no_grad():
+        before = net(x)
+    net.net[0].weight.detach().numpy()[0, :5] *= 1.5     # no version bump: compared by value
+    net.act_max.numpy()[1] = 3.0
+    assert same()
+    with torch.no_grad():
+        assert not torch.equal(net(x), before)
+
+
 def test_qat_ranges_follow_deepcopy_snapshot_and_restore():
     """The numpy backend writes the ranges through views of ``act_max``: a deep copy trains its own,
     and snapshot / restore put them back with the weights."""

@@ -160,6 +160,8 @@ class QNetwork(nn.Module):
         hidden layer's range with this batch (``observe_max``) before quantizing with it."""
         if not self.qat:
             return self.net(x)
+        if not observe and not torch.is_grad_enabled():
+            return self._forward_inference(x)
         a_max = self.act_max.numpy()   # a view: observe_max writes the buffer
         linears = list(self.net)[0::2]
         h = x
@@ -178,6 +180,40 @@ class QNetwork(nn.Module):
                 h = _fake_quant_t(h, torch.tensor(act_scale(a_max[i])), ACT_ZP, ACT_QMIN, ACT_QMAX)
             else:
                 h = torch.relu(h)
+        return h
+
+    def _rounded_layers(self) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]]:
+        """(weight, bias, output scale or None) per layer as ``forward`` rounds them, cached while the
+        parameters and buffers hold the values they were rounded from (compared by value: optimizer
+        steps, soft updates and numpy views all write in place)."""
+        a_max = self.act_max.numpy()
+        key = np.concatenate([t.detach().numpy().ravel() for t in (*self.parameters(), *self.buffers())])
+        cached = getattr(self, "_rounded_key", None)
+        if cached is None or not np.array_equal(cached, key):
+            linears = list(self.net)[0::2]
+            in_scales = layer_in_scales(self.in_scale, a_max)
+            layers = []
+            for i, lin in enumerate(linears):
+                w = lin.weight.detach().numpy()
+                s_w = weight_scales(w)
+                b = fake_quant_bias(lin.bias.detach().numpy(), in_scales[i], s_w)
+                s_out = act_scale(a_max[i]) if i < len(linears) - 1 and a_max[i] > 0 else None
+                layers.append((torch.from_numpy(fake_quant(w, s_w[:, None], 0, W_QMIN, W_QMAX)),
+                               torch.from_numpy(np.array(b, np.float32)),
+                               None if s_out is None else torch.tensor(s_out)))
+            self._rounded_layers_cache, self._rounded_key = layers, key
+        return self._rounded_layers_cache
+
+    def _forward_inference(self, x: torch.Tensor) -> torch.Tensor:
+        """``forward`` without gradients on the cached rounded layers (the same float32 operations)."""
+        layers = self._rounded_layers()
+        h = x
+        for i, (w, b, s) in enumerate(layers):
+            h = F.linear(h, w, b)
+            if i == len(layers) - 1:
+                break
+            h = torch.relu(h) if s is None else \
+                (torch.round(h / s) + ACT_ZP).clamp(ACT_QMIN, ACT_QMAX).sub(ACT_ZP).mul(s)
         return h
 
     def act_scales(self) -> list[np.float32 | None] | None:
