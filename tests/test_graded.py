@@ -97,7 +97,38 @@ def test_graded_pickup_sits_above_normal_operation(quick_plant):
 
     peak = normal_peak_pu(normal_currents_pu(quick_plant), quick_plant.samples_per_cycle)
     assert peak.shape == (5,) and (peak > 0.1).all() and (peak < 10).all()   # load currents, in pu
-    assert graded_settings(quick_plant, ResetRule.DECLINE)[3] == 1.5
-    assert graded_settings(quick_plant, ResetRule.FLAT)[3] == 0.0
+    assert graded_settings(quick_plant, ResetRule.DECLINE)[1]["pickup_mult"] == 1.5
+    assert graded_settings(quick_plant, ResetRule.FLAT)[1]["pickup_mult"] == 0.0
+    with pytest.raises(ValueError, match="unknown graded setting 'pickup'"):
+        graded_settings(quick_plant, pickup=1.0)
     with pytest.raises(ValueError, match="pickup_mult"):
         graded_policies(quick_plant, pickup_mult=-1.0)
+
+
+def test_graded_decline_holds_under_a_depressed_voltage():
+    """A falling current under a low, flat voltage is the DFT's swing on the DC offset: keep counting;
+    the same fall with the voltage recovering (or never depressed) is a clearing: reset."""
+    act = graded_policy(2, 0.1, (1, 5, 7, 9), ResetRule.DECLINE, v_hold_pu=0.9)
+    swing = _obs([[36, 35.5, 33, 30]], 4)
+    swing[:, 3:24:6] = 0.3                                         # phase-a voltage held at 0.3 pu
+    assert act(swing).tolist() == [0]
+    recovering = swing.copy()
+    recovering[:, 21] = 0.45                                       # the latest sample recovers by 0.15 pu
+    assert act(recovering).tolist() == [10]
+    assert act(_obs([[36, 35.5, 33, 30]], 4)).tolist() == [10]     # voltage at 1 pu: a clearing
+    assert graded_policy(2, 0.1, (1, 5, 7, 9), ResetRule.DECLINE)(swing).tolist() == [10]   # hold off
+
+
+def test_graded_window_arming_catches_a_slow_rise():
+    """Rising 0.07 pu per sample (below delta 0.1) through a 2 pu pickup: only Arm.WINDOW arms; a
+    steady current above the pickup (load growth) arms neither."""
+    from trainer.graded import Arm
+
+    slow = _obs([[1.95, 2.02, 2.09, 2.16]], 0)
+    flat = _obs([[2.5, 2.5, 2.5, 2.5]], 0)
+    step = graded_policy(2, 0.1, (1, 5, 7, 9), ResetRule.DECLINE, pickup_pu=2.0, arm=Arm.STEP)
+    window = graded_policy(2, 0.1, (1, 5, 7, 9), ResetRule.DECLINE, pickup_pu=2.0, arm=Arm.WINDOW)
+    assert step(slow).tolist() == [0] and window(slow).tolist() == [7]
+    assert step(flat).tolist() == [0] and window(flat).tolist() == [0]
+    with pytest.raises(ValueError, match="arm"):
+        graded_policy(2, 0.1, (1, 5, 7, 9), ResetRule.DECLINE, arm="window")

@@ -5,7 +5,9 @@ and the 11-action counter (section 4) allow, written as a protection engineer wo
 definite-time relays, with the counter as the timer:
 
 * a relay arms its counter when its largest phase current rises by more than ``delta`` (pu) from one
-  sample to the next (relays of height 3 and more wait for three rising samples in a row);
+  sample to the next (relays of height 3 and more wait for three rising samples in a row), or, with
+  ``Arm.WINDOW`` (the DECLINE rule's default), by more than ``delta`` over its history (a
+  high-impedance fault's slow rise through the pickup);
 * the counter value grows with the relay's height in the relay tree (``counters[h]``), so a
   downstream relay trips first;
 * an armed relay resets when the current says its downstream relay has cleared the fault, by one of
@@ -18,6 +20,9 @@ definite-time relays, with the counter as the timer:
     ``m - 1`` samples back, less ``delta``. A clearing shows as that decline once the fault samples
     leave the DFT window, at most one cycle after inception; the counters must outlast it, which
     takes ``tick > 1`` (counters 1 / 5 / 7 / 9 by height at tick 4: 4, 20, 28 and 36 samples).
+    With ``v_hold_pu`` (default 0.9 pu; 0: off) the decline counts only where the relay's voltage is
+    not held down: a falling current under a depressed, flat voltage is the DFT's swing on the fault's
+    decaying DC offset (up to ~15% in three samples), not a clearing, which recovers the voltage.
 
 ``delta`` per relay is ``delta_mult`` times the 99.9th percentile of the per-sample change of the
 current magnitudes in normal operation (noise and ADC quantization).
@@ -53,10 +58,17 @@ class ResetRule(enum.Enum):
     DECLINE = "decline"    # the current fell below rel times its value m - 1 samples back (tick > 1)
 
 
-# the settings each rule was tuned with on configs/paper.toml (tick 1 and tick 4)
+class Arm(enum.Enum):
+    STEP = "step"          # the current rose by more than delta in the latest sample(s)
+    WINDOW = "window"      # ... or by more than delta over the history (a slow high-impedance rise)
+
+
+# the settings each rule was tuned with on configs/paper.toml (tick 1 and tick 4; docs section 9)
 DEFAULTS = {
-    ResetRule.FLAT: {"counters": (1, 5, 9, 9), "delta_mult": 5.0, "pickup_mult": 0.0},
-    ResetRule.DECLINE: {"counters": (1, 5, 7, 9), "delta_mult": 3.0, "pickup_mult": 1.5},
+    ResetRule.FLAT: {"counters": (1, 5, 9, 9), "delta_mult": 5.0, "pickup_mult": 0.0, "rel": 0.9,
+                     "v_hold_pu": 0.0, "v_rise_pu": 0.02, "arm": Arm.STEP},
+    ResetRule.DECLINE: {"counters": (1, 5, 7, 9), "delta_mult": 3.0, "pickup_mult": 1.5, "rel": 0.92,
+                        "v_hold_pu": 0.9, "v_rise_pu": 0.02, "arm": Arm.WINDOW},
 }
 
 
@@ -96,8 +108,16 @@ def normal_peak_pu(currents: np.ndarray, skip: int) -> np.ndarray:
 
 def graded_policy(height: int, delta_pu: float, counters: tuple[int, ...], rule: ResetRule, *,
                   stop_samples: int = 2, rel: float = 0.9, history: int = 4,
-                  counter_max: int = 9, pickup_pu: float | None = None) -> Callable:
-    """obs (B, 6 history + 2) float32 -> actions (B,) of one relay (``pickup_pu``: None, no pickup)."""
+                  counter_max: int = 9, pickup_pu: float | None = None, v_hold_pu: float = 0.0,
+                  v_rise_pu: float = 0.02, arm: Arm = Arm.STEP) -> Callable:
+    """obs (B, 6 history + 2) float32 -> actions (B,) of one relay (``pickup_pu``: None, no pickup).
+
+    ``v_hold_pu`` (DECLINE rule; 0: off): a falling current is not taken for a clearing while the
+    relay's lowest phase voltage is below ``v_hold_pu`` and no phase voltage has risen by more than
+    ``v_rise_pu`` over the history: the fault is still there, and the fall is the one-cycle DFT's swing
+    on the decaying DC offset (a clearing shows as the voltage's recovery within a sample or two).
+    ``arm``: ``Arm.WINDOW`` also arms on a rise of more than ``delta`` over the whole history, which a
+    high-impedance fault's slow rise through the pickup gives where no single sample does."""
     if history < 2:
         raise ValueError(f"history must be >= 2 for a rise to be seen, got {history}")
     if not 1 <= stop_samples <= history - 1:
@@ -105,20 +125,29 @@ def graded_policy(height: int, delta_pu: float, counters: tuple[int, ...], rule:
                          f"got {stop_samples}")
     if not 0.0 < rel <= 1.0:
         raise ValueError(f"rel must be in (0, 1], got {rel}")
+    if not isinstance(arm, Arm):
+        raise ValueError(f"arm must be an Arm, got {arm!r}")
     k = counters[min(height, len(counters) - 1)]
     need = min(3, history - 1) if height >= 3 else 1
     n_mag = N_CHANNELS * history
 
     def act(obs: np.ndarray) -> np.ndarray:
-        i = obs[:, :n_mag].reshape(len(obs), history, N_CHANNELS)[:, :, :3]    # oldest first
+        x = obs[:, :n_mag].reshape(len(obs), history, N_CHANNELS)                # oldest first
+        i, v = x[:, :, :3], x[:, :, 3:]
+        m = i.max(axis=2)
         d = i[:, 1:] - i[:, :-1]                                                 # (B, m-1, 3)
         rising = d.max(axis=2)[:, ::-1] > delta_pu                               # [:, 0]: the latest step
         start = rising[:, :need].all(axis=1)
+        if arm is Arm.WINDOW:
+            start = start | (m[:, -1] - m[:, 0] > delta_pu)
         if rule is ResetRule.FLAT:
             cleared = ~rising[:, :stop_samples].any(axis=1)
         elif rule is ResetRule.DECLINE:
-            m = i.max(axis=2)
             cleared = (m[:, -1] < rel * m[:, 0] - delta_pu) & (m[:, -1] < m[:, -2])
+            if v_hold_pu > 0:
+                v_low = np.where(v[:, -1] > 0, v[:, -1], np.inf).min(axis=1)    # absent phases are 0
+                recovering = (v[:, -1] - v[:, 0]).max(axis=1) > v_rise_pu
+                cleared &= (v_low >= v_hold_pu) | recovering
         else:
             raise ValueError(f"unknown reset rule {rule!r}")
         if pickup_pu is not None:
@@ -134,35 +163,36 @@ def graded_policy(height: int, delta_pu: float, counters: tuple[int, ...], rule:
     return act
 
 
-def graded_settings(plant: Plant, rule: ResetRule | None = None, delta_mult: float | None = None,
-                    counters: tuple[int, ...] | None = None, pickup_mult: float | None = None
-                    ) -> tuple[ResetRule, float, tuple[int, ...], float]:
-    """The settings left None filled in: the rule by the plant's tick (``rule_for_tick``), then
-    ``DEFAULTS[rule]`` (``pickup_mult`` 0: no pickup)."""
+def graded_settings(plant: Plant, rule: ResetRule | None = None, **given) -> tuple[ResetRule, dict]:
+    """The rule (None: by the plant's tick, ``rule_for_tick``) and its settings: ``DEFAULTS[rule]``
+    with the ``given`` ones that are not None (``pickup_mult`` 0: no pickup; ``v_hold_pu`` 0: off)."""
     rule = rule_for_tick(plant.agent.tick) if rule is None else rule
-    counters = DEFAULTS[rule]["counters"] if counters is None else tuple(counters)
-    delta_mult = DEFAULTS[rule]["delta_mult"] if delta_mult is None else delta_mult
-    pickup_mult = DEFAULTS[rule]["pickup_mult"] if pickup_mult is None else pickup_mult
-    return rule, delta_mult, counters, pickup_mult
+    unknown = set(given) - set(DEFAULTS[rule])
+    if unknown:
+        raise ValueError(f"unknown graded setting {sorted(unknown)[0]!r}")
+    settings = {**DEFAULTS[rule], **{k: v for k, v in given.items() if v is not None}}
+    settings["counters"] = tuple(settings["counters"])
+    settings["arm"] = Arm(settings["arm"])
+    return rule, settings
 
 
-def graded_policies(plant: Plant, rule: ResetRule | None = None, delta_mult: float | None = None,
-                    counters: tuple[int, ...] | None = None, stop_samples: int = 2,
-                    rel: float = 0.9, pickup_mult: float | None = None) -> dict[str, Callable]:
-    """Every relay's graded policy, for ``trainer.evaluate.CallableBank`` (unset: ``graded_settings``)."""
-    rule, delta_mult, counters, pickup_mult = graded_settings(plant, rule, delta_mult, counters, pickup_mult)
+def graded_policies(plant: Plant, rule: ResetRule | None = None, stop_samples: int = 2,
+                    **given) -> dict[str, Callable]:
+    """Every relay's graded policy, for ``trainer.evaluate.CallableBank`` (settings: ``graded_settings``)."""
+    rule, s = graded_settings(plant, rule, **given)
     agent = plant.agent
-    if any(not 1 <= c <= agent.counter_max for c in counters):
-        raise ValueError(f"counters must be 1..{agent.counter_max}, got {counters}")
-    if not pickup_mult >= 0:
-        raise ValueError(f"pickup_mult must be >= 0 (0: no pickup), got {pickup_mult}")
+    if any(not 1 <= c <= agent.counter_max for c in s["counters"]):
+        raise ValueError(f"counters must be 1..{agent.counter_max}, got {s['counters']}")
+    if not s["pickup_mult"] >= 0:
+        raise ValueError(f"pickup_mult must be >= 0 (0: no pickup), got {s['pickup_mult']}")
     currents = normal_currents_pu(plant)
-    delta = noise_delta_pu(currents, delta_mult)
-    pickup = pickup_mult * normal_peak_pu(currents, plant.samples_per_cycle) if pickup_mult else None
-    return {r: graded_policy(plant.section.relays[r].height, float(delta[i]), counters, rule,
-                             stop_samples=stop_samples, rel=rel, history=agent.history,
+    delta = noise_delta_pu(currents, s["delta_mult"])
+    pickup = s["pickup_mult"] * normal_peak_pu(currents, plant.samples_per_cycle) if s["pickup_mult"] else None
+    return {r: graded_policy(plant.section.relays[r].height, float(delta[i]), s["counters"], rule,
+                             stop_samples=stop_samples, rel=s["rel"], history=agent.history,
                              counter_max=agent.counter_max,
-                             pickup_pu=None if pickup is None else float(pickup[i]))
+                             pickup_pu=None if pickup is None else float(pickup[i]),
+                             v_hold_pu=s["v_hold_pu"], v_rise_pu=s["v_rise_pu"], arm=s["arm"])
             for i, r in enumerate(plant.section.names)}
 
 
@@ -180,23 +210,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--delta-mult", type=float, default=None, help="default: the rule's DEFAULTS")
     ap.add_argument("--counters", default=None, help="counter value by tree height, e.g. 1,5,7,9")
     ap.add_argument("--stop-samples", type=int, default=2, help="flat rule: samples without a rise")
-    ap.add_argument("--rel", type=float, default=0.9, help="decline rule: fraction of the earlier current")
+    ap.add_argument("--rel", type=float, default=None, help="decline rule: fraction of the earlier current")
     ap.add_argument("--pickup-mult", type=float, default=None,
                     help="pickup over the normal-operation peak current (0: none; default: the config's "
                          "[nested] guide_pickup_mult, else the rule's DEFAULTS)")
+    ap.add_argument("--v-hold-pu", type=float, default=None,
+                    help="decline rule: no clearing below this voltage unless it recovers (0: off)")
+    ap.add_argument("--arm", choices=[a.value for a in Arm], default=None, help="arming rule")
     args = ap.parse_args(argv)
     config = load_config(args.config)
     plant = build_plant_or_fail(config)
     names = plant.section.names
     pickup_arg = config.section("nested").get("guide_pickup_mult") if args.pickup_mult is None else args.pickup_mult
-    rule, delta_mult, counters, pickup_mult = graded_settings(
-        plant, ResetRule(args.reset) if args.reset else None, args.delta_mult,
-        tuple(int(v) for v in args.counters.split(",")) if args.counters else None, pickup_arg)
-    bank = CallableBank(plant, graded_policies(plant, rule, delta_mult, counters, args.stop_samples, args.rel,
-                                               pickup_mult))
+    given = {"delta_mult": args.delta_mult, "pickup_mult": pickup_arg, "rel": args.rel,
+             "v_hold_pu": args.v_hold_pu, "arm": args.arm,
+             "counters": tuple(int(v) for v in args.counters.split(",")) if args.counters else None}
+    rule, settings = graded_settings(plant, ResetRule(args.reset) if args.reset else None, **given)
+    bank = CallableBank(plant, graded_policies(plant, rule, args.stop_samples, **settings))
     out = {"config": args.config, "config_sha256": config.sha256, "episodes_per_class": args.episodes,
-           "tick": plant.agent.tick, "reset": rule.value, "counters": counters, "delta_mult": delta_mult,
-           "stop_samples": args.stop_samples, "rel": args.rel, "pickup_mult": pickup_mult, "classes": {}}
+           "tick": plant.agent.tick, "reset": rule.value, "stop_samples": args.stop_samples,
+           **{k: (v.value if isinstance(v, Arm) else v) for k, v in settings.items()}, "classes": {}}
     for c, (cname, cls) in enumerate(CLASSES.items()):
         seed = 777 + c
         scen, who = class_scenarios(plant, cls, args.episodes, seed)
