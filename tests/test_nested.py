@@ -49,6 +49,11 @@ def test_nested_config_validation():
     for bad in (-1.0, "1.25", True, float("inf"), float("nan")):
         with pytest.raises(ValueError, match="guide_pickup_mult"):
             NestedConfig.from_dict({"guide_pickup_mult": bad})
+    for bad in (1.0, -0.1):
+        with pytest.raises(ValueError, match="late_start_fraction"):
+            NestedConfig.from_dict({"late_start_fraction": bad})
+    with pytest.raises(ValueError, match="late_start_max_samples"):
+        NestedConfig.from_dict({"late_start_max_samples": 0})
     assert NestedConfig.from_dict({}).guide_pickup_mult is None      # the graded rule's own default
     assert NestedConfig.from_dict({"guide_pickup_mult": 0}).guide_pickup_mult == 0
 
@@ -67,6 +72,25 @@ def test_guided_episodes_feed_the_buffer_but_not_the_curves(quick_plant):
         sizes[frac] = res.agents["R5"].n_transitions
     # the guided half stores its transitions too (other actions, so other trip steps and episode ends)
     assert sizes[0.0] > 0 and sizes[0.5] > 0 and sizes[0.0] != sizes[0.5]
+
+
+def test_late_starts_hold_the_learner_after_inception(quick_plant):
+    """Late-start episodes (a random learner held at action 0 from inception, so other trip steps and
+    episode ends) feed the buffer and stay out of the curves."""
+    from nestrelay.config import load_config
+
+    cfg = load_config()
+    dqn = DQNConfig.from_mapping({**cfg.section("dqn"), "learning_starts": 10**6, "eps_decay_episodes": 10**6})
+    runs = {}
+    for frac in (0.0, 0.9):
+        ncfg = NestedConfig.from_dict({**cfg.section("nested"), "episodes_per_relay": 32, "parallel_envs": 32,
+                                       "late_start_fraction": frac, "late_start_max_samples": 16,
+                                       "select_every": 0, "candidates": 1, "mix_local": 1.0, "mix_backup": 0.0,
+                                       "mix_remote": 0.0, "mix_none": 0.0})
+        res = train_nested(quick_plant, dqn, ncfg, seed=4, progress=False, only=["R5"])
+        runs[frac] = (len(res.curves["R5"].reward), res.agents["R5"].n_transitions)
+    assert runs[0.0][0] == 32 and 0 < runs[0.9][0] < 16     # held episodes are not curve points
+    assert runs[0.9][1] > 0 and runs[0.9][1] != runs[0.0][1]
 
 
 def test_phase_rotation_names_known_relays(quick_plant):

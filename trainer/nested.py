@@ -109,6 +109,12 @@ class NestedConfig:
     # tick) instead of epsilon-greedily; their transitions enter the replay buffer like any other
     # (DQN learns off-policy), and the learning curves leave those episodes out
     guide_fraction: float = 0.0
+    # late starts (beyond the paper; 0 = off): in this fraction of each batch's other fault episodes the
+    # learners are held at action 0 for 1..late_start_max_samples samples from inception (drawn per
+    # episode), so their buffers hold the states of a start they missed, labelled by the graded policy
+    # (expert_weight); the learning curves leave those episodes out
+    late_start_fraction: float = 0.0
+    late_start_max_samples: int = 8
     # the relays not trained yet (beyond the paper: "graded"; the paper: "null", see Untrained)
     untrained: Untrained = Untrained.NULL
     # the graded policy's pickup (beyond the paper; None: its reset rule's default, trainer.graded.DEFAULTS;
@@ -139,6 +145,10 @@ class NestedConfig:
                 raise ValueError(f"nested.{name} must be >= 1, got {getattr(cfg, name)}")
         if not 0.0 <= cfg.guide_fraction < 1.0:
             raise ValueError(f"nested.guide_fraction must be in [0, 1), got {cfg.guide_fraction}")
+        if not 0.0 <= cfg.late_start_fraction < 1.0:
+            raise ValueError(f"nested.late_start_fraction must be in [0, 1), got {cfg.late_start_fraction}")
+        if cfg.late_start_max_samples < 1:
+            raise ValueError(f"nested.late_start_max_samples must be >= 1, got {cfg.late_start_max_samples}")
         p = cfg.guide_pickup_mult
         if p is not None and (isinstance(p, bool) or not isinstance(p, (int, float)) or not 0 <= p < float("inf")):
             raise ValueError(f"nested.guide_pickup_mult must be a number >= 0 (0: no pickup), got {p!r}")
@@ -392,6 +402,10 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
         eps = {r: agents[names[r]].epsilon(done_eps if r in learners else 10**9) for r in updating}
         nstep = {r: NStepAccumulator(dqn.n_step, dqn.gamma, b) for r in updating}
         guided = np.arange(b) < int(cfg.guide_fraction * b)     # the batch's first episodes (< b)
+        late = np.zeros(b, dtype=bool)
+        if cfg.late_start_fraction > 0:   # drawn only when on: the runs without it keep their random stream
+            late = ~guided & sim.has_fault & (rng.random(b) < cfg.late_start_fraction)
+            hold_end = np.where(late, sim.fault_step + rng.integers(1, cfg.late_start_max_samples + 1, b), -1)
         learn = sim.learning_window(tail)
         done = np.zeros((b, R), dtype=bool)
         for _n in range(T):
@@ -407,6 +421,9 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
             if guided.any():
                 for r in learners:
                     actions[guided, r] = guides[names[r]](obs[guided, r])
+            if late.any():
+                held = late & (sim.n >= sim.fault_step) & (sim.n < hold_end)
+                actions[np.ix_(held, learners)] = 0
             res = sim.step(actions)
             done = res.done
             learn_next = sim.learning_window(tail)
@@ -425,9 +442,10 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
         for r in updating:   # truncation at the horizon: bootstrap the pending n-step transitions
             store(r, nstep[r].flush(obs[:, r]))
         failed = episode_failed(classify(sim.record()))
+        shown = ~guided & ~late
         for r in learners:
-            curves[names[r]].reward.extend(ep_reward[~guided, r].tolist())
-            curves[names[r]].failed.extend(failed[~guided].tolist())
+            curves[names[r]].reward.extend(ep_reward[shown, r].tolist())
+            curves[names[r]].failed.extend(failed[shown].tolist())
         done_eps += b
         bar.update(b)
         last = curves[names[learners[0]]]
