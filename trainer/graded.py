@@ -6,8 +6,8 @@ definite-time relays, with the counter as the timer:
 
 * a relay arms its counter when its largest phase current rises by more than ``delta`` (pu) from one
   sample to the next (relays of height 3 and more wait for three rising samples in a row), or, with
-  ``Arm.WINDOW`` (the DECLINE rule's default), by more than ``delta`` over its history (a
-  high-impedance fault's slow rise through the pickup);
+  ``Arm.WINDOW``, by more than ``delta`` over its history (a high-impedance fault's slow rise through
+  the pickup);
 * the counter value grows with the relay's height in the relay tree (``counters[h]``), so a
   downstream relay trips first;
 * an armed relay resets when the current says its downstream relay has cleared the fault, by one of
@@ -20,9 +20,12 @@ definite-time relays, with the counter as the timer:
     ``m - 1`` samples back, less ``delta``. A clearing shows as that decline once the fault samples
     leave the DFT window, at most one cycle after inception; the counters must outlast it, which
     takes ``tick > 1`` (counters 1 / 5 / 7 / 9 by height at tick 4: 4, 20, 28 and 36 samples).
-    With ``v_hold_pu`` (default 0.9 pu; 0: off) the decline counts only where the relay's voltage is
+    With ``v_hold_pu`` (0: off, the default) the decline counts only where the relay's voltage is
     not held down: a falling current under a depressed, flat voltage is the DFT's swing on the fault's
     decaying DC offset (up to ~15% in three samples), not a clearing, which recovers the voltage.
+    On configs/paper.toml (pickup 1.25, 500 episodes per class) ``v_hold_pu`` 0.9 with ``Arm.WINDOW``
+    and ``rel`` 0.92 fails 0.6 / 1.6 / 0 / 0 % against the defaults' 2.2 / 4.0 / 0 / 0 (docs section 9);
+    the ``[nested] guide_*`` keys choose them for training.
 
 ``delta`` per relay is ``delta_mult`` times the 99.9th percentile of the per-sample change of the
 current magnitudes in normal operation (noise and ADC quantization).
@@ -67,8 +70,8 @@ class Arm(enum.Enum):
 DEFAULTS = {
     ResetRule.FLAT: {"counters": (1, 5, 9, 9), "delta_mult": 5.0, "pickup_mult": 0.0, "rel": 0.9,
                      "v_hold_pu": 0.0, "v_rise_pu": 0.02, "arm": Arm.STEP},
-    ResetRule.DECLINE: {"counters": (1, 5, 7, 9), "delta_mult": 3.0, "pickup_mult": 1.5, "rel": 0.92,
-                        "v_hold_pu": 0.9, "v_rise_pu": 0.02, "arm": Arm.WINDOW},
+    ResetRule.DECLINE: {"counters": (1, 5, 7, 9), "delta_mult": 3.0, "pickup_mult": 1.5, "rel": 0.9,
+                        "v_hold_pu": 0.0, "v_rise_pu": 0.02, "arm": Arm.STEP},
 }
 
 
@@ -201,6 +204,7 @@ def main(argv: list[str] | None = None) -> int:
     from nestrelay.pipeline import build_plant_or_fail
     from trainer.evaluate import CLASSES, CallableBank, EvalConfig, _batched, class_scenarios
     from trainer.failures import Failure, episode_failed
+    from trainer.nested import NestedConfig
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default="configs/paper.toml")
@@ -212,8 +216,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--stop-samples", type=int, default=2, help="flat rule: samples without a rise")
     ap.add_argument("--rel", type=float, default=None, help="decline rule: fraction of the earlier current")
     ap.add_argument("--pickup-mult", type=float, default=None,
-                    help="pickup over the normal-operation peak current (0: none; default: the config's "
-                         "[nested] guide_pickup_mult, else the rule's DEFAULTS)")
+                    help="pickup over the normal-operation peak current (0: none; unset here: the config's "
+                         "[nested] guide_* keys, else the rule's DEFAULTS, for this and the settings below)")
     ap.add_argument("--v-hold-pu", type=float, default=None,
                     help="decline rule: no clearing below this voltage unless it recovers (0: off)")
     ap.add_argument("--arm", choices=[a.value for a in Arm], default=None, help="arming rule")
@@ -221,10 +225,11 @@ def main(argv: list[str] | None = None) -> int:
     config = load_config(args.config)
     plant = build_plant_or_fail(config)
     names = plant.section.names
-    pickup_arg = config.section("nested").get("guide_pickup_mult") if args.pickup_mult is None else args.pickup_mult
-    given = {"delta_mult": args.delta_mult, "pickup_mult": pickup_arg, "rel": args.rel,
-             "v_hold_pu": args.v_hold_pu, "arm": args.arm,
-             "counters": tuple(int(v) for v in args.counters.split(",")) if args.counters else None}
+    cli = {"delta_mult": args.delta_mult, "pickup_mult": args.pickup_mult, "rel": args.rel,
+           "v_hold_pu": args.v_hold_pu, "arm": args.arm,
+           "counters": tuple(int(v) for v in args.counters.split(",")) if args.counters else None}
+    given = {**NestedConfig.from_dict(config.section("nested")).guide_settings(),
+             **{k: v for k, v in cli.items() if v is not None}}
     rule, settings = graded_settings(plant, ResetRule(args.reset) if args.reset else None, **given)
     bank = CallableBank(plant, graded_policies(plant, rule, args.stop_samples, **settings))
     out = {"config": args.config, "config_sha256": config.sha256, "episodes_per_class": args.episodes,

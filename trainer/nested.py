@@ -57,7 +57,7 @@ from emulator.plant.scenarios import EvalClass, Scenarios
 from trainer.buffers import NStepAccumulator
 from trainer.dqn import DQNAgent, DQNConfig
 from trainer.failures import classify, episode_failed
-from trainer.graded import graded_policies
+from trainer.graded import Arm, graded_policies
 from trainer.networks import ObsNormalizer
 from trainer.plant import Plant
 from trainer.relay import phase_rotations
@@ -120,6 +120,11 @@ class NestedConfig:
     # the graded policy's pickup (beyond the paper; None: its reset rule's default, trainer.graded.DEFAULTS;
     # 0: no pickup), in times the largest normal-operation phase current the relay sees
     guide_pickup_mult: float | None = None
+    # more of the graded policy's settings (beyond the paper; None: the rule's default): the decline's
+    # fraction ``rel``, the voltage hold ``v_hold_pu`` (0: off) and the arming rule ``arm`` (trainer.graded.Arm)
+    guide_rel: float | None = None
+    guide_v_hold_pu: float | None = None
+    guide_arm: str | None = None
 
     @classmethod
     def from_dict(cls, d: dict) -> NestedConfig:
@@ -152,6 +157,13 @@ class NestedConfig:
         p = cfg.guide_pickup_mult
         if p is not None and (isinstance(p, bool) or not isinstance(p, (int, float)) or not 0 <= p < float("inf")):
             raise ValueError(f"nested.guide_pickup_mult must be a number >= 0 (0: no pickup), got {p!r}")
+        if cfg.guide_rel is not None and not 0 < cfg.guide_rel <= 1:
+            raise ValueError(f"nested.guide_rel must be in (0, 1], got {cfg.guide_rel!r}")
+        if cfg.guide_v_hold_pu is not None and not 0 <= cfg.guide_v_hold_pu < float("inf"):
+            raise ValueError(f"nested.guide_v_hold_pu must be >= 0 (0: off), got {cfg.guide_v_hold_pu!r}")
+        if cfg.guide_arm is not None and cfg.guide_arm not in {a.value for a in Arm}:
+            raise ValueError(f"nested.guide_arm must be one of {', '.join(a.value for a in Arm)}, "
+                             f"got {cfg.guide_arm!r}")
         if not cfg.tail_cycles >= 0:
             raise ValueError(f"nested.tail_cycles must be >= 0, got {cfg.tail_cycles}")
         if cfg.select_every < 0:
@@ -170,6 +182,12 @@ class NestedConfig:
             raise ValueError("nested.mix_local + mix_backup + mix_remote + mix_none must be 1 (each >= 0), "
                              "mix_backup_fail and mix_remote_fail in [0, 1]")
         return cfg
+
+    def guide_settings(self) -> dict:
+        """The graded policy's settings the config chooses (for ``trainer.graded.graded_policies``;
+        None: the rule's default)."""
+        return {"pickup_mult": self.guide_pickup_mult, "rel": self.guide_rel,
+                "v_hold_pu": self.guide_v_hold_pu, "arm": self.guide_arm}
 
 
 @dataclass
@@ -319,7 +337,7 @@ def train_nested(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, seed: int,
     history: dict[str, list] = {}
     # the graded policy (its reset rule by the tick), where demonstrations, labels or stand-ins need it
     needed = cfg.guide_fraction > 0 or dqn.expert_weight > 0 or cfg.untrained is Untrained.GRADED
-    guides = graded_policies(plant, pickup_mult=cfg.guide_pickup_mult) if needed else {}
+    guides = graded_policies(plant, **cfg.guide_settings()) if needed else {}
 
     for stage in stages:
         val_scen, val_seed = None, 0
