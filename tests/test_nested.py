@@ -54,6 +54,8 @@ def test_nested_config_validation():
             NestedConfig.from_dict({"late_start_fraction": bad})
     with pytest.raises(ValueError, match="late_start_max_samples"):
         NestedConfig.from_dict({"late_start_max_samples": 0})
+    with pytest.raises(ValueError, match="label_reset_lead"):
+        NestedConfig.from_dict({"label_reset_lead": 1})
     assert NestedConfig.from_dict({}).guide_pickup_mult is None      # the graded rule's own default
     assert NestedConfig.from_dict({"guide_pickup_mult": 0}).guide_pickup_mult == 0
     for key, bad in (("guide_rel", 0.0), ("guide_rel", 1.5), ("guide_v_hold_pu", -0.1), ("guide_arm", "level")):
@@ -221,3 +223,31 @@ def test_through_fault_floor_keeps_the_through_fault_below_the_clip(quick_plant)
     i_std = 1.0 / norm.inv_std[[0, 1, 2]]
     assert np.allclose(i_std, floor, rtol=1e-6)  # the floor binds: normal-operation spread is far below
     assert norm.step == input_step(agent.obs_clip, agent.input_levels)  # and the configured input grid
+
+
+def test_reset_labels_lead_by_a_sample():
+    """With the lead, an armed state is labelled reset when the graded policy resets one observation
+    later (looked at with the counter still armed); idle states and the policy's own labels otherwise
+    stay as they are."""
+    import numpy as np
+
+    from trainer.graded import ResetRule, graded_policy
+    from trainer.nested import expert_labels
+
+    guide = graded_policy(2, 0.1, (1, 5, 7, 9), ResetRule.DECLINE)
+
+    def obs(i, counter):
+        o = np.zeros((1, 26), np.float32)
+        o[0, 0:24:6] = i
+        o[0, 3:24:6] = 1.0
+        o[0, 24], o[0, 25] = 1.0, counter
+        return o
+
+    now, nxt = obs([9.0, 9.0, 9.0, 8.8], 2), obs([9.0, 9.0, 8.8, 7.0], 0)   # the decline shows next
+    assert guide(now).tolist() == [0] and guide(nxt).tolist() == [0]          # next is idle: no reset
+    assert expert_labels(guide, now, nxt, None).tolist() == [0]
+    assert expert_labels(guide, now, nxt, 10).tolist() == [10]               # looked at armed: reset
+    idle = obs([9.0, 9.0, 9.0, 8.8], 0)
+    assert expert_labels(guide, idle, nxt, 10).tolist() == guide(idle).tolist()
+    steady = obs([9.0, 9.0, 9.0, 9.0], 2)
+    assert expert_labels(guide, now, steady, 10).tolist() == [0]

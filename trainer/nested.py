@@ -115,6 +115,10 @@ class NestedConfig:
     # (expert_weight); the learning curves leave those episodes out
     late_start_fraction: float = 0.0
     late_start_max_samples: int = 8
+    # reset labels one sample early (beyond the paper; false = off): an armed learner state is labelled
+    # "reset" when the graded policy resets in the next observation, so the learned reset, which lags
+    # its teacher's by about a sample (docs section 9), still comes before the counter ends
+    label_reset_lead: bool = False
     # the relays not trained yet (beyond the paper: "graded"; the paper: "null", see Untrained)
     untrained: Untrained = Untrained.NULL
     # the graded policy's pickup (beyond the paper; None: its reset rule's default, trainer.graded.DEFAULTS;
@@ -173,7 +177,7 @@ class NestedConfig:
                              "must meet the same earlier relays)")
         if cfg.seed < 0:
             raise ValueError(f"nested.seed must be >= 0, got {cfg.seed}")
-        for name in ("freeze_trained", "train_equal_height_together"):
+        for name in ("freeze_trained", "train_equal_height_together", "label_reset_lead"):
             if not isinstance(getattr(cfg, name), bool):
                 raise ValueError(f"nested.{name} must be true or false, got {getattr(cfg, name)!r}")
         mix = (cfg.mix_local, cfg.mix_backup, cfg.mix_remote, cfg.mix_none)
@@ -318,6 +322,21 @@ def validation_failure(plant: Plant, agents: dict[str, DQNAgent], scen: Scenario
     return float(episode_failed(classify(sim.record())).mean())
 
 
+def expert_labels(guide: Callable, obs: np.ndarray, next_obs: np.ndarray, reset_action: int | None) -> np.ndarray:
+    """The graded policy's action in each of ``obs`` (B, n_obs), the learner's labels. With
+    ``reset_action`` (None: off), an armed state (the counter field, the last, > 0) is labelled reset
+    already when the policy would reset in ``next_obs`` with the counter still armed: the learned
+    reset, which lags its teacher's by about a sample (docs/relay_agent.md section 9), then still comes
+    before the counter ends."""
+    expert = guide(obs)
+    if reset_action is None:
+        return expert
+    peek = np.array(next_obs, copy=True)
+    armed = obs[:, -1] > 0
+    peek[:, -1] = np.maximum(obs[:, -1], 1)
+    return np.where(armed & (guide(peek) == reset_action), reset_action, expert)
+
+
 def train_nested(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, seed: int,
                  progress: bool = True, only: list[str] | None = None) -> NestedResult:
     """Run the nested schedule; ``only`` restricts it to the stages holding these relays (a leaf
@@ -393,9 +412,12 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
     stand_ins = ({i: guides[n] for i, n in enumerate(names) if n not in agents}
                  if cfg.untrained is Untrained.GRADED else {})
 
+    reset_lead = plant.agent.n_actions - 1 if cfg.label_reset_lead else None   # the reset action
+
     def store(r: int, transitions: tuple) -> None:
         if transitions:
-            expert = guides[names[r]](transitions[0]) if labels and r in learners else -1
+            expert = (expert_labels(guides[names[r]], transitions[0], transitions[3], reset_lead)
+                      if labels and r in learners else -1)
             agents[names[r]].observe(*transitions, expert=expert)
 
     def validate() -> None:
