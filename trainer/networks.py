@@ -212,8 +212,7 @@ class QNetwork(nn.Module):
             h = F.linear(h, w, b)
             if i == len(layers) - 1:
                 break
-            h = torch.relu(h) if s is None else \
-                (torch.round(h / s) + ACT_ZP).clamp(ACT_QMIN, ACT_QMAX).sub(ACT_ZP).mul(s)
+            h = torch.relu(h) if s is None else _fake_quant_t(h, s, ACT_ZP, ACT_QMIN, ACT_QMAX)
         return h
 
     def act_scales(self) -> list[np.float32 | None] | None:
