@@ -54,8 +54,9 @@ def test_nested_config_validation():
             NestedConfig.from_dict({"late_start_fraction": bad})
     with pytest.raises(ValueError, match="late_start_max_samples"):
         NestedConfig.from_dict({"late_start_max_samples": 0})
-    with pytest.raises(ValueError, match="label_reset_lead"):
-        NestedConfig.from_dict({"label_reset_lead": 1})
+    for key in ("label_reset_lead", "label_input_view"):
+        with pytest.raises(ValueError, match=key):
+            NestedConfig.from_dict({key: 1})
     assert NestedConfig.from_dict({}).guide_pickup_mult is None      # the graded rule's own default
     assert NestedConfig.from_dict({"guide_pickup_mult": 0}).guide_pickup_mult == 0
     for key, bad in (("guide_rel", 0.0), ("guide_rel", 1.5), ("guide_v_hold_pu", -0.1), ("guide_arm", "level")):
@@ -251,3 +252,37 @@ def test_reset_labels_lead_by_a_sample():
     assert expert_labels(guide, idle, nxt, 10).tolist() == guide(idle).tolist()
     steady = obs([9.0, 9.0, 9.0, 9.0], 2)
     assert expert_labels(guide, now, steady, 10).tolist() == [0]
+
+
+def test_labels_on_the_input_view_see_what_the_network_sees():
+    """``input_view`` puts the magnitudes on the normalizer's grid (clip included) and leaves the
+    status features; a decline finer than a grid step is a reset on the raw magnitudes but not on the
+    grid, so the label follows the network's input."""
+    import numpy as np
+
+    from trainer.graded import ResetRule, graded_policy
+    from trainer.nested import expert_labels, input_view
+    from trainer.networks import ObsNormalizer
+
+    n_obs = 26
+    mean = np.zeros(n_obs, np.float32)
+    inv_std = np.ones(n_obs, np.float32)
+    inv_std[:24] = 0.5                                   # 2 pu per unit: a grid step of 1 pu below
+    norm = ObsNormalizer(mean, inv_std, clip=10.0, step=0.5)
+
+    def obs(i, counter):
+        o = np.zeros((1, n_obs), np.float32)
+        o[0, 0:24:6] = i
+        o[0, 3:24:6] = 1.0
+        o[0, 24], o[0, 25] = 1.0, counter
+        return o
+
+    o = obs([9.0, 9.0, 8.6, 7.9], 3)                     # a 12% decline over the history
+    seen = input_view(norm, o, 24)
+    assert seen[0, 0:24:6].tolist() == [9.0, 9.0, 9.0, 8.0]   # on the 1 pu grid (half to even)
+    assert seen[0, 3:24:6].tolist() == [1.0] * 4 and seen[0, 24:].tolist() == [1.0, 3.0]
+    assert input_view(norm, obs([30.0] * 4, 0), 24)[0, 0] == 20.0   # the clip: 10 units of 2 pu
+    guide = graded_policy(2, 0.1, (1, 5, 7, 9), ResetRule.DECLINE)
+    assert expert_labels(guide, o, o, None).tolist() == [10]            # raw: 7.9 < 0.9 * 9 - 0.1
+    assert expert_labels(guide, seen, seen, None).tolist() == [0]       # grid: 8 is not below 8.0
+    assert np.array_equal(norm.invert(norm.apply(seen)), seen)          # the view is a fixed point

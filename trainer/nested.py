@@ -60,7 +60,7 @@ from trainer.failures import classify, episode_failed
 from trainer.graded import Arm, graded_policies
 from trainer.networks import ObsNormalizer
 from trainer.plant import Plant
-from trainer.relay import phase_rotations
+from trainer.relay import N_CHANNELS, phase_rotations
 from trainer.sim import FeederSim
 
 
@@ -119,6 +119,11 @@ class NestedConfig:
     # "reset" when the graded policy resets in the next observation, so the learned reset, which lags
     # its teacher's by about a sample (docs section 9), still comes before the counter ends
     label_reset_lead: bool = False
+    # labels on the learner's view (beyond the paper; false = off, the raw observation): the graded
+    # policy labels the magnitudes as the learner's int8 input grid shows them, so that a label is a
+    # function of the network's input (on the raw magnitudes ~20% of the labels at R2-R4's decisions
+    # differ from those on the grid; docs section 9)
+    label_input_view: bool = False
     # the relays not trained yet (beyond the paper: "graded"; the paper: "null", see Untrained)
     untrained: Untrained = Untrained.NULL
     # the graded policy's pickup (beyond the paper; None: its reset rule's default, trainer.graded.DEFAULTS;
@@ -177,7 +182,7 @@ class NestedConfig:
                              "must meet the same earlier relays)")
         if cfg.seed < 0:
             raise ValueError(f"nested.seed must be >= 0, got {cfg.seed}")
-        for name in ("freeze_trained", "train_equal_height_together", "label_reset_lead"):
+        for name in ("freeze_trained", "train_equal_height_together", "label_reset_lead", "label_input_view"):
             if not isinstance(getattr(cfg, name), bool):
                 raise ValueError(f"nested.{name} must be true or false, got {getattr(cfg, name)!r}")
         mix = (cfg.mix_local, cfg.mix_backup, cfg.mix_remote, cfg.mix_none)
@@ -322,6 +327,15 @@ def validation_failure(plant: Plant, agents: dict[str, DQNAgent], scen: Scenario
     return float(episode_failed(classify(sim.record())).mean())
 
 
+def input_view(normalizer: ObsNormalizer, obs: np.ndarray, n_magnitudes: int) -> np.ndarray:
+    """``obs`` (B, n_obs) with its first ``n_magnitudes`` features as the network's input shows them
+    (``normalizer.invert(normalizer.apply(obs))``: clipped, on the int8 grid); the status features
+    (breaker, counter) as they are."""
+    out = np.array(obs, dtype=np.float32, copy=True)
+    out[:, :n_magnitudes] = normalizer.invert(normalizer.apply(obs))[:, :n_magnitudes]
+    return out
+
+
 def expert_labels(guide: Callable, obs: np.ndarray, next_obs: np.ndarray, reset_action: int | None) -> np.ndarray:
     """The graded policy's action in each of ``obs`` (B, n_obs), the learner's labels. With
     ``reset_action`` (None: off), an armed state (the counter field, the last, > 0) is labelled reset
@@ -414,10 +428,17 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
 
     reset_lead = plant.agent.n_actions - 1 if cfg.label_reset_lead else None   # the reset action
 
+    n_mag = N_CHANNELS * plant.agent.history
+
     def store(r: int, transitions: tuple) -> None:
         if transitions:
-            expert = (expert_labels(guides[names[r]], transitions[0], transitions[3], reset_lead)
-                      if labels and r in learners else -1)
+            expert = -1
+            if labels and r in learners:
+                o, o_next = transitions[0], transitions[3]
+                if cfg.label_input_view:
+                    norm = agents[names[r]].normalizer
+                    o, o_next = input_view(norm, o, n_mag), input_view(norm, o_next, n_mag)
+                expert = expert_labels(guides[names[r]], o, o_next, reset_lead)
             agents[names[r]].observe(*transitions, expert=expert)
 
     def validate() -> None:

@@ -324,6 +324,11 @@ class ObsNormalizer:
             y = (np.rint(y / self.step) * self.step).astype(np.float32)
         return y
 
+    def invert(self, y) -> np.ndarray:
+        """Observation units of a normalized input, ``y / inv_std + mean`` in float32: of ``apply(obs)``,
+        the observation as the network's input (clip and grid) shows it."""
+        return (np.asarray(y, dtype=np.float32) / self.inv_std + self.mean).astype(np.float32)
+
 
 def input_step(clip: float, levels: int) -> np.float32:
     """The int8 input grid's step ``float32(clip / levels)`` (float64 division), 0 for ``levels = 0``
