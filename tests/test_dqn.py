@@ -477,10 +477,10 @@ def test_buffer_sampling():
 def test_config_matches_paper_and_validates():
     d = tomllib.loads((ROOT / "configs" / "paper.toml").read_text())["dqn"]
     cfg = DQNConfig.from_mapping(d)
-    # Table IV, plus advantage learning and the large-margin loss as the preset sets them (the
-    # defaults, 0, are the paper's target and loss)
-    beyond = {k: d[k] for k in ("action_gap_alpha", "expert_weight", "expert_margin")}
-    assert cfg == DQNConfig(**beyond) and cfg.hidden == (128, 64)
+    # Table IV, plus advantage learning, the large-margin loss and the longer replay buffer as the
+    # preset sets them (the defaults, 0 and 10,000, are the paper's target, loss and buffer)
+    beyond = {k: d[k] for k in ("action_gap_alpha", "expert_weight", "expert_margin", "buffer_size")}
+    assert cfg == DQNConfig(**beyond) and cfg.hidden == (128, 64) and DQNConfig().buffer_size == 10000
     for kw, key in [({"tau": 0.0}, "tau"), ({"gamma": 1.5}, "gamma"), ({"batch_size": 0}, "batch_size"),
                     ({"hidden": [128, -1]}, "hidden"), ({"eps_end": 2.0}, "eps_end"),
                     ({"double_dqn": 1}, "double_dqn"), ({"train_every": 1.5}, "train_every"),
