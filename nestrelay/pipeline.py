@@ -172,6 +172,7 @@ def run_evaluation(config, policies_dir: Path, out: Path, episodes: int | None =
 
     from nestrelay import report as rp
     from trainer import evaluate as ev
+    from trainer.graded import normal_currents_pu, normal_peak_pu
 
     torch.set_num_threads(1)
     plant = build_plant_or_fail(config)
@@ -190,6 +191,8 @@ def run_evaluation(config, policies_dir: Path, out: Path, episodes: int | None =
     kept = {}
     failure_rates = ev.failure_rates(plant, banks, ecfg, seed + 100, progress, keep=kept)
     response, samples = ev.response_times(plant, kept, list(banks))
+    peak_pu = normal_peak_pu(normal_currents_pu(plant), plant.samples_per_cycle)
+    floor = ev.level_floor(plant, kept, max(ecfg.robustness_pct, default=0) / 100, peak_pu)
     robustness = ev.robustness(plant, banks, ecfg, seed + 200, progress=progress)
     hours = ecfg.security_hours if security_hours is None else security_hours
     security = ev.security(plant, banks, ecfg, seed + 300, hours, progress) if hours > 0 else {}
@@ -206,8 +209,8 @@ def run_evaluation(config, policies_dir: Path, out: Path, episodes: int | None =
     rp.plot_robustness(robustness, out / "robustness.png")
     rp.plot_response_histograms(samples, out / "response_times.png")
     horizon = ecfg.horizon_cycles
-    return {"failure_rates": failure_rates, "response_time_ms": response, "robustness": robustness,
-            "security": security, "settings": settings, "current_study": pdf_summary,
+    return {"failure_rates": failure_rates, "level_floor": floor, "response_time_ms": response,
+            "robustness": robustness, "security": security, "settings": settings, "current_study": pdf_summary,
             "meta": {"config": config.path, "config_sha256": config.sha256, "seed": seed,
                      "feeder_sha256": plant.feeder_hash, "horizon_cycles": horizon,
                      "horizon_ms": round(1000 * horizon / plant.f_hz, 1),

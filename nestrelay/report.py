@@ -146,6 +146,14 @@ def markdown(report: dict) -> str:
                             + ", ".join(f"{r} {_pct(v)}" for r, v in row[m]["per_relay"].items()) for m in methods)
             lines.append(f"- {cname.replace('_', ' ')}: {per}")
         lines.append("")
+    lf = report.get("level_floor")
+    if lf and len(lf) > 1:
+        parts = [f"{_pct(d['rate'])} [{_pct(d['ci'][0])}, {_pct(d['ci'][1])}] of the {c.replace('_', ' ')} episodes"
+                 for c, d in lf.items() if c != "over_pct"]
+        lines += [f"Level floor: in {' and '.join(parts)} the steady fault current at the relay due to trip is "
+                  f"below {1 + lf['over_pct'] / 100:g} times its normal-operation peak. An overcurrent element "
+                  f"that rides through the robustness sweep's +{lf['over_pct']:g}% load cannot see those "
+                  "faults by their level: a floor under its failure rate.", ""]
     rt = report.get("response_time_ms")
     if rt:
         lines += ["## Response time (inception -> trip command, ms)", "",

@@ -85,3 +85,31 @@ def test_rl_bank_null_policy_fails_every_local_fault(quick_plant):
     scen, who = ev.class_scenarios(quick_plant, EvalClass.LOCAL_FAULT, 10, seed=3)
     res = ev.run_episodes(quick_plant, ev.RLBank(quick_plant, {}), scen, 200, 16, 3)
     assert np.all(res.kinds[np.arange(10), who] == Failure.FN_PRIMARY)
+
+
+def test_level_floor_counts_the_faults_below_a_robust_pickup(quick_plant):
+    """Bolted faults all sit above the level floor; far-out high-impedance faults at light load all sit
+    below it; the share grows with the load margin and is the relays' shares pooled."""
+    from trainer.graded import normal_currents_pu, normal_peak_pu
+
+    peak = normal_peak_pu(normal_currents_pu(quick_plant, episodes=40), quick_plant.samples_per_cycle)
+    kept = {}
+    for cname, cls in (("local_fault", EvalClass.LOCAL_FAULT), ("backup", EvalClass.BACKUP)):
+        scen, who = ev.class_scenarios(quick_plant, cls, 40, seed=9, trend_range=(0.7, 0.7))
+        kept[(cname, "rl")] = (scen, who, None)
+    for (_, _), (scen, _, _) in kept.items():
+        scen.faults.rf_ohm[:] = 0.01
+    bolted = ev.level_floor(quick_plant, kept, 0.15, peak)
+    assert bolted["over_pct"] == 15.0 and bolted["local_fault"]["rate"] == 0 and bolted["backup"]["rate"] == 0
+    for (_, _), (scen, _, _) in kept.items():
+        scen.faults.rf_ohm[:] = 1e5
+    far = ev.level_floor(quick_plant, kept, 0.15, peak)
+    assert far["local_fault"]["rate"] == 1 and far["backup"]["rate"] == 1
+    for (_, _), (scen, _, _) in kept.items():
+        scen.faults.rf_ohm[:] = np.geomspace(1.0, 3000.0, len(scen))
+    low, high = (ev.level_floor(quick_plant, kept, over, peak) for over in (0.0, 0.3))
+    for cname in ("local_fault", "backup"):
+        assert low[cname]["rate"] <= high[cname]["rate"]
+        who = kept[(cname, "rl")][1]
+        pooled = sum(v * (who == quick_plant.section.names.index(r)).sum() for r, v in high[cname]["per_relay"].items())
+        assert pooled / len(who) == pytest.approx(high[cname]["rate"])

@@ -9,6 +9,7 @@ REPORT = {
     "meta": {"config": "configs/quick.toml", "config_sha256": "ab" * 32, "seed": 0, "feeder_sha256": "cd" * 32,
              "freeze_trained": True, "horizon_cycles": 120, "horizon_ms": 2000.0},
     "failure_rates": {c: {"rl": ROW, "threshold": ROW} for c in ("local_fault", "backup", "remote_fault", "no_fault")},
+    "level_floor": {"over_pct": 15.0, "local_fault": {**ROW, "rate": 0.0032}, "backup": {**ROW, "rate": 0.007}},
     "response_time_ms": {"rl": {"primary": STAT, "backup": STAT}},
     "robustness": {s: {"increase_pct": [0, 15], "rl": [0.0, 0.01], "threshold": [0.1, 0.5],
                        "ci": {"rl": [[0, 0.1], [0, 0.1]], "threshold": [[0, 0.2], [0.3, 0.7]]}, "n": 30}
@@ -30,3 +31,6 @@ def test_markdown_has_every_section():
                     "Baseline settings", "Plots"):
         assert f"## {heading}" in md
     assert "1.00% [0.10%, 5.00%]" in md and "7.70% / 0.26%" in md   # our rate, its interval, the paper's
+    assert ("Level floor: in 0.32% [0.10%, 5.00%] of the local fault episodes and 0.70% [0.10%, 5.00%] "
+            "of the backup") in md
+    assert "below 1.15 times its normal-operation peak" in md

@@ -289,6 +289,28 @@ def failure_rates(plant: Plant, banks: dict, cfg: EvalConfig, seed: int, progres
     return out
 
 
+def level_floor(plant: Plant, kept: dict, over: float, peak_pu: np.ndarray) -> dict:
+    """The faults no overcurrent element sees by its current's level once it rides through a load
+    ``over`` (0.15: +15%, the robustness sweep's top) above the training's peak. For the classes with a
+    relay due to trip (local fault, backup), from the episodes ``failure_rates`` kept: the share whose
+    steady fault current at that relay (``who``; every breaker closed) is below ``1 + over`` times its
+    normal-operation peak ``peak_pu`` ((R,), pu of the relay's nominal current;
+    ``trainer.graded.normal_peak_pu``). A floor under any such relay's failure rate, not a result."""
+    names = plant.section.names
+    out: dict = {"over_pct": round(100 * over, 6)}
+    for cname in ("local_fault", "backup"):
+        entry = next((v for (c, _), v in kept.items() if c == cname), None)
+        if entry is None:
+            continue
+        scen, who, _ = entry
+        post = plant.solver.solve(scen.load_mult, scen.trend, scen.faults, np.zeros((len(scen), len(names)), bool))
+        i_a = np.abs(post.i_a).max(axis=2)[np.arange(len(scen)), who]
+        below = i_a < (1 + over) * np.asarray(peak_pu)[who] * plant.calibration.i_nom_a[who]
+        out[cname] = {**_rate(below), "per_relay": {names[r]: round(float(below[who == r].mean()), 6)
+                                                    for r in np.unique(who)}}
+    return out
+
+
 def response_times(plant: Plant, kept: dict, methods: list[str]) -> tuple[dict, dict]:
     """Inception -> trip command and -> breaker open (ms), by role, from the local-fault (primary)
     and backup-class episodes. Returns (statistics, the trip-time samples for histograms)."""
