@@ -121,8 +121,8 @@ class NestedConfig:
     label_reset_lead: bool = False
     # labels on the learner's view (beyond the paper; false = off, the raw observation): the graded
     # policy labels the magnitudes as the learner's int8 input grid shows them, so that a label is a
-    # function of the network's input (on the raw magnitudes ~20% of the labels at R2-R4's decisions
-    # differ from those on the grid; docs section 9)
+    # function of the network's input (at R2-R4 the labels change on 12-29% as many states as the
+    # teacher arms or resets on). Its learners did worse (P16I, docs section 9)
     label_input_view: bool = False
     # the relays not trained yet (beyond the paper: "graded"; the paper: "null", see Untrained)
     untrained: Untrained = Untrained.NULL
