@@ -226,31 +226,36 @@ def test_through_fault_floor_keeps_the_through_fault_below_the_clip(quick_plant)
     assert norm.step == input_step(agent.obs_clip, agent.input_levels)  # and the configured input grid
 
 
+def _relay_obs(i_pu, counter):
+    """One 26-feature observation: phase A current ``i_pu`` over the 4-sample history (oldest first),
+    phase A voltage 1 pu, the breaker closed, the counter at ``counter``; the rest 0."""
+    import numpy as np
+
+    o = np.zeros((1, 26), np.float32)
+    o[0, 0:24:6] = i_pu
+    o[0, 3:24:6] = 1.0
+    o[0, 24], o[0, 25] = 1.0, counter
+    return o
+
+
 def test_reset_labels_lead_by_a_sample():
     """With the lead, an armed state is labelled reset when the graded policy resets one observation
     later (looked at with the counter still armed); idle states and the policy's own labels otherwise
     stay as they are."""
-    import numpy as np
 
     from trainer.graded import ResetRule, graded_policy
     from trainer.nested import expert_labels
 
     guide = graded_policy(2, 0.1, (1, 5, 7, 9), ResetRule.DECLINE)
 
-    def obs(i, counter):
-        o = np.zeros((1, 26), np.float32)
-        o[0, 0:24:6] = i
-        o[0, 3:24:6] = 1.0
-        o[0, 24], o[0, 25] = 1.0, counter
-        return o
-
-    now, nxt = obs([9.0, 9.0, 9.0, 8.8], 2), obs([9.0, 9.0, 8.8, 7.0], 0)   # the decline shows next
+    now = _relay_obs([9.0, 9.0, 9.0, 8.8], 2)
+    nxt = _relay_obs([9.0, 9.0, 8.8, 7.0], 0)                                # the decline shows next
     assert guide(now).tolist() == [0] and guide(nxt).tolist() == [0]          # next is idle: no reset
     assert expert_labels(guide, now, nxt, None).tolist() == [0]
     assert expert_labels(guide, now, nxt, 10).tolist() == [10]               # looked at armed: reset
-    idle = obs([9.0, 9.0, 9.0, 8.8], 0)
+    idle = _relay_obs([9.0, 9.0, 9.0, 8.8], 0)
     assert expert_labels(guide, idle, nxt, 10).tolist() == guide(idle).tolist()
-    steady = obs([9.0, 9.0, 9.0, 9.0], 2)
+    steady = _relay_obs([9.0, 9.0, 9.0, 9.0], 2)
     assert expert_labels(guide, now, steady, 10).tolist() == [0]
 
 
@@ -270,18 +275,11 @@ def test_labels_on_the_input_view_see_what_the_network_sees():
     inv_std[:24] = 0.5                                   # 2 pu per unit: a grid step of 1 pu below
     norm = ObsNormalizer(mean, inv_std, clip=10.0, step=0.5)
 
-    def obs(i, counter):
-        o = np.zeros((1, n_obs), np.float32)
-        o[0, 0:24:6] = i
-        o[0, 3:24:6] = 1.0
-        o[0, 24], o[0, 25] = 1.0, counter
-        return o
-
-    o = obs([9.0, 9.0, 8.6, 7.9], 3)                     # a 12% decline over the history
+    o = _relay_obs([9.0, 9.0, 8.6, 7.9], 3)              # a 12% decline over the history
     seen = input_view(norm, o, 24)
     assert seen[0, 0:24:6].tolist() == [9.0, 9.0, 9.0, 8.0]   # on the 1 pu grid (half to even)
     assert seen[0, 3:24:6].tolist() == [1.0] * 4 and seen[0, 24:].tolist() == [1.0, 3.0]
-    assert input_view(norm, obs([30.0] * 4, 0), 24)[0, 0] == 20.0   # the clip: 10 units of 2 pu
+    assert input_view(norm, _relay_obs([30.0] * 4, 0), 24)[0, 0] == 20.0   # the clip: 10 units of 2 pu
     guide = graded_policy(2, 0.1, (1, 5, 7, 9), ResetRule.DECLINE)
     assert expert_labels(guide, o, o, None).tolist() == [10]            # raw: 7.9 < 0.9 * 9 - 0.1
     assert expert_labels(guide, seen, seen, None).tolist() == [0]       # grid: 8 is not below 8.0

@@ -385,7 +385,7 @@ def test_configs_match_paper_toml():
     beyond = {k: cfg["agent"][k] for k in ("tick", "input_levels", "through_fault_clip_frac")}
     assert AgentConfig.from_mapping(cfg["agent"]) == AgentConfig(**beyond)
     a = AgentConfig()
-    assert a.n_obs == 26 and a.n_actions == 11 and a.op_steps(16) == 0
+    assert a.n_obs == 26 and a.n_magnitudes == 24 and a.n_actions == 11 and a.op_steps(16) == 0
     assert AgentConfig(breaker_op_cycles=3.0).op_steps(16) == 48
     assert AgentConfig(breaker_op_cycles=0.1).op_steps(16) == 2  # rounded up, never early
     quick = tomllib.loads((ROOT / "configs" / "quick.toml").read_text())

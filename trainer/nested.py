@@ -60,7 +60,7 @@ from trainer.failures import classify, episode_failed
 from trainer.graded import Arm, graded_policies
 from trainer.networks import ObsNormalizer
 from trainer.plant import Plant
-from trainer.relay import N_CHANNELS, phase_rotations
+from trainer.relay import phase_rotations
 from trainer.sim import FeederSim
 
 
@@ -262,7 +262,7 @@ def fit_normalizer(plant: Plant, rng: np.random.Generator, episodes: int, relay_
     for _ in range(plant.episode_steps - 1):
         obs.append(sim.step().obs[:, relay_index])
         normal.append(~sim.faulted)
-    return ObsNormalizer.fit_normal(np.concatenate(obs), np.concatenate(normal), 6 * agent.history,
+    return ObsNormalizer.fit_normal(np.concatenate(obs), np.concatenate(normal), agent.n_magnitudes,
                                     agent.std_floors(through), agent.obs_clip, agent.input_levels)
 
 
@@ -427,8 +427,7 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
                  if cfg.untrained is Untrained.GRADED else {})
 
     reset_lead = plant.agent.n_actions - 1 if cfg.label_reset_lead else None   # the reset action
-
-    n_mag = N_CHANNELS * plant.agent.history
+    n_mag = plant.agent.n_magnitudes
 
     def store(r: int, transitions: tuple) -> None:
         if transitions:

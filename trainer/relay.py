@@ -484,6 +484,12 @@ class AgentConfig:
         return observation_size(self.history)
 
     @property
+    def n_magnitudes(self) -> int:
+        """The observation's leading magnitude features (``N_CHANNELS`` per history step); breaker and
+        counter follow."""
+        return N_CHANNELS * self.history
+
+    @property
     def n_actions(self) -> int:
         return self.counter_max + 2
 
