@@ -470,6 +470,37 @@ def test_buffer_sampling():
         ReplayBuffer(5, 3).sample(np.random.default_rng(0), 1)
 
 
+def test_decision_share_draws_from_the_arm_and_reset_states():
+    """``decision_share``: that share of a minibatch comes from the transitions whose expert label is
+    not the null action, the rest uniformly; 0 draws exactly what ``rng.integers`` alone draws; a
+    decision slot overwritten by a plain transition is never drawn as a decision."""
+    buf = ReplayBuffer(100, 3)
+    experts = np.where(np.arange(60) % 20 == 5, 10, np.where(np.arange(60) % 20 == 7, 3, 0))  # 6 decisions
+    experts[:3] = -1                                            # unlabelled rows are no decisions
+    buf.add(*_rows(0, 60), expert=experts)
+    assert buf.n_decisions == 6
+    dec = set(np.flatnonzero(experts > 0).tolist())
+    idx = buf.indices(np.random.default_rng(1), 4000, 0.25)
+    assert set(idx[:1000].tolist()) == dec                      # the first quarter: decisions only
+    assert 0.05 < np.isin(idx[1000:], list(dec)).mean() < 0.15  # the rest uniform (6 of 60)
+    assert np.array_equal(buf.indices(np.random.default_rng(2), 64),
+                          np.random.default_rng(2).integers(0, 60, size=64))
+    b = buf.sample(np.random.default_rng(3), 32, 1.0)
+    assert set((b.experts.numpy() > 0).tolist()) == {True}
+    small = ReplayBuffer(8, 3)
+    small.add(*_rows(0, 4), expert=np.array([0, 10, 0, 0]))    # slot 1 holds a decision
+    small.add(*_rows(4, 6))                                     # ...overwritten (slots 4-7, 0, 1)
+    idx = small.indices(np.random.default_rng(4), 200, 1.0)
+    assert np.all(small.experts[idx] <= 0) and len(set(idx.tolist())) > 4   # stale: uniform draws
+    for backend in ("numpy", "torch"):   # the agent's minibatch: the one decision row, 8 times
+        agent = DQNAgent(DQNConfig(learning_starts=8, batch_size=8, buffer_size=64, gradient_steps=1,
+                                   decision_share=1.0, expert_weight=1.0), 3, 11, seed=0, backend=backend)
+        agent.observe(*_rows(0, 16), expert=np.where(np.arange(16) == 3, 10, 0))
+        assert agent.update() is not None
+        y = agent.last_target.numpy()
+        assert np.all(y == y[0]) and y[0] == pytest.approx(1.5)   # row 3: reward 1.5, terminal
+
+
 # --------------------------------------------------------------------------------------------------
 # Config, schedule, update gating
 # --------------------------------------------------------------------------------------------------
@@ -487,7 +518,8 @@ def test_config_matches_paper_and_validates():
                     ({"learning_rate": float("nan")}, "learning_rate"),
                     ({"action_gap_alpha": 1.0}, "action_gap_alpha"), ({"action_gap_alpha": -0.1}, "action_gap_alpha"),
                     ({"expert_weight": -1.0}, "expert_weight"), ({"expert_margin": float("inf")}, "expert_margin"),
-                    ({"qat": 1}, "qat"), ({"qat": "true"}, "qat")]:
+                    ({"qat": 1}, "qat"), ({"qat": "true"}, "qat"),
+                    ({"decision_share": 1.5}, "decision_share"), ({"decision_share": -0.1}, "decision_share")]:
         with pytest.raises(ValueError, match=key):
             DQNConfig(**kw)
     with pytest.raises(ValueError, match="nope"):

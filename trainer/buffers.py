@@ -1,5 +1,6 @@
-"""Replay buffer (a numpy ring of transitions, sampled uniformly with replacement) and the n-step
-accumulator that turns each environment's one-step transitions into n-step ones."""
+"""Replay buffer (a numpy ring of transitions, sampled uniformly with replacement, optionally with a
+share of each minibatch drawn from its decision states) and the n-step accumulator that turns each
+environment's one-step transitions into n-step ones."""
 
 from __future__ import annotations
 
@@ -30,6 +31,11 @@ class ReplayBuffer:
 
     ``done`` marks a *terminal* transition (the relay tripped): no bootstrapping from ``next_obs``.
     A truncation at the horizon is not terminal; pass done = False for it.
+
+    A transition whose expert label is an action other than 0 (the null action: hold, count down)
+    is a *decision state*: the expert arms or resets there. The buffer keeps their slots in a second
+    ring, so ``indices`` can draw a share of a minibatch from them (a slot overwritten since by a
+    transition that is not a decision state is replaced by a uniform draw).
     """
 
     def __init__(self, capacity: int, n_obs: int):
@@ -45,6 +51,8 @@ class ReplayBuffer:
         self.experts = np.full(self.capacity, -1, dtype=np.int64)   # -1: no expert label
         self.pos = 0  # next slot to write
         self.size = 0
+        self.decision_slots = np.zeros(self.capacity, dtype=np.int64)  # ring of decision-state slots
+        self.n_decisions = 0  # decision states written so far (the ring holds the last `capacity`)
 
     def __len__(self) -> int:
         return self.size
@@ -74,11 +82,29 @@ class ReplayBuffer:
         self.experts[idx] = expert
         self.pos = int((self.pos + k) % self.capacity)
         self.size = min(self.size + k, self.capacity)
+        slots = idx[expert > 0]
+        if len(slots):
+            self.decision_slots[(self.n_decisions + np.arange(len(slots))) % self.capacity] = slots
+            self.n_decisions += len(slots)
 
-    def sample(self, rng: np.random.Generator, batch: int) -> ReplayBatch:
+    def indices(self, rng: np.random.Generator, batch: int, decision_share: float = 0.0) -> np.ndarray:
+        """``batch`` slots drawn uniformly with replacement; with ``decision_share`` > 0, the first
+        ``round(decision_share * batch)`` of them from the decision states instead (uniformly over
+        those the buffer holds; uniform draws where it holds none). With ``decision_share`` 0 the
+        draws are those of ``rng.integers(0, size, batch)`` alone."""
         if self.size == 0:
             raise ValueError("cannot sample from an empty replay buffer")
         idx = rng.integers(0, self.size, size=batch)
+        n_dec = min(self.n_decisions, self.capacity)
+        k = round(decision_share * batch)
+        if k and n_dec:
+            pick = self.decision_slots[rng.integers(0, n_dec, size=k)]
+            live = self.experts[pick] > 0          # not overwritten since by a non-decision transition
+            idx[:k] = np.where(live, pick, idx[:k])
+        return idx
+
+    def sample(self, rng: np.random.Generator, batch: int, decision_share: float = 0.0) -> ReplayBatch:
+        idx = self.indices(rng, batch, decision_share)
         return ReplayBatch(
             torch.from_numpy(self.obs[idx]),
             torch.from_numpy(self.actions[idx]),

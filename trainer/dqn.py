@@ -24,6 +24,9 @@ Update (one gradient step, repeated ``gradient_steps`` times every ``train_every
   (``observe(..., expert=)``; -1: none) add ``lam / b * sum (max_a [Q_online(s, a) + l (a != a_E)]
   - Q_online(s, a_E))`` over the batch's labelled rows, ``l = expert_margin``: the expert's action
   must lead every other by ``l`` in Q, while the TD term keeps the values consistent with the reward;
+- with ``decision_share = s > 0`` (beyond the paper), a share ``s`` of each minibatch is drawn from
+  the buffer's decision states, the transitions whose expert label arms or resets
+  (``ReplayBuffer.indices``); the rest, and every minibatch with ``s = 0``, uniformly;
 - soft target update after every gradient step: ``theta_target <- theta_target + tau (theta - theta_target)``.
 
 Observations are normalized by the agent's ``ObsNormalizer`` before they reach the network and before
@@ -127,6 +130,10 @@ class DQNConfig:
     loss; see the module docstring)."""
     expert_margin: float = 0.0
     """The margin l (Q units) by which the expert's action must lead every other action."""
+    decision_share: float = 0.0
+    """Share of each minibatch drawn from the buffer's decision states, the transitions whose expert
+    label arms or resets (beyond the paper; 0: uniform sampling; ``ReplayBuffer.indices``). The
+    states that decide coordination are a few percent of a stage's transitions."""
     qat: bool = False
     """Quantization-aware training (False: the paper's float training; see the module docstring)."""
 
@@ -161,6 +168,8 @@ class DQNConfig:
         for key in ("expert_weight", "expert_margin"):
             if not num(key) >= 0:
                 raise ValueError(f"[dqn] {key} must be >= 0, got {getattr(self, key)!r}")
+        if not 0 <= num("decision_share") <= 1:
+            raise ValueError(f"[dqn] decision_share must be in [0, 1], got {self.decision_share!r}")
         if not 0 <= num("action_gap_alpha") < 1:
             raise ValueError(f"[dqn] action_gap_alpha must be in [0, 1), got {self.action_gap_alpha!r}")
         for key in ("double_dqn", "qat"):
@@ -385,7 +394,7 @@ class DQNAgent:
         for _ in range(c.gradient_steps):
             if self.backend == "numpy":
                 buf = self.buffer
-                idx = self.rng.integers(0, buf.size, size=c.batch_size)
+                idx = buf.indices(self.rng, c.batch_size, c.decision_share)
                 x = self._x
                 np.take(buf.obs, idx, axis=0, out=x[: c.batch_size])
                 np.take(buf.next_obs, idx, axis=0, out=x[c.batch_size:])
@@ -393,7 +402,7 @@ class DQNAgent:
                 loss = self._np_step(x, buf.actions[idx], buf.rewards[idx], buf.dones[idx], buf.steps[idx],
                                      buf.experts[idx])
             else:
-                batch = self.buffer.sample(self.rng, c.batch_size)   # fancy indexing: a copy, own rows
+                batch = self.buffer.sample(self.rng, c.batch_size, c.decision_share)  # a copy, own rows
                 self.augment(batch.obs.numpy(), batch.next_obs.numpy())
                 loss = self.train_step(batch)
         return loss
