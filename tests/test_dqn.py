@@ -508,10 +508,13 @@ def test_decision_share_draws_from_the_arm_and_reset_states():
 def test_config_matches_paper_and_validates():
     d = tomllib.loads((ROOT / "configs" / "paper.toml").read_text())["dqn"]
     cfg = DQNConfig.from_mapping(d)
-    # Table IV, plus advantage learning, the large-margin loss and the longer replay buffer as the
-    # preset sets them (the defaults, 0 and 10,000, are the paper's target, loss and buffer)
-    beyond = {k: d[k] for k in ("action_gap_alpha", "expert_weight", "expert_margin", "buffer_size")}
+    # Table IV, plus advantage learning, the large-margin loss, the longer replay buffer and the
+    # decision-state share as the preset sets them (the defaults, 0, 10,000 and 0, are the paper's
+    # target, loss, buffer and uniform sampling)
+    beyond = {k: d[k] for k in ("action_gap_alpha", "expert_weight", "expert_margin", "buffer_size",
+                                "decision_share")}
     assert cfg == DQNConfig(**beyond) and cfg.hidden == (128, 64) and DQNConfig().buffer_size == 10000
+    assert DQNConfig().decision_share == 0.0 and cfg.decision_share > 0
     for kw, key in [({"tau": 0.0}, "tau"), ({"gamma": 1.5}, "gamma"), ({"batch_size": 0}, "batch_size"),
                     ({"hidden": [128, -1]}, "hidden"), ({"eps_end": 2.0}, "eps_end"),
                     ({"double_dqn": 1}, "double_dqn"), ({"train_every": 1.5}, "train_every"),
