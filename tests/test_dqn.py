@@ -508,11 +508,11 @@ def test_decision_share_draws_from_the_arm_and_reset_states():
 def test_config_matches_paper_and_validates():
     d = tomllib.loads((ROOT / "configs" / "paper.toml").read_text())["dqn"]
     cfg = DQNConfig.from_mapping(d)
-    # Table IV, plus advantage learning, the large-margin loss, the longer replay buffer and the
-    # decision-state share as the preset sets them (the defaults, 0, 10,000 and 0, are the paper's
-    # target, loss, buffer and uniform sampling)
+    # Table IV, plus advantage learning, the large-margin loss, the longer replay buffer, the
+    # decision-state share and quantization-aware training as the preset sets them (the defaults,
+    # 0, 10,000, 0 and false, are the paper's target, loss, buffer, uniform sampling and float training)
     beyond = {k: d[k] for k in ("action_gap_alpha", "expert_weight", "expert_margin", "buffer_size",
-                                "decision_share")}
+                                "decision_share", "qat")}
     assert cfg == DQNConfig(**beyond) and cfg.hidden == (128, 64) and DQNConfig().buffer_size == 10000
     assert DQNConfig().decision_share == 0.0 and cfg.decision_share > 0
     for kw, key in [({"tau": 0.0}, "tau"), ({"gamma": 1.5}, "gamma"), ({"batch_size": 0}, "batch_size"),
@@ -530,10 +530,11 @@ def test_config_matches_paper_and_validates():
 
 
 def test_qat_config_key():
-    """[dqn] qat: false in both presets (the paper's float training), a bool, and it makes QAT networks."""
-    for name in ("paper.toml", "quick.toml"):
+    """[dqn] qat: true in the paper preset (its int8 firmware is the trained policy), false in the
+    quick one (the paper's float training), a bool, and it makes QAT networks."""
+    for name, qat in (("paper.toml", True), ("quick.toml", False)):
         d = tomllib.loads((ROOT / "configs" / name).read_text())["dqn"]
-        assert d["qat"] is False and DQNConfig.from_mapping(d).qat is False
+        assert d["qat"] is qat and DQNConfig.from_mapping(d).qat is qat
     assert DQNConfig().qat is False and DQNConfig.from_mapping({"qat": True}).qat is True
     agent = DQNAgent(DQNConfig(qat=True), seed=0)
     assert agent.q.qat and agent.q_target.qat and not DQNAgent(DQNConfig(), seed=0).q.qat
