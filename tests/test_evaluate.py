@@ -97,16 +97,18 @@ def test_level_floor_counts_the_faults_below_a_robust_pickup(quick_plant):
     for cname, cls in (("local_fault", EvalClass.LOCAL_FAULT), ("backup", EvalClass.BACKUP)):
         scen, who = ev.class_scenarios(quick_plant, cls, 40, seed=9, trend_range=(0.7, 0.7))
         kept[(cname, "rl")] = (scen, who, None)
-    for (_, _), (scen, _, _) in kept.items():
-        scen.faults.rf_ohm[:] = 0.01
+
+    def with_rf(rf_ohm):
+        for scen, _, _ in kept.values():
+            scen.faults.rf_ohm[:] = rf_ohm
+
+    with_rf(0.01)
     bolted = ev.level_floor(quick_plant, kept, 0.15, peak)
     assert bolted["over_pct"] == 15.0 and bolted["local_fault"]["rate"] == 0 and bolted["backup"]["rate"] == 0
-    for (_, _), (scen, _, _) in kept.items():
-        scen.faults.rf_ohm[:] = 1e5
+    with_rf(1e5)
     far = ev.level_floor(quick_plant, kept, 0.15, peak)
     assert far["local_fault"]["rate"] == 1 and far["backup"]["rate"] == 1
-    for (_, _), (scen, _, _) in kept.items():
-        scen.faults.rf_ohm[:] = np.geomspace(1.0, 3000.0, len(scen))
+    with_rf(np.geomspace(1.0, 3000.0, 40))                    # both classes hold 40 episodes
     low, high = (ev.level_floor(quick_plant, kept, over, peak) for over in (0.0, 0.3))
     for cname in ("local_fault", "backup"):
         assert low[cname]["rate"] <= high[cname]["rate"]
