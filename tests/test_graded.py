@@ -130,5 +130,9 @@ def test_graded_window_arming_catches_a_slow_rise():
     window = graded_policy(2, 0.1, (1, 5, 7, 9), ResetRule.DECLINE, pickup_pu=2.0, arm=Arm.WINDOW)
     assert step(slow).tolist() == [0] and window(slow).tolist() == [7]
     assert step(flat).tolist() == [0] and window(flat).tolist() == [0]
+    for height, want in ((0, [0]), (1, [5]), (2, [7])):     # window_upstream: a leaf arms on a step only
+        upstream = graded_policy(height, 0.1, (1, 5, 7, 9), ResetRule.DECLINE, pickup_pu=2.0,
+                                 arm=Arm.WINDOW_UPSTREAM)
+        assert upstream(slow).tolist() == want
     with pytest.raises(ValueError, match="arm"):
         graded_policy(2, 0.1, (1, 5, 7, 9), ResetRule.DECLINE, arm="window")

@@ -64,6 +64,7 @@ class ResetRule(enum.Enum):
 class Arm(enum.Enum):
     STEP = "step"          # the current rose by more than delta in the latest sample(s)
     WINDOW = "window"      # ... or by more than delta over the history (a slow high-impedance rise)
+    WINDOW_UPSTREAM = "window_upstream"   # WINDOW for relays with downstream relays, STEP for leaves
 
 
 # the settings each rule was tuned with on configs/paper.toml (tick 1 and tick 4; docs section 9)
@@ -120,7 +121,9 @@ def graded_policy(height: int, delta_pu: float, counters: tuple[int, ...], rule:
     ``v_rise_pu`` over the history: the fault is still there, and the fall is the one-cycle DFT's swing
     on the decaying DC offset (a clearing shows as the voltage's recovery within a sample or two).
     ``arm``: ``Arm.WINDOW`` also arms on a rise of more than ``delta`` over the whole history, which a
-    high-impedance fault's slow rise through the pickup gives where no single sample does."""
+    high-impedance fault's slow rise through the pickup gives where no single sample does;
+    ``Arm.WINDOW_UPSTREAM`` does so only at ``height >= 1`` (a leaf arms on a step): the leaves' learners
+    took the window rule for arming on load rises below the pickup (docs/relay_agent.md section 9)."""
     if history < 2:
         raise ValueError(f"history must be >= 2 for a rise to be seen, got {history}")
     if not 1 <= stop_samples <= history - 1:
@@ -133,6 +136,7 @@ def graded_policy(height: int, delta_pu: float, counters: tuple[int, ...], rule:
     k = counters[min(height, len(counters) - 1)]
     need = min(3, history - 1) if height >= 3 else 1
     n_mag = N_CHANNELS * history
+    window = arm is Arm.WINDOW or (arm is Arm.WINDOW_UPSTREAM and height >= 1)
 
     def act(obs: np.ndarray) -> np.ndarray:
         x = obs[:, :n_mag].reshape(len(obs), history, N_CHANNELS)                # oldest first
@@ -141,7 +145,7 @@ def graded_policy(height: int, delta_pu: float, counters: tuple[int, ...], rule:
         d = i[:, 1:] - i[:, :-1]                                                 # (B, m-1, 3)
         rising = d.max(axis=2)[:, ::-1] > delta_pu                               # [:, 0]: the latest step
         start = rising[:, :need].all(axis=1)
-        if arm is Arm.WINDOW:
+        if window:
             start = start | (m[:, -1] - m[:, 0] > delta_pu)
         if rule is ResetRule.FLAT:
             cleared = ~rising[:, :stop_samples].any(axis=1)
