@@ -122,8 +122,8 @@ def graded_policy(height: int, delta_pu: float, counters: tuple[int, ...], rule:
     on the decaying DC offset (a clearing shows as the voltage's recovery within a sample or two).
     ``arm``: ``Arm.WINDOW`` also arms on a rise of more than ``delta`` over the whole history, which a
     high-impedance fault's slow rise through the pickup gives where no single sample does;
-    ``Arm.WINDOW_UPSTREAM`` does so only at ``height >= 1`` (a leaf arms on a step): the leaves' learners
-    took the window rule for arming on load rises below the pickup (docs/relay_agent.md section 9)."""
+    ``Arm.WINDOW_UPSTREAM`` does so only at ``height >= 1`` (a leaf arms on a step); tried against the
+    leaves' false trips at +15% load, which it did not remove (run P25W, docs/relay_agent.md section 9)."""
     if history < 2:
         raise ValueError(f"history must be >= 2 for a rise to be seen, got {history}")
     if not 1 <= stop_samples <= history - 1:
