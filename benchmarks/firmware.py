@@ -334,6 +334,7 @@ def latencies(tables, qdq: bytes, net, xn: np.ndarray, raw: np.ndarray, quick: b
     import onnxruntime as ort
     import torch
 
+    from export.onnx_export import ort_session_options
     from firmware import rfw
 
     n_one, n_batch, rounds = (300, 20_000, 5) if quick else (2000, 100_000, 11)
@@ -354,8 +355,7 @@ def latencies(tables, qdq: bytes, net, xn: np.ndarray, raw: np.ndarray, quick: b
     p_q = ffi.cast("float *", ffi.from_buffer(qb, require_writable=True))
     p_a = ffi.cast("int32_t *", ffi.from_buffer(ab, require_writable=True))
 
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = 1
+    so = ort_session_options()          # the options the parity tests run ORT with
     so.inter_op_num_threads = 1
     sess = ort.InferenceSession(qdq, so, providers=["CPUExecutionProvider"])
     in_name = sess.get_inputs()[0].name

@@ -86,14 +86,29 @@ def check_onnx(model: bytes | str | os.PathLike) -> onnx.ModelProto:
     return proto
 
 
-def run_onnx(model: bytes, xn: np.ndarray, optimize: bool = True) -> np.ndarray:
-    """Run an ONNX policy with onnxruntime (CPU) on normalized observations (n, 26) -> (n, n_act)."""
+def ort_session_options(optimize: bool = True):
+    """onnxruntime session options under which its int8 QGemm is the firmware's exact int32 arithmetic.
+
+    On x86-64 CPUs without VNNI (AVX2 only, e.g. this project's AMD EPYC CI machines) MLAS's U8S8
+    kernels multiply with ``vpmaddubsw``, which saturates the int16 sum of each pair of products, so
+    the int8 model's Q-values differ from exact int32 accumulation in most outputs.
+    ``session.x64quantprecision = 1`` makes ORT widen to int16 products there (slower, exact); on VNNI
+    CPUs it changes nothing. One thread, so results and timings do not depend on the machine's cores."""
     import onnxruntime as ort
 
     so = ort.SessionOptions()
     if not optimize:
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
     so.intra_op_num_threads = 1
+    so.add_session_config_entry("session.x64quantprecision", "1")
+    return so
+
+
+def run_onnx(model: bytes, xn: np.ndarray, optimize: bool = True) -> np.ndarray:
+    """Run an ONNX policy with onnxruntime (CPU) on normalized observations (n, 26) -> (n, n_act)."""
+    import onnxruntime as ort
+
+    so = ort_session_options(optimize)
     try:
         sess = ort.InferenceSession(model, so, providers=["CPUExecutionProvider"])
     except Exception as e:

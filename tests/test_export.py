@@ -134,7 +134,8 @@ def test_float_onnx_is_gemm_opset17_and_matches_torch(setup):
     assert out.type.tensor_type.shape.dim[1].dim_value == 11
     xn = setup["xn"]
     ref = float_q(setup["net"], xn)
-    assert np.abs(run_onnx(setup["float_onnx"], xn) - ref).max() <= 1e-5
+    # float32 sums in another order (ORT's sgemm kernels vary with the CPU): equal to ~1e-6 relative
+    np.testing.assert_allclose(run_onnx(setup["float_onnx"], xn), ref, rtol=1e-5, atol=1e-5)
     assert run_onnx(setup["float_onnx"], xn[:1]).shape == (1, 11)  # dynamic batch
     assert export_float_onnx(setup["net"]) == setup["float_onnx"]  # deterministic bytes
 
@@ -750,15 +751,15 @@ def test_qat_int8_model_equals_the_fake_quantized_network(qat_policy):
 
 def test_qat_float_onnx_is_the_float_shadow(qat_policy):
     """A QAT network's float ONNX model holds the plain float weights: equal to torch's forward with
-    fake quantization off (``net.net``) within 1e-5; the manifest flags the relay as QAT."""
+    fake quantization off (``net.net``) within float32 rounding; the manifest flags the relay as QAT."""
     from export.pipeline import float_shadow
 
     net, arts = qat_policy["net"], qat_policy["arts"]
     xn = qat_policy["xn"][12_000:]
     assert float_shadow(net) is net.net and arts["policy_R5.onnx"] == export_float_onnx(net.net)
-    assert np.abs(run_onnx(arts["policy_R5.onnx"], xn) - float_q(net.net, xn)).max() <= 1e-5
+    np.testing.assert_allclose(run_onnx(arts["policy_R5.onnx"], xn), float_q(net.net, xn), rtol=1e-5, atol=1e-5)
     par = json.loads(arts["summary_R5.json"])["parity"]
-    assert par["float_onnx_max_abs_vs_torch"] <= 1e-5
+    assert par["float_onnx_max_abs_vs_torch"] <= 1e-4     # Q-values up to ~10, float32 summation order
     assert par["int8_shadow_action_agreement"] < par["int8_float_action_agreement"]
     manifest = json.loads(build_export_manifest({"R5": arts}))
     assert manifest["qat"] == {"R5": True}
