@@ -90,6 +90,12 @@ def test_graded_pickup_gates_arming_and_drops_out():
     assert act(_obs([[3, 5, 7, 9]], 4)).tolist() == [0]        # armed, above: count down
     assert act(_obs([[1.2, 1.3, 1.2, 1.3]], 4)).tolist() == [10]   # armed below the pickup: drop out
     assert act(_obs([[1.2, 1.3, 1.2, 1.3]], 0)).tolist() == [0]    # idle below it: hold
+    # with a drop-out ratio of 0.9 an armed relay keeps counting down to 1.8 pu and resets below it
+    hyst = graded_policy(2, 0.1, (1, 5, 7, 9), ResetRule.DECLINE, pickup_pu=2.0, dropout=0.9)
+    assert act(_obs([[1.9, 1.95, 1.9, 1.95]], 4)).tolist() == [10]
+    assert hyst(_obs([[1.9, 1.95, 1.9, 1.95]], 4)).tolist() == [0]
+    assert hyst(_obs([[1.7, 1.75, 1.7, 1.75]], 4)).tolist() == [10]
+    assert hyst(_obs([[1, 1, 1, 1.95]], 0)).tolist() == [0]     # arming still needs the pickup
 
 
 def test_graded_pickup_sits_above_normal_operation(quick_plant):

@@ -59,11 +59,13 @@ def test_nested_config_validation():
             NestedConfig.from_dict({key: 1})
     assert NestedConfig.from_dict({}).guide_pickup_mult is None      # the graded rule's own default
     assert NestedConfig.from_dict({"guide_pickup_mult": 0}).guide_pickup_mult == 0
-    for key, bad in (("guide_rel", 0.0), ("guide_rel", 1.5), ("guide_v_hold_pu", -0.1), ("guide_arm", "level")):
+    for key, bad in (("guide_rel", 0.0), ("guide_rel", 1.5), ("guide_v_hold_pu", -0.1), ("guide_arm", "level"),
+                     ("guide_dropout", 0.0), ("guide_dropout", 1.2)):
         with pytest.raises(ValueError, match=key):
             NestedConfig.from_dict({key: bad})
     chosen = NestedConfig.from_dict({"guide_rel": 0.92, "guide_v_hold_pu": 0.9, "guide_arm": "window"})
-    assert chosen.guide_settings() == {"pickup_mult": None, "rel": 0.92, "v_hold_pu": 0.9, "arm": "window"}
+    assert chosen.guide_settings() == {"pickup_mult": None, "rel": 0.92, "v_hold_pu": 0.9, "arm": "window",
+                                       "dropout": None}
 
 
 def test_guided_episodes_feed_the_buffer_but_not_the_curves(quick_plant):

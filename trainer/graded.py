@@ -33,12 +33,13 @@ current magnitudes in normal operation (noise and ADC quantization).
 With ``pickup_mult`` (the DECLINE rule's default 1.5; 0: off, the FLAT rule's default) the relay
 has a pickup, as an overcurrent element does: ``pickup_mult`` times the largest phase current seen
 in normal operation (``normal_peak_pu``). It arms only above the pickup and resets (drops out) when
-the current is below it. A policy that learns from this one then never needs to tell a
-noise-level rise from a fault's start, a distinction finer than its int8 input grid
-(docs/relay_agent.md section 3a), and a counter armed in normal operation is reset instead of
-running out. Run it through the evaluation
-classes with ``python -m trainer.graded --config configs/paper.toml --episodes 300``; the rule
-follows the config's tick unless ``--reset`` names one.
+the current is at or below ``dropout`` times it (the drop-out ratio; 1, the default: at the pickup;
+an overcurrent element's 0.95 keeps a fault whose current hovers at the pickup from chattering).
+A policy that learns from this one then never needs to tell a noise-level rise from a fault's
+start, a distinction finer than its int8 input grid (docs/relay_agent.md section 3a), and a counter
+armed in normal operation is reset instead of running out. Run it through the evaluation classes
+with ``python -m trainer.graded --config configs/paper.toml --episodes 300``; the rule follows the
+config's tick unless ``--reset`` names one.
 """
 
 from __future__ import annotations
@@ -70,9 +71,9 @@ class Arm(enum.Enum):
 # the settings each rule was tuned with on configs/paper.toml (tick 1 and tick 4; docs section 9)
 DEFAULTS = {
     ResetRule.FLAT: {"counters": (1, 5, 9, 9), "delta_mult": 5.0, "pickup_mult": 0.0, "rel": 0.9,
-                     "v_hold_pu": 0.0, "v_rise_pu": 0.02, "arm": Arm.STEP},
+                     "v_hold_pu": 0.0, "v_rise_pu": 0.02, "arm": Arm.STEP, "dropout": 1.0},
     ResetRule.DECLINE: {"counters": (1, 5, 7, 9), "delta_mult": 3.0, "pickup_mult": 1.5, "rel": 0.9,
-                        "v_hold_pu": 0.0, "v_rise_pu": 0.02, "arm": Arm.STEP},
+                        "v_hold_pu": 0.0, "v_rise_pu": 0.02, "arm": Arm.STEP, "dropout": 1.0},
 }
 
 
@@ -113,7 +114,7 @@ def normal_peak_pu(currents: np.ndarray, skip: int) -> np.ndarray:
 def graded_policy(height: int, delta_pu: float, counters: tuple[int, ...], rule: ResetRule, *,
                   stop_samples: int = 2, rel: float = 0.9, history: int = 4,
                   counter_max: int = 9, pickup_pu: float | None = None, v_hold_pu: float = 0.0,
-                  v_rise_pu: float = 0.02, arm: Arm = Arm.STEP) -> Callable:
+                  v_rise_pu: float = 0.02, arm: Arm = Arm.STEP, dropout: float = 1.0) -> Callable:
     """obs (B, 6 history + 2) float32 -> actions (B,) of one relay (``pickup_pu``: None, no pickup).
 
     ``v_hold_pu`` (DECLINE rule; 0: off): a falling current is not taken for a clearing while the
@@ -158,9 +159,9 @@ def graded_policy(height: int, delta_pu: float, counters: tuple[int, ...], rule:
         else:
             raise ValueError(f"unknown reset rule {rule!r}")
         if pickup_pu is not None:
-            above = i[:, -1].max(axis=1) > pickup_pu
-            start = start & above
-            cleared = cleared | ~above
+            i_now = i[:, -1].max(axis=1)
+            start = start & (i_now > pickup_pu)
+            cleared = cleared | (i_now <= dropout * pickup_pu)
         idle = obs[:, n_mag + 1] == 0
         a = np.zeros(len(obs), dtype=np.int64)
         a[idle & start] = k
@@ -192,6 +193,8 @@ def graded_policies(plant: Plant, rule: ResetRule | None = None, stop_samples: i
         raise ValueError(f"counters must be 1..{agent.counter_max}, got {s['counters']}")
     if not s["pickup_mult"] >= 0:
         raise ValueError(f"pickup_mult must be >= 0 (0: no pickup), got {s['pickup_mult']}")
+    if not 0 < s["dropout"] <= 1:
+        raise ValueError(f"dropout must be in (0, 1], got {s['dropout']}")
     currents = normal_currents_pu(plant)
     delta = noise_delta_pu(currents, s["delta_mult"])
     pickup = s["pickup_mult"] * normal_peak_pu(currents, plant.samples_per_cycle) if s["pickup_mult"] else None
@@ -199,7 +202,8 @@ def graded_policies(plant: Plant, rule: ResetRule | None = None, stop_samples: i
                              stop_samples=stop_samples, rel=s["rel"], history=agent.history,
                              counter_max=agent.counter_max,
                              pickup_pu=None if pickup is None else float(pickup[i]),
-                             v_hold_pu=s["v_hold_pu"], v_rise_pu=s["v_rise_pu"], arm=s["arm"])
+                             v_hold_pu=s["v_hold_pu"], v_rise_pu=s["v_rise_pu"], arm=s["arm"],
+                             dropout=s["dropout"])
             for i, r in enumerate(plant.section.names)}
 
 
@@ -225,12 +229,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--v-hold-pu", type=float, default=None,
                     help="decline rule: no clearing below this voltage unless it recovers (0: off)")
     ap.add_argument("--arm", choices=[a.value for a in Arm], default=None, help="arming rule")
+    ap.add_argument("--dropout", type=float, default=None, help="pickup's drop-out ratio (1: at the pickup)")
     args = ap.parse_args(argv)
     config = load_config(args.config)
     plant = build_plant_or_fail(config)
     names = plant.section.names
     cli = {"delta_mult": args.delta_mult, "pickup_mult": args.pickup_mult, "rel": args.rel,
-           "v_hold_pu": args.v_hold_pu, "arm": args.arm,
+           "v_hold_pu": args.v_hold_pu, "arm": args.arm, "dropout": args.dropout,
            "counters": tuple(int(v) for v in args.counters.split(",")) if args.counters else None}
     given = {**NestedConfig.from_dict(config.section("nested")).guide_settings(),
              **{k: v for k, v in cli.items() if v is not None}}

@@ -130,10 +130,12 @@ class NestedConfig:
     # 0: no pickup), in times the largest normal-operation phase current the relay sees
     guide_pickup_mult: float | None = None
     # more of the graded policy's settings (beyond the paper; None: the rule's default): the decline's
-    # fraction ``rel``, the voltage hold ``v_hold_pu`` (0: off) and the arming rule ``arm`` (trainer.graded.Arm)
+    # fraction ``rel``, the voltage hold ``v_hold_pu`` (0: off), the arming rule ``arm`` (trainer.graded.Arm)
+    # and the pickup's drop-out ratio ``dropout`` (1: resets at the pickup)
     guide_rel: float | None = None
     guide_v_hold_pu: float | None = None
     guide_arm: str | None = None
+    guide_dropout: float | None = None
 
     @classmethod
     def from_dict(cls, d: dict) -> NestedConfig:
@@ -170,6 +172,8 @@ class NestedConfig:
             raise ValueError(f"nested.guide_rel must be in (0, 1], got {cfg.guide_rel!r}")
         if cfg.guide_v_hold_pu is not None and not 0 <= cfg.guide_v_hold_pu < float("inf"):
             raise ValueError(f"nested.guide_v_hold_pu must be >= 0 (0: off), got {cfg.guide_v_hold_pu!r}")
+        if cfg.guide_dropout is not None and not 0 < cfg.guide_dropout <= 1:
+            raise ValueError(f"nested.guide_dropout must be in (0, 1], got {cfg.guide_dropout!r}")
         if cfg.guide_arm is not None and cfg.guide_arm not in {a.value for a in Arm}:
             raise ValueError(f"nested.guide_arm must be one of {', '.join(a.value for a in Arm)}, "
                              f"got {cfg.guide_arm!r}")
@@ -196,7 +200,7 @@ class NestedConfig:
         """The graded policy's settings the config chooses (for ``trainer.graded.graded_policies``;
         None: the rule's default)."""
         return {"pickup_mult": self.guide_pickup_mult, "rel": self.guide_rel,
-                "v_hold_pu": self.guide_v_hold_pu, "arm": self.guide_arm}
+                "v_hold_pu": self.guide_v_hold_pu, "arm": self.guide_arm, "dropout": self.guide_dropout}
 
 
 @dataclass
