@@ -1,6 +1,6 @@
 """numpy integer reference of the quantized policy, reproducing onnxruntime's QGemm bit for bit
 (docs/relay_agent.md sections 3a and 3b) when ORT runs with ``export.onnx_export.ort_session_options``
-(exact int32 products on CPUs without VNNI too).
+(exact on CPUs without VNNI too).
 
 Input:
         xn  = min(max((obs - mean) * inv_std, -clip), clip)                 (float32)
