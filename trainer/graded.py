@@ -132,6 +132,8 @@ def graded_policy(height: int, delta_pu: float, counters: tuple[int, ...], rule:
                          f"got {stop_samples}")
     if not 0.0 < rel <= 1.0:
         raise ValueError(f"rel must be in (0, 1], got {rel}")
+    if not 0.0 < dropout <= 1.0:
+        raise ValueError(f"dropout must be in (0, 1], got {dropout}")
     if not isinstance(arm, Arm):
         raise ValueError(f"arm must be an Arm, got {arm!r}")
     k = counters[min(height, len(counters) - 1)]
@@ -193,8 +195,6 @@ def graded_policies(plant: Plant, rule: ResetRule | None = None, stop_samples: i
         raise ValueError(f"counters must be 1..{agent.counter_max}, got {s['counters']}")
     if not s["pickup_mult"] >= 0:
         raise ValueError(f"pickup_mult must be >= 0 (0: no pickup), got {s['pickup_mult']}")
-    if not 0 < s["dropout"] <= 1:
-        raise ValueError(f"dropout must be in (0, 1], got {s['dropout']}")
     currents = normal_currents_pu(plant)
     delta = noise_delta_pu(currents, s["delta_mult"])
     pickup = s["pickup_mult"] * normal_peak_pu(currents, plant.samples_per_cycle) if s["pickup_mult"] else None
