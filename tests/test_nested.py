@@ -286,3 +286,32 @@ def test_labels_on_the_input_view_see_what_the_network_sees():
     assert expert_labels(guide, o, o, None).tolist() == [10]            # raw: 7.9 < 0.9 * 9 - 0.1
     assert expert_labels(guide, seen, seen, None).tolist() == [0]       # grid: 8 is not below 8.0
     assert np.array_equal(norm.invert(norm.apply(seen)), seen)          # the view is a fixed point
+
+
+def test_outer_episodes_fail_a_grandchild_breaker(quick_plant):
+    """mix_outer: the fault lies in a grandchild's zone and that grandchild's breaker is stuck, so the
+    learner's child clears it as backup; relays without grandchildren get none (their mix renormalized)."""
+    import numpy as np
+
+    from trainer.nested import training_scenarios
+
+    names = quick_plant.section.names
+    relays = quick_plant.section.relays
+    grand = {r: {g for c in relays[r].children for g in relays[c].children} for r in names}
+    mix = {"mix_local": 0.0, "mix_backup": 0.0, "mix_remote": 0.5, "mix_none": 0.0, "mix_outer": 0.5}
+    cfg = NestedConfig.from_dict(mix)
+    for relay in names:
+        scen = training_scenarios(quick_plant, np.random.default_rng(5), 200, [relay], cfg)
+        stuck = scen.breaker_fail.any(axis=1)
+        if grand[relay]:
+            owners = {names[o] for o in scen.owner[stuck]}
+            assert 60 < stuck.sum() < 140 and owners <= grand[relay]
+            rows = np.flatnonzero(stuck)
+            assert (scen.breaker_fail[rows, scen.owner[rows]]).all() and scen.breaker_fail[rows].sum() == len(rows)
+        else:
+            assert not stuck.any()                # remote only, mix_remote_fail 0
+    with pytest.raises(ValueError, match="no training episodes fit R5"):
+        training_scenarios(quick_plant, np.random.default_rng(5), 10, ["R5"],
+                           NestedConfig.from_dict({**mix, "mix_remote": 0.0, "mix_outer": 1.0}))
+    with pytest.raises(ValueError, match="mix_outer must be 1"):
+        NestedConfig.from_dict({**mix, "mix_outer": 0.6})

@@ -84,13 +84,16 @@ class NestedConfig:
     normalizer_episodes: int = 64        # episodes of null-action observations to fit the normalizer
     # the learner's episode mix: faults in its primary zone, in its backup zone (the downstream
     # breaker failing in a fraction ``mix_backup_fail`` of those), remote faults (the owning relay's
-    # breaker failing in a fraction ``mix_remote_fail``: its own backup clears them), no fault
+    # breaker failing in a fraction ``mix_remote_fail``: its own backup clears them), no fault, and
+    # (beyond the paper) faults two levels down with that zone's breaker failing, ``mix_outer``: the
+    # learner's child clears them as backup while the learner rides through and resets
     mix_local: float = 0.35
     mix_backup: float = 0.30
     mix_backup_fail: float = 0.5
     mix_remote_fail: float = 0.0
     mix_remote: float = 0.20
     mix_none: float = 0.15
+    mix_outer: float = 0.0
     # model selection (beyond the paper; 0 / 1 = off): train ``candidates`` independent learners per
     # stage, validate each every ``select_every`` episodes on ``select_episodes`` fixed episodes of the
     # stage's mix, keep the best network seen (lowest episode failure rate, any relay failing)
@@ -189,11 +192,11 @@ class NestedConfig:
         for name in ("freeze_trained", "train_equal_height_together", "label_reset_lead", "label_input_view"):
             if not isinstance(getattr(cfg, name), bool):
                 raise ValueError(f"nested.{name} must be true or false, got {getattr(cfg, name)!r}")
-        mix = (cfg.mix_local, cfg.mix_backup, cfg.mix_remote, cfg.mix_none)
+        mix = (cfg.mix_local, cfg.mix_backup, cfg.mix_remote, cfg.mix_none, cfg.mix_outer)
         fails = (cfg.mix_backup_fail, cfg.mix_remote_fail)
         if any(m < 0 for m in mix) or not all(0 <= f <= 1 for f in fails) or abs(sum(mix) - 1.0) > 1e-9:
-            raise ValueError("nested.mix_local + mix_backup + mix_remote + mix_none must be 1 (each >= 0), "
-                             "mix_backup_fail and mix_remote_fail in [0, 1]")
+            raise ValueError("nested.mix_local + mix_backup + mix_remote + mix_none + mix_outer must be 1 "
+                             "(each >= 0), mix_backup_fail and mix_remote_fail in [0, 1]")
         return cfg
 
     def guide_settings(self) -> dict:
@@ -273,24 +276,37 @@ def fit_normalizer(plant: Plant, rng: np.random.Generator, episodes: int, relay_
 def training_scenarios(plant: Plant, rng: np.random.Generator, n: int, learners: list[str],
                        cfg: NestedConfig):
     """``n`` training episodes focused on the stage's learners (a learner per episode, uniformly):
-    the configured mix of its local, backup-zone, remote and no-fault scenarios. In backup-zone
+    the configured mix of its local, backup-zone, remote, no-fault and outer scenarios. In backup-zone
     episodes the downstream breaker fails with probability ``mix_backup_fail``, so the learner sees
     both cases it must tell apart (hold while the primary clears; trip once it has failed). In remote
     episodes the breaker of the relay owning the faulted zone (if any) fails with probability
     ``mix_remote_fail``: the learner then meets that relay's backup clearing the fault (the evaluation's
-    backup class, seen from two levels up), which it must ride through."""
+    backup class, seen from two levels up), which it must ride through. Remote points lie anywhere
+    on the feeder, so few of them are two levels down (2% for R2 and R3 on the IEEE 34 section):
+    ``mix_outer`` draws those on purpose, a fault in the zone of a grandchild (child with children
+    chosen uniformly, then its child) whose breaker fails, so the learner's child clears it as backup
+    with the tightest coordination margin the learner has to respect."""
     focus = rng.integers(0, len(learners), n)
+    classes = (EvalClass.LOCAL_FAULT, EvalClass.BACKUP, EvalClass.REMOTE_FAULT, EvalClass.NO_FAULT, None)
     parts = []
     for k, relay in enumerate(learners):
         m = int((focus == k).sum())
         if m == 0:
             continue
-        has_kids = bool(plant.section.relays[relay].children)
-        w = np.array([cfg.mix_local, cfg.mix_backup if has_kids else 0.0, cfg.mix_remote, cfg.mix_none])
+        kids = plant.section.relays[relay].children
+        parents = [c for c in kids if plant.section.relays[c].children]   # children with children
+        w = np.array([cfg.mix_local, cfg.mix_backup if kids else 0.0, cfg.mix_remote, cfg.mix_none,
+                      cfg.mix_outer if parents else 0.0])
+        if w.sum() <= 0:
+            raise ValueError(f"nested.mix_*: no training episodes fit {relay} (its mix weights are all 0)")
         counts = rng.multinomial(m, w / w.sum())
-        for cls, c in zip((EvalClass.LOCAL_FAULT, EvalClass.BACKUP, EvalClass.REMOTE_FAULT, EvalClass.NO_FAULT),
-                          counts, strict=True):
+        for cls, c in zip(classes, counts, strict=True):
             if c == 0:
+                continue
+            if cls is None:                          # outer: the child's backup zone, its child failing
+                per = rng.multinomial(int(c), np.full(len(parents), 1.0 / len(parents)))
+                parts += [plant.sampler.sample(rng, int(q), cls=EvalClass.BACKUP, relay=p)
+                          for p, q in zip(parents, per, strict=True) if q]
                 continue
             scen = plant.sampler.sample(rng, int(c), cls=cls, relay=relay)
             if cls is EvalClass.BACKUP:
