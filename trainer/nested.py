@@ -196,7 +196,8 @@ class NestedConfig:
         fails = (cfg.mix_backup_fail, cfg.mix_remote_fail)
         if any(m < 0 for m in mix) or not all(0 <= f <= 1 for f in fails) or abs(sum(mix) - 1.0) > 1e-9:
             raise ValueError("nested.mix_local + mix_backup + mix_remote + mix_none + mix_outer must be 1 "
-                             "(each >= 0), mix_backup_fail and mix_remote_fail in [0, 1]")
+                             f"(each >= 0; got {' + '.join(f'{m:g}' for m in mix)}), "
+                             "mix_backup_fail and mix_remote_fail in [0, 1]")
         return cfg
 
     def guide_settings(self) -> dict:
