@@ -310,8 +310,7 @@ def test_outer_episodes_fail_a_grandchild_breaker(quick_plant):
             assert (scen.breaker_fail[rows, scen.owner[rows]]).all() and scen.breaker_fail[rows].sum() == len(rows)
         else:
             assert not stuck.any()                # remote only, mix_remote_fail 0
-    with pytest.raises(ValueError, match="no training episodes fit R5"):
-        training_scenarios(quick_plant, np.random.default_rng(5), 10, ["R5"],
-                           NestedConfig.from_dict({**mix, "mix_remote": 0.0, "mix_outer": 1.0}))
+    with pytest.raises(ValueError, match="mix_none must be > 0"):
+        NestedConfig.from_dict({**mix, "mix_remote": 0.0, "mix_outer": 1.0})
     with pytest.raises(ValueError, match="mix_outer must be 1"):
         NestedConfig.from_dict({**mix, "mix_outer": 0.6})

@@ -198,6 +198,9 @@ class NestedConfig:
             raise ValueError("nested.mix_local + mix_backup + mix_remote + mix_none + mix_outer must be 1 "
                              f"(each >= 0; got {' + '.join(f'{m:g}' for m in mix)}), "
                              "mix_backup_fail and mix_remote_fail in [0, 1]")
+        if cfg.mix_local + cfg.mix_remote + cfg.mix_none <= 0:
+            raise ValueError("nested.mix_local + mix_remote + mix_none must be > 0 (the episodes every relay "
+                             "has; a leaf has no backup or outer ones)")
         return cfg
 
     def guide_settings(self) -> dict:
@@ -298,8 +301,6 @@ def training_scenarios(plant: Plant, rng: np.random.Generator, n: int, learners:
         parents = [c for c in kids if plant.section.relays[c].children]   # children with children
         w = np.array([cfg.mix_local, cfg.mix_backup if kids else 0.0, cfg.mix_remote, cfg.mix_none,
                       cfg.mix_outer if parents else 0.0])
-        if w.sum() <= 0:
-            raise ValueError(f"nested.mix_*: no training episodes fit {relay} (its mix weights are all 0)")
         counts = rng.multinomial(m, w / w.sum())
         for cls, c in zip(classes, counts, strict=True):
             if c == 0:
