@@ -522,7 +522,9 @@ def test_config_matches_paper_and_validates():
                     ({"action_gap_alpha": 1.0}, "action_gap_alpha"), ({"action_gap_alpha": -0.1}, "action_gap_alpha"),
                     ({"expert_weight": -1.0}, "expert_weight"), ({"expert_margin": float("inf")}, "expert_margin"),
                     ({"qat": 1}, "qat"), ({"qat": "true"}, "qat"),
-                    ({"decision_share": 1.5}, "decision_share"), ({"decision_share": -0.1}, "decision_share")]:
+                    ({"decision_share": 1.5}, "decision_share"), ({"decision_share": -0.1}, "decision_share"),
+                    ({"lr_end": 0.0}, "lr_end"), ({"lr_decay_episodes": -1}, "lr_decay_episodes"),
+                    ({"lr_decay_episodes": 2.5}, "lr_decay_episodes")]:
         with pytest.raises(ValueError, match=key):
             DQNConfig(**kw)
     with pytest.raises(ValueError, match="nope"):
@@ -547,6 +549,31 @@ def test_epsilon_schedule():
     assert agent.epsilon(5) == pytest.approx(0.55)
     assert agent.epsilon(10) == pytest.approx(0.1) and agent.epsilon(1000) == pytest.approx(0.1)
     assert DQNAgent(DQNConfig(eps_decay_episodes=0), seed=0).epsilon(0) == 0.02
+
+
+def test_learning_rate_schedule_and_backends_agree():
+    """set_episode: linear from learning_rate to lr_end over lr_decay_episodes, then flat; constant
+    without a decay; both backends step with the rate set (the same networks after decayed steps)."""
+    cfg = DQNConfig(learning_rate=1e-3, lr_end=1e-4, lr_decay_episodes=10)
+    agent = DQNAgent(cfg, seed=0)
+    assert agent.lr == 1e-3 and agent.set_episode(0) == 1e-3
+    assert agent.set_episode(5) == pytest.approx(5.5e-4) and agent.lr == pytest.approx(5.5e-4)
+    assert agent.set_episode(10) == pytest.approx(1e-4) and agent.set_episode(10**9) == pytest.approx(1e-4)
+    assert DQNAgent(DQNConfig(learning_rate=2e-3), seed=0).set_episode(500) == 2e-3   # no decay: constant
+    a_np, a_th = DQNAgent(cfg, seed=3, backend="numpy"), DQNAgent(cfg, seed=3, backend="torch")
+    a_ref = DQNAgent(cfg, seed=3, backend="numpy")   # the same steps at the initial rate
+    rng = np.random.default_rng(0)
+    for k in range(20):
+        b = ReplayBatch(*(torch.cat([t] * 8) for t in _batch(rng, 4)))
+        for a in (a_np, a_th):
+            a.set_episode(k)
+            a.train_step(b)
+        a_ref.train_step(b)
+    assert a_th.optimizer.param_groups[0]["lr"] == pytest.approx(1e-4)
+    _assert_same_networks(a_np, a_th)
+    # a smaller rate took other steps than the constant one
+    pairs = zip(a_np.q.parameters(), a_ref.q.parameters(), strict=True)
+    assert max(float((p - q).detach().abs().max()) for p, q in pairs) > 1e-5
 
 
 def test_update_gating_and_act():

@@ -125,6 +125,21 @@ def test_learning_window_cuts_the_stationary_tail(quick_plant):
     assert 0 < stored[1.0] < 0.7 * stored[0.0]
 
 
+def test_learning_rate_decays_over_the_learners_stage(quick_plant):
+    """[dqn] lr_decay_episodes: the trainer sets each learner's rate by its stage's episode count, so
+    a stage longer than the decay ends at lr_end."""
+    from nestrelay.config import load_config
+
+    cfg = load_config()
+    dqn = DQNConfig.from_mapping({**cfg.section("dqn"), "learning_starts": 64, "lr_end": 1e-5,
+                                  "lr_decay_episodes": 8})
+    ncfg = NestedConfig.from_dict({**cfg.section("nested"), "episodes_per_relay": 16, "parallel_envs": 8,
+                                   "select_every": 0})
+    res = train_nested(quick_plant, dqn, ncfg, seed=2, progress=False, only=["R5"])
+    agent = res.agents["R5"]
+    assert agent.n_updates > 0 and agent.lr == pytest.approx(1e-5)
+
+
 def test_remote_episodes_fail_the_owners_breaker(quick_plant):
     """mix_remote_fail: in a remote episode the breaker of the relay owning the faulted zone is stuck,
     so the learner meets that relay's backup clearing the fault; faults beyond the section have none."""

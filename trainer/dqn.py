@@ -100,7 +100,14 @@ class DQNConfig:
     tau: float = 0.005
     """Soft target update rate, applied after every gradient step (1.0 = hard copy)."""
     learning_rate: float = 0.0005
-    """Adam learning rate."""
+    """Adam learning rate (at episode 0 of the schedule below)."""
+    lr_end: float = 0.0005
+    """Adam learning rate from episode ``lr_decay_episodes`` on (beyond the paper: its rate is
+    constant). A stage's policy keeps moving at a constant rate, so its greedy decisions flip from one
+    validation check to the next; a decaying rate lets it settle."""
+    lr_decay_episodes: int = 0
+    """Episodes of the linear decay from ``learning_rate`` to ``lr_end`` (0: ``learning_rate``
+    throughout, the paper)."""
     gamma: float = 0.95
     """Discount factor."""
     double_dqn: bool = True
@@ -144,8 +151,8 @@ class DQNConfig:
         if (not isinstance(h, tuple) or not h
                 or any(isinstance(x, bool) or not isinstance(x, int) or x < 1 for x in h)):
             raise ValueError(f"[dqn] hidden must be a non-empty list of positive integers, got {h!r}")
-        for key, lo in (("buffer_size", 1), ("batch_size", 1), ("eps_decay_episodes", 0),
-                        ("learning_starts", 0), ("train_every", 1), ("gradient_steps", 1), ("n_step", 1)):
+        for key, lo in (("buffer_size", 1), ("batch_size", 1), ("eps_decay_episodes", 0), ("learning_starts", 0),
+                        ("lr_decay_episodes", 0), ("train_every", 1), ("gradient_steps", 1), ("n_step", 1)):
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ValueError(f"[dqn] {key} must be an integer >= {lo}, got {v!r}")
@@ -158,8 +165,9 @@ class DQNConfig:
 
         if not 0 < num("tau") <= 1:
             raise ValueError(f"[dqn] tau must be in (0, 1], got {self.tau!r}")
-        if not num("learning_rate") > 0:
-            raise ValueError(f"[dqn] learning_rate must be > 0, got {self.learning_rate!r}")
+        for key in ("learning_rate", "lr_end"):
+            if not num(key) > 0:
+                raise ValueError(f"[dqn] {key} must be > 0, got {getattr(self, key)!r}")
         if not 0 <= num("gamma") <= 1:
             raise ValueError(f"[dqn] gamma must be in [0, 1], got {self.gamma!r}")
         for key in ("eps_start", "eps_end"):
@@ -232,6 +240,7 @@ class DQNAgent:
         self.n_updates = 0  # gradient steps taken
         self._calls = 0
         self.last_target: torch.Tensor | None = None
+        self.lr = float(cfg.learning_rate)   # the Adam rate now (``set_episode``)
         if backend == "torch":
             self.optimizer = torch.optim.Adam(self.q.parameters(), lr=cfg.learning_rate)
             self._online_params = list(self.q.parameters())
@@ -282,6 +291,17 @@ class DQNAgent:
             return float(c.eps_end)
         frac = min(max(episode, 0) / c.eps_decay_episodes, 1.0)
         return float(c.eps_start + (c.eps_end - c.eps_start) * frac)
+
+    def set_episode(self, episode: int) -> float:
+        """Set the learning rate for ``episode`` (linear decay: ``learning_rate`` at episode 0 to
+        ``lr_end`` at ``lr_decay_episodes``, then flat; without a decay, ``learning_rate``); returns it."""
+        c = self.cfg
+        frac = min(max(episode, 0) / c.lr_decay_episodes, 1.0) if c.lr_decay_episodes else 0.0
+        self.lr = float(c.learning_rate + (c.lr_end - c.learning_rate) * frac)
+        if self.optimizer is not None:
+            for group in self.optimizer.param_groups:
+                group["lr"] = self.lr
+        return self.lr
 
     def q_values(self, obs) -> np.ndarray:
         """Q values (B, n_act) float32 of raw observations (B, n_obs)."""
@@ -484,7 +504,7 @@ class DQNAgent:
         tmp /= np.float32(bc2_sqrt)
         tmp += np.float32(eps)
         np.divide(m, tmp, out=tmp)
-        tmp *= np.float32(c.learning_rate / bc1)
+        tmp *= np.float32(self.lr / bc1)
         p -= tmp
         if step % 64 == 0:  # flush tiny moments (see class docstring)
             m[np.abs(m) < 1e-30] = 0.0

@@ -34,7 +34,8 @@ states the learner itself visits), and DQN's large-margin loss pulls the greedy 
 A three-phase learner listed in ``phase_rotation`` (beyond the paper) trains on phase-rotated copies of
 its sampled transitions too (symmetry augmentation, trainer/dqn.py).
 Exploration: epsilon decays linearly from ``eps_start`` to ``eps_end`` over ``eps_decay_episodes`` of
-the relay's own stage (trainer/dqn.py).
+the relay's own stage (trainer/dqn.py), and (beyond the paper) Adam's rate from ``learning_rate`` to
+``lr_end`` over ``lr_decay_episodes``.
 
 Learning curves: per relay, the episodic reward and whether the episode failed (any relay failing,
 trainer/failures.py; as the validation counts) for every training episode. ``episodes_to_converge``:
@@ -482,6 +483,8 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
         # learners follow the exploration schedule; relays of earlier stages that keep learning
         # (freeze_trained = false) explore at the schedule's end value
         eps = {r: agents[names[r]].epsilon(done_eps if r in learners else 10**9) for r in updating}
+        for r in updating:   # the learning-rate schedule likewise
+            agents[names[r]].set_episode(done_eps if r in learners else 10**9)
         nstep = {r: NStepAccumulator(dqn.n_step, dqn.gamma, b) for r in updating}
         guided = np.arange(b) < int(cfg.guide_fraction * b)     # the batch's first episodes (< b)
         late = np.zeros(b, dtype=bool)
