@@ -20,6 +20,7 @@ COMMANDS = {
     "evaluate": "Failure rates, robustness and response times against the baselines.",
     "export": "Quantize policies and export ONNX, int8 ONNX and C tables.",
     "emulate": "Run relay firmware and breakers on a CAN bus.",
+    "diagnose": "The learned relays against their teacher on one relay's cases; one episode traced.",
     "bench": "Benchmarks printing JSON.",
 }
 

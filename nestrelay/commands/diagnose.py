@@ -1,0 +1,91 @@
+"""`nestrelay diagnose --policies runs/x --relay R2 --class backup`: learners against their teacher.
+
+Runs ``--episodes`` episodes of one relay's cases (``--class``) with the learned policies and with
+their graded teacher (trainer/graded.py, the config's ``[nested] guide_*`` settings) and prints the
+failures of each and the episodes only the learners fail. With ``--trace E --watch R3`` it prints
+episode E of the same draw sample by sample instead (trainer/diagnose.py). Episodes are drawn and run
+with seed 100 + the config's seed. ``--out`` also writes the result as JSON there (diagnose.json,
+trace_<E>.json).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from nestrelay.config import load_config
+from nestrelay.errors import UserError
+
+
+def add_arguments(parser):
+    from trainer.evaluate import CLASSES
+
+    parser.add_argument("--policies", required=True, help="folder with policy_<relay>.pt checkpoints")
+    parser.add_argument("--relay", required=True, help="the relay whose cases are drawn (its zone, its backups)")
+    parser.add_argument("--class", dest="cls", choices=list(CLASSES), default="local_fault", help="episode class")
+    parser.add_argument("--episodes", type=int, default=300, help="episodes drawn")
+    parser.add_argument("--trace", type=int, default=None, metavar="E", help="trace episode E of the draw")
+    parser.add_argument("--watch", default=None, help="the relay traced (default: --relay)")
+    parser.add_argument("--from", dest="lo", type=int, default=0, help="first sample traced")
+    parser.add_argument("--to", dest="hi", type=int, default=100, help="sample after the last one traced")
+
+
+def run(args):
+    import torch
+
+    from nestrelay.pipeline import build_plant_or_fail, eval_config, load_policies, nested_config, write_json
+    from trainer import diagnose
+    from trainer.evaluate import CLASSES, CallableBank, RLBank
+    from trainer.graded import graded_policies
+
+    torch.set_num_threads(1)
+    config = load_config(args.config, args.seed)
+    policies = Path(args.policies)
+    if not policies.is_dir():
+        raise UserError(f"--policies: no such folder {policies}")
+    if args.episodes < 1:
+        raise UserError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.lo < 0 or args.hi <= args.lo:
+        raise UserError(f"--from {args.lo} --to {args.hi}: need 0 <= from < to")
+    plant = build_plant_or_fail(config)
+    ecfg = eval_config(config)
+    seed = 100 + int(config.data["nested"]["seed"])
+    learned = RLBank(plant, {r: (net, norm) for r, (net, norm, _) in load_policies(policies, plant).items()})
+    teachers = graded_policies(plant, **nested_config(config).guide_settings())
+    try:
+        scen = diagnose.zone_scenarios(plant, args.relay, CLASSES[args.cls], args.episodes, seed)
+        if args.trace is None:
+            out = diagnose.versus(plant, {"rl": learned, "teacher": CallableBank(plant, teachers)}, scen, ecfg, seed)
+        else:
+            watch = args.watch or args.relay
+            if watch not in teachers:
+                raise ValueError(f"--watch: unknown relay {watch!r} (expected one of {', '.join(teachers)})")
+            out = diagnose.trace(plant, learned, teachers[watch], scen, ecfg, seed, args.trace, watch,
+                                 args.lo, args.hi)
+    except ValueError as exc:
+        raise UserError(str(exc).splitlines()[0]) from None
+    out = {"config": config.path, "config_sha256": config.sha256, "relay": args.relay, "class": args.cls, **out}
+    if args.out:
+        name = "diagnose.json" if args.trace is None else f"trace_{args.trace}.json"
+        write_json(Path(args.out) / name, out)
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        print(_text(out))
+    return 0
+
+
+def _text(out: dict) -> str:
+    if "samples" in out:
+        lines = [f"{out['relay']} {out['class']} episode {out['episode']} (seed {out['seed']}), {out['watch']}: "
+                 f"fault at {out['fault_step']}, cleared at {out['cleared_step']} by {out['cleared_by']}, "
+                 f"trips {out['trip_step']}"]
+        lines += [f"{s['n']:4d} act {s['action']:2d} teacher {s['teacher']:2d} i {s['i_pu']} v {s['v_pu']}"
+                  f" tail {s['tail']} all {s['actions']}" for s in out["samples"]]
+        return "\n".join(lines)
+    lines = [f"{out['relay']} {out['class']}: {out['episodes']} episodes (seed {out['seed']}), failed {out['failed']}"]
+    lines += [f"  {m}: {k}" for m, k in out["kinds"].items()]
+    lines.append(f"failed by rl only: {out['only_rl']}")
+    lines += [f"  episode {r['episode']}: {r['failures']}, rf {r['rf_ohm']} ohm, type {r['fault_type']}, "
+              f"fault at {r['fault_step']}, trips {r['trip_step']}" for r in out["listed"]]
+    return "\n".join(lines)

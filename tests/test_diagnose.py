@@ -1,0 +1,103 @@
+"""`nestrelay diagnose`: learners against their teacher on one relay's cases, one episode traced."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+
+def run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "nestrelay.cli", "diagnose", *args], capture_output=True, text=True)
+
+
+@pytest.fixture(scope="module")
+def untrained_r5(quick_plant, tmp_path_factory):
+    """An untrained R5 network (the other relays hold): it fails where its teacher clears."""
+    import torch
+
+    from trainer.networks import ObsNormalizer, QNetwork, save_checkpoint
+
+    folder = tmp_path_factory.mktemp("pol")
+    torch.manual_seed(0)
+    save_checkpoint(folder / "policy_R5", QNetwork(), ObsNormalizer.identity(26),
+                    {"relay": "R5", "feeder_sha256": quick_plant.feeder_hash})
+    return folder
+
+
+def test_versus_counts_both_and_the_trace_reproduces_a_listed_episode(untrained_r5, tmp_path):
+    r = run_cli("--policies", str(untrained_r5), "--relay", "R5", "--episodes", "12", "--json", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["episodes"] == 12 and out["seed"] == 100 and out["class"] == "local_fault"
+    assert json.loads((tmp_path / "diagnose.json").read_text()) == out
+    failed = out["failed"]
+    assert failed["rl"] >= 10 and failed["teacher"] <= 2, failed   # an untrained R5 against the graded relays
+    assert out["only_rl"] == len(out["listed"]) >= 8
+    row = out["listed"][0]
+    hi = 300
+    r = run_cli("--policies", str(untrained_r5), "--relay", "R5", "--episodes", "12", "--json",
+                "--trace", str(row["episode"]), "--to", str(hi))
+    assert r.returncode == 0, r.stderr
+    tr = json.loads(r.stdout)
+    assert tr["fault_step"] == row["fault_step"] and [s["n"] for s in tr["samples"]] == list(range(hi))
+    early = lambda trips: [t if t < hi else -1 for t in trips]  # noqa: E731
+    assert early(tr["trip_step"].values()) == early(row["trip_step"]["rl"])
+    r5 = list(tr["trip_step"]).index("R5")
+    assert all(s["actions"][r5] == s["action"] for s in tr["samples"])
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--relay", "R9"], "R9"),
+    (["--relay", "R5", "--trace", "99", "--episodes", "4"], "episode 99"),
+    (["--relay", "R5", "--trace", "0", "--episodes", "4", "--watch", "R7"], "R7"),
+    (["--relay", "R5", "--episodes", "0"], "--episodes"),
+])
+def test_bad_input_is_one_line_and_status_2(untrained_r5, args, needle):
+    r = run_cli("--policies", str(untrained_r5), *args)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.strip().count("\n") == 0 and needle in r.stderr, r.stderr
+
+
+class _Recorder:
+    """A bank that records one episode's newest phase currents at every decision, batch by batch."""
+
+    def __init__(self, inner, batch: int, row: int, relay: int):
+        self.inner, self.batch, self.row, self.relay = inner, batch, row, relay
+        self.calls, self.i_pu = -1, []
+
+    def reset(self, B: int) -> None:
+        self.calls += 1
+        self.inner.reset(B)
+
+    def decide(self, sim):
+        if self.calls == self.batch:
+            self.i_pu.append(sim.obs[self.row, self.relay, 18:21].copy())
+        return self.inner.decide(sim)
+
+
+def test_trace_replays_the_evaluation_run_of_its_episode(quick_plant):
+    """A traced episode in the second batch of the draw runs with its batch's noise seed: its currents,
+    sample by sample, and its trips are the evaluation run's. Traced with its own teacher, every action
+    is the teacher's."""
+    from emulator.plant.scenarios import EvalClass
+    from trainer import diagnose
+    from trainer.evaluate import CallableBank, EvalConfig, _batched
+    from trainer.graded import graded_policies
+
+    teachers = graded_policies(quick_plant)
+    bank = CallableBank(quick_plant, teachers)
+    cfg = EvalConfig(batch=4)
+    scen = diagnose.zone_scenarios(quick_plant, "R4", EvalClass.BACKUP, 10, 100)
+    hi, e = 200, 6
+    k = quick_plant.section.names.index("R4")
+    rec = _Recorder(bank, e // 4, e % 4, k)
+    res = _batched(quick_plant, rec, scen, cfg, 100)
+    tr = diagnose.trace(quick_plant, bank, teachers["R4"], scen, cfg, 100, e, "R4", 0, hi)
+    n = min(hi, len(rec.i_pu))
+    assert n > 50
+    assert np.allclose([s["i_pu"] for s in tr["samples"][:n]], np.round(rec.i_pu[:n], 3), atol=1e-6)
+    assert list(tr["trip_step"].values()) == [t if t < hi else -1 for t in res.record.trip_step[e].tolist()]
+    assert all(s["action"] == s["teacher"] for s in tr["samples"])
+    assert any(s["action"] for s in tr["samples"])
