@@ -112,6 +112,34 @@ def test_normalizer_fit_normal():
         ObsNormalizer.fit_normal(x, normal, 24, 0.05, 0.0)
 
 
+def test_normalizer_current_range_from_zero():
+    """fit_normal(from_zero=mask): the masked magnitudes' range [mean - clip std, mean + clip std]
+    becomes [0, top]: zero current on -clip, the same top on +clip, twice the resolution; the other
+    features keep their fit."""
+    rng = np.random.default_rng(5)
+    n = 2000
+    x = np.zeros((n, 26), np.float32)
+    x[:, :24] = rng.normal(1.0, 0.1, (n, 24))
+    normal = np.ones(n, bool)
+    mask = np.tile([True] * 3 + [False] * 3, 4)
+    full = np.concatenate([mask, [False, False]])   # breaker, counter
+    centred = ObsNormalizer.fit_normal(x, normal, 24, 1.0, 24.0, 127)
+    z = ObsNormalizer.fit_normal(x, normal, 24, 1.0, 24.0, 127, from_zero=mask)
+    top = centred.mean[full].astype(np.float64) + 24.0 / centred.inv_std[full]
+    probe = np.ones((2, 26), np.float32)
+    probe[0, full], probe[1, full] = top, 0.0
+    y = z.apply(probe)
+    assert np.allclose(y[1, full], -24.0) and np.allclose(y[0, full], 24.0, atol=z.step / 2)
+    assert np.allclose(centred.inv_std[full] * 2, z.inv_std[full], rtol=0.05)   # twice the resolution
+    assert np.array_equal(z.mean[~full], centred.mean[~full])
+    assert np.array_equal(z.inv_std[~full], centred.inv_std[~full])
+    assert z.step == centred.step
+    with pytest.raises(ValueError, match="from_zero"):
+        ObsNormalizer.fit_normal(x, normal, 24, 1.0, 24.0, from_zero=mask[:6])
+    with pytest.raises(ValueError, match="finite clip"):
+        ObsNormalizer.fit_normal(x, normal, 24, 1.0, np.inf, from_zero=mask)
+
+
 def test_checkpoint_round_trip(tmp_path):
     net = QNetwork()
     nz = ObsNormalizer(np.linspace(0, 1, 26), np.linspace(1, 2, 26), 24.0)

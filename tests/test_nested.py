@@ -329,3 +329,24 @@ def test_outer_episodes_fail_a_grandchild_breaker(quick_plant):
         NestedConfig.from_dict({**mix, "mix_remote": 0.0, "mix_outer": 1.0})
     with pytest.raises(ValueError, match="mix_outer must be 1"):
         NestedConfig.from_dict({**mix, "mix_outer": 0.6})
+
+
+def test_current_from_zero_reaches_the_relays_normalizer(quick_plant):
+    """[agent] current_from_zero: the trainer's normalizer puts zero current on -clip and the centred
+    range's top on +clip for every phase current in every history step; voltages stay centred."""
+    import dataclasses
+
+    import numpy as np
+
+    from trainer.nested import fit_normalizer
+
+    r4 = quick_plant.section.names.index("R4")
+    centred = fit_normalizer(quick_plant, np.random.default_rng(3), 16, r4)
+    plant = dataclasses.replace(quick_plant, agent=dataclasses.replace(quick_plant.agent, current_from_zero=True))
+    z = fit_normalizer(plant, np.random.default_rng(3), 16, r4)
+    cur = np.tile([True] * 3 + [False] * 3, 4)
+    zero = z.apply(np.zeros((1, 26), np.float32))[0, :24]
+    assert np.allclose(zero[cur], -z.clip)
+    top = centred.mean[:24][cur] + z.clip / centred.inv_std[:24][cur]
+    assert np.allclose(z.mean[:24][cur], top / 2, rtol=1e-6)
+    assert np.array_equal(z.mean[:24][~cur], centred.mean[:24][~cur])

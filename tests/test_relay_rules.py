@@ -394,6 +394,8 @@ def test_configs_match_paper_toml():
     assert AgentConfig.from_mapping({"obs_clip": 12, "norm_std_floor_i_pu": 0.1}).obs_clip == 12
     floors = AgentConfig(norm_std_floor_i_pu=2.0, norm_std_floor_v_pu=0.5, history=2).std_floors()
     assert floors.tolist() == [2.0, 2.0, 2.0, 0.5, 0.5, 0.5] * 2
+    assert AgentConfig().from_zero() is None
+    assert AgentConfig(current_from_zero=True, history=2).from_zero().tolist() == ([True] * 3 + [False] * 3) * 2
 
 
 @pytest.mark.parametrize("kw,key", [
@@ -410,6 +412,7 @@ def test_configs_match_paper_toml():
     ({"through_fault_clip_frac": -0.1}, "through_fault_clip_frac"),
     ({"through_fault_clip_frac": 1.5}, "through_fault_clip_frac"),
     ({"through_fault_clip_frac": "x"}, "through_fault_clip_frac"),
+    ({"current_from_zero": 1}, "current_from_zero"), ({"current_from_zero": "true"}, "current_from_zero"),
 ])
 def test_agent_config_validation(kw, key):
     with pytest.raises(ValueError, match=key):

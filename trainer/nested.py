@@ -275,7 +275,8 @@ def fit_normalizer(plant: Plant, rng: np.random.Generator, episodes: int, relay_
         obs.append(sim.step().obs[:, relay_index])
         normal.append(~sim.faulted)
     return ObsNormalizer.fit_normal(np.concatenate(obs), np.concatenate(normal), agent.n_magnitudes,
-                                    agent.std_floors(through), agent.obs_clip, agent.input_levels)
+                                    agent.std_floors(through), agent.obs_clip, agent.input_levels,
+                                    agent.from_zero())
 
 
 def training_scenarios(plant: Plant, rng: np.random.Generator, n: int, learners: list[str],

@@ -278,7 +278,7 @@ class ObsNormalizer:
 
     @classmethod
     def fit_normal(cls, obs, normal_mask, n_magnitudes: int, std_floor, clip: float,
-                   levels: int = 0) -> ObsNormalizer:
+                   levels: int = 0, from_zero=None) -> ObsNormalizer:
         """The network-input normalization of docs/relay_agent.md section 3a.
 
         ``obs`` (n, n_obs), ``normal_mask`` (n,) bool: the rows of normal operation (before any fault).
@@ -286,7 +286,11 @@ class ObsNormalizer:
         features ``std = max(std, std_floor)`` (``std_floor``: one number, or one per magnitude); the
         remaining features (breaker status, counter) get mean 0 and inv_std 1; ``inv_std = 1 / std``
         (1 where ``std`` is 0); both rounded to float32. ``levels`` > 0: the input grid
-        ``step = input_step(clip, levels)``; 0: no grid.
+        ``step = input_step(clip, levels)``; 0: no grid. ``from_zero`` ((n_magnitudes,) bool, or None):
+        those magnitudes' range ``[mean - clip std, mean + clip std]`` becomes ``[0, top]`` with
+        ``top = mean + clip std``: ``mean = top / 2``, ``std = top / (2 clip)`` (a magnitude is never
+        negative, so the centred range wastes its lower half; this one has twice the resolution up
+        to the same top).
         """
         x = np.asarray(obs, dtype=np.float64)
         m = np.asarray(normal_mask)
@@ -307,6 +311,14 @@ class ObsNormalizer:
         std = rows.std(axis=0)
         std[:k] = np.maximum(std[:k], floor)
         mean[k:], std[k:] = 0.0, 1.0
+        if from_zero is not None:
+            z = np.asarray(from_zero)
+            if z.shape != (k,) or z.dtype != np.bool_:
+                raise ValueError(f"from_zero must be ({k},) bool, got {z.shape} {z.dtype}")
+            if not np.isfinite(clip):
+                raise ValueError("from_zero needs a finite clip")
+            top = mean[:k][z] + float(clip) * std[:k][z]
+            mean[:k][z], std[:k][z] = top / 2.0, top / (2.0 * float(clip))
         inv = np.where(std > 0, 1.0 / np.where(std > 0, std, 1.0), 1.0)
         return cls(mean.astype(np.float32), inv.astype(np.float32), clip, input_step(clip, levels))
 

@@ -441,7 +441,8 @@ class AgentConfig:
     normal-operation spread of the current and voltage magnitudes, ``norm_std_floor_i_pu`` and
     ``norm_std_floor_v_pu`` (the current floor raised per relay with ``through_fault_clip_frac``, see
     ``std_floors``), and ``input_levels``, the int8 input grid the network is trained on
-    (``obs_clip / input_levels`` per code, zero point 0; 0: no grid, the float input); and
+    (``obs_clip / input_levels`` per code, zero point 0; 0: no grid, the float input), whose current
+    magnitudes start at zero current with ``current_from_zero`` (see ``from_zero``); and
     ``primary_deadline_cycles``, the time after inception by which a primary relay that has not
     tripped counts as failed (its backup is then due)."""
 
@@ -454,6 +455,7 @@ class AgentConfig:
     norm_std_floor_v_pu: float = 0.05
     input_levels: int = 0
     through_fault_clip_frac: float = 0.0
+    current_from_zero: bool = False
     primary_deadline_cycles: float = 2.0
 
     def __post_init__(self):
@@ -474,6 +476,8 @@ class AgentConfig:
         v = self.through_fault_clip_frac
         if isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v <= 1:
             raise ValueError(f"[agent] through_fault_clip_frac must be a number in 0..1 (0: off), got {v!r}")
+        if not isinstance(self.current_from_zero, bool):
+            raise ValueError(f"[agent] current_from_zero must be true or false, got {self.current_from_zero!r}")
 
     @classmethod
     def from_mapping(cls, data: Mapping) -> AgentConfig:
@@ -509,6 +513,14 @@ class AgentConfig:
         in every history step)."""
         step = [self.current_floor_pu(through_fault_pu)] * 3 + [self.norm_std_floor_v_pu] * 3
         return np.tile(np.asarray(step, dtype=np.float64), self.history)
+
+    def from_zero(self) -> np.ndarray | None:
+        """(6 * history,) bool: the magnitude features whose input range starts at zero (the current
+        magnitudes, with ``current_from_zero``), or None (every range centred on its normal-operation
+        mean; ``ObsNormalizer.fit_normal``)."""
+        if not self.current_from_zero:
+            return None
+        return np.tile(np.array([True] * 3 + [False] * 3), self.history)
 
     def deadline_steps(self, samples_per_cycle: int) -> int:
         """``primary_deadline_cycles * N`` rounded up: a primary relay that has not tripped this many
