@@ -350,3 +350,34 @@ def test_current_from_zero_reaches_the_relays_normalizer(quick_plant):
     top = centred.mean[:24][cur] + z.clip / centred.inv_std[:24][cur]
     assert np.allclose(z.mean[:24][cur], top / 2, rtol=1e-6)
     assert np.array_equal(z.mean[:24][~cur], centred.mean[:24][~cur])
+
+
+def test_validation_episodes_mix_the_stage_and_the_evaluation(quick_plant):
+    """[nested] select_eval_share: that share of a stage's validation episodes is Table V's draw (its
+    four classes in equal parts, trainer.evaluate.class_scenarios), the rest the stage's mix; 0 draws
+    exactly the stage's mix, as before the key existed."""
+    import dataclasses
+
+    import numpy as np
+
+    from emulator.plant.scenarios import Scenarios
+    from nestrelay.config import load_config
+    from trainer.evaluate import CLASSES, class_scenarios
+    from trainer.nested import training_scenarios, validation_scenarios
+
+    base = NestedConfig.from_dict({**load_config().section("nested"), "select_episodes": 10})
+    assert base.select_eval_share == 0.0
+    same = lambda a, b: all(np.array_equal(getattr(a.faults, f), getattr(b.faults, f))  # noqa: E731
+                            for f in ("kind", "where", "ftype", "rf_ohm")) and np.array_equal(a.trend, b.trend)
+    v = validation_scenarios(quick_plant, np.random.default_rng(0), ["R4"], base)
+    assert same(v, training_scenarios(quick_plant, np.random.default_rng(0), 10, ["R4"], base))
+    cfg = dataclasses.replace(base, select_eval_share=0.6)
+    v = validation_scenarios(quick_plant, np.random.default_rng(0), ["R4"], cfg)
+    rng = np.random.default_rng(0)
+    stage = training_scenarios(quick_plant, rng, 4, ["R4"], cfg)
+    seed = int(rng.integers(2**31))
+    table_v = [class_scenarios(quick_plant, cls, m, seed + k)[0]
+               for k, (cls, m) in enumerate(zip(CLASSES.values(), (2, 2, 1, 1), strict=True))]
+    assert len(v) == 10 and same(v, Scenarios.concat([stage, *table_v]))
+    with pytest.raises(ValueError, match="select_eval_share"):
+        NestedConfig.from_dict({**load_config().section("nested"), "select_eval_share": 1.5})

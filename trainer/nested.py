@@ -14,7 +14,8 @@ exploration schedule.
 
 Model selection (beyond the paper, ``candidates`` / ``select_every``): a stage trains ``candidates``
 independent learners; every ``select_every`` episodes (and at the end) the learners act greedily on
-``select_episodes`` fixed validation episodes of the stage's mix, and the network with the lowest
+``select_episodes`` fixed validation episodes of the stage's mix (with ``select_eval_share``, partly of
+the evaluation's classes), and the network with the lowest
 failure rate of those episodes (any relay failing; the later network on a tie) is kept
 (``NestedResult.validation``). DQN's greedy policy swings from one check to the next; the kept network
 is the best one seen, not the last.
@@ -101,6 +102,10 @@ class NestedConfig:
     candidates: int = 1
     select_every: int = 50
     select_episodes: int = 256
+    # beyond the paper (0: the stage's mix only): this share of the validation episodes is drawn as the
+    # evaluation draws Table V (its four classes in equal parts, each spread over the relays that have
+    # it), so the kept network is chosen on the cases it is graded on, not only on its own stage's
+    select_eval_share: float = 0.0
     # learning window (beyond the paper; 0 = off, the whole episode): a learner's transitions stop
     # ``tail_cycles`` after the episode's last event (inception, a trip, a breaker opening, the
     # primary deadline of a fault still present); the rest of the episode is stationary and is truncated
@@ -185,6 +190,8 @@ class NestedConfig:
             raise ValueError(f"nested.tail_cycles must be >= 0, got {cfg.tail_cycles}")
         if cfg.select_every < 0:
             raise ValueError(f"nested.select_every must be >= 0, got {cfg.select_every}")
+        if not 0.0 <= cfg.select_eval_share <= 1.0:
+            raise ValueError(f"nested.select_eval_share must be in [0, 1], got {cfg.select_eval_share}")
         if cfg.candidates > 1 and not cfg.freeze_trained:
             raise ValueError("nested.candidates > 1 needs freeze_trained = true (the candidates of a stage "
                              "must meet the same earlier relays)")
@@ -327,6 +334,25 @@ def stages_for(plant: Plant, together: bool) -> list[list[str]]:
     return [list(g) for g in plant.section.groups] if together else [[r] for r in plant.section.order]
 
 
+def validation_scenarios(plant: Plant, rng: np.random.Generator, stage: list[str], cfg: NestedConfig) -> Scenarios:
+    """A stage's ``select_episodes`` validation episodes: ``select_eval_share`` of them drawn as the
+    evaluation draws Table V (``trainer.evaluate.class_scenarios``, the four classes in equal parts),
+    the rest from the stage's training mix."""
+    from trainer.evaluate import CLASSES, class_scenarios
+
+    n_eval = int(round(cfg.select_eval_share * cfg.select_episodes))
+    parts = []
+    if n_eval < cfg.select_episodes:
+        parts.append(training_scenarios(plant, rng, cfg.select_episodes - n_eval, stage, cfg))
+    if n_eval:
+        seed = int(rng.integers(2**31))
+        for k, cls in enumerate(CLASSES.values()):
+            m = n_eval // len(CLASSES) + (1 if k < n_eval % len(CLASSES) else 0)
+            if m:
+                parts.append(class_scenarios(plant, cls, m, seed + k)[0])
+    return Scenarios.concat(parts)
+
+
 def validation_failure(plant: Plant, agents: dict[str, DQNAgent], scen: Scenarios,
                        rng: np.random.Generator, stand_ins: dict[int, Callable] | None = None) -> float:
     """Fraction of the validation episodes ``scen`` that fail (any relay failing, as the evaluation
@@ -399,7 +425,7 @@ def train_nested(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, seed: int,
     for stage in stages:
         val_scen, val_seed = None, 0
         if cfg.select_every:
-            val_scen = training_scenarios(plant, rng, cfg.select_episodes, stage, cfg)
+            val_scen = validation_scenarios(plant, rng, stage, cfg)
             val_seed = int(rng.integers(2**31))
         best = None
         for cand in range(cfg.candidates):
