@@ -71,7 +71,9 @@ def versus(plant: Plant, banks: dict, scen: Scenarios, cfg: EvalConfig, seed: in
 def trace(plant: Plant, bank, teacher: Callable, scen: Scenarios, cfg: EvalConfig, seed: int, episode: int,
           watch: str, lo: int = 0, hi: int = 100) -> dict:
     """Samples ``lo``..``hi - 1`` of ``episode`` of ``scen`` run as ``versus`` runs it (its batch of
-    ``cfg.batch`` episodes, noise seed ``seed`` + the batch's first index)."""
+    ``cfg.batch`` episodes, noise seed ``seed`` + the batch's first index). The trace runs to ``hi``
+    even where the evaluation stops early (every episode of the batch settled), so a trip it reports
+    after that point is not in the evaluation's record."""
     names = plant.section.names
     if watch not in names:
         raise ValueError(f"unknown relay {watch!r} (expected one of {', '.join(names)})")
