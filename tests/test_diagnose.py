@@ -48,7 +48,29 @@ def test_versus_counts_both_and_the_trace_reproduces_a_listed_episode(untrained_
     assert all(s["actions"][r5] == s["action"] for s in tr["samples"])
 
 
+def test_table_is_table_v_of_the_learned_policies_alone(quick_plant, untrained_r5):
+    """--table: trainer.evaluate.failure_rates of rl alone (no export here: no rl_int8) on the
+    evaluation's episodes (seed 100 + the config's seed); the untrained R5 fails its local faults."""
+    import numpy as np
+
+    from trainer.evaluate import EvalConfig, RLBank, failure_rates
+    from trainer.networks import load_checkpoint
+
+    r = run_cli("--policies", str(untrained_r5), "--table", "--episodes", "5", "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["seed"] == 100 and list(out["failure_rates"]) == ["local_fault", "backup", "remote_fault", "no_fault"]
+    assert set(out["failure_rates"]["local_fault"]) == {"rl"}
+    net, norm, _ = load_checkpoint(untrained_r5 / "policy_R5")
+    ref = failure_rates(quick_plant, {"rl": RLBank(quick_plant, {"R5": (net, norm)})},
+                        EvalConfig(episodes_per_class=5, horizon_cycles=120.0), 100, progress=False)
+    assert out["failure_rates"] == json.loads(json.dumps(ref))
+    assert np.isclose(out["failure_rates"]["local_fault"]["rl"]["per_relay"]["R5"], 1.0)
+
+
 @pytest.mark.parametrize("args, needle", [
+    (["--table", "--relay", "R5"], "not both"),
+    ([], "--relay"),
     (["--relay", "R9"], "R9"),
     (["--relay", "R5", "--trace", "99", "--episodes", "4"], "episode 99"),
     (["--relay", "R5", "--trace", "0", "--episodes", "4", "--watch", "R7"], "R7"),

@@ -3,9 +3,11 @@
 Runs ``--episodes`` episodes of one relay's cases (``--class``) with the learned policies and with
 their graded teacher (trainer/graded.py, the config's ``[nested] guide_*`` settings) and prints the
 failures of each and the episodes only the learners fail. With ``--trace E --watch R3`` it prints
-episode E of the same draw sample by sample instead (trainer/diagnose.py). Episodes are drawn and run
+episode E of the same draw sample by sample instead (trainer/diagnose.py). ``--table`` (without
+``--relay``) prints Table V of the learned policies and their int8 firmware alone, on the evaluation's
+episodes (``nestrelay evaluate`` without the baselines, robustness and security). Episodes are drawn and run
 with seed 100 + the config's seed. ``--out`` also writes the result as JSON there (diagnose.json,
-trace_<E>.json).
+trace_<E>.json, table.json).
 """
 
 from __future__ import annotations
@@ -21,13 +23,16 @@ def add_arguments(parser):
     from trainer.evaluate import CLASSES
 
     parser.add_argument("--policies", required=True, help="folder with policy_<relay>.pt checkpoints")
-    parser.add_argument("--relay", required=True, help="the relay whose cases are drawn (its zone, its backups)")
+    parser.add_argument("--relay", default=None, help="the relay whose cases are drawn (its zone, its backups)")
     parser.add_argument("--class", dest="cls", choices=list(CLASSES), default="local_fault", help="episode class")
     parser.add_argument("--episodes", type=int, default=300, help="episodes drawn")
     parser.add_argument("--trace", type=int, default=None, metavar="E", help="trace episode E of the draw")
     parser.add_argument("--watch", default=None, help="the relay traced (default: --relay)")
     parser.add_argument("--from", dest="lo", type=int, default=0, help="first sample traced")
     parser.add_argument("--to", dest="hi", type=int, default=100, help="sample after the last one traced")
+    parser.add_argument("--table", action="store_true",
+                        help="instead: Table V of the learned policies alone (and their int8 firmware, if exported), "
+                             "on the evaluation's episodes")
 
 
 def run(args):
@@ -47,10 +52,14 @@ def run(args):
         raise UserError(f"--episodes must be >= 1, got {args.episodes}")
     if args.lo < 0 or args.hi <= args.lo:
         raise UserError(f"--from {args.lo} --to {args.hi}: need 0 <= from < to")
+    if args.table == (args.relay is not None):
+        raise UserError("give --relay (the learners against their teacher) or --table (Table V), not both")
     plant = build_plant_or_fail(config)
-    ecfg = eval_config(config)
     seed = 100 + int(config.data["nested"]["seed"])
     learned = RLBank(plant, {r: (net, norm) for r, (net, norm, _) in load_policies(policies, plant).items()})
+    if args.table:
+        return _table(args, config, plant, learned, policies, seed)
+    ecfg = eval_config(config)
     teachers = graded_policies(plant, **nested_config(config).guide_settings())
     try:
         scen = diagnose.zone_scenarios(plant, args.relay, CLASSES[args.cls], args.episodes, seed)
@@ -72,6 +81,31 @@ def run(args):
         print(json.dumps(out, indent=2))
     else:
         print(_text(out))
+    return 0
+
+
+def _table(args, config, plant, learned, policies: Path, seed: int) -> int:
+    """Table V (``trainer.evaluate.failure_rates``) of rl and rl_int8 alone: the evaluation's episodes
+    (seed 100 + the config's seed + 1000 per class), ``--episodes`` per class, no baselines."""
+    from nestrelay.pipeline import eval_config, int8_policies_for, write_json
+    from trainer.evaluate import CallableBank, failure_rates
+
+    banks = {"rl": learned}
+    int8 = int8_policies_for(policies)
+    if int8:
+        banks["rl_int8"] = CallableBank(plant, int8)
+    rates = failure_rates(plant, banks, eval_config(config, args.episodes), seed, progress=False)
+    out = {"config": config.path, "config_sha256": config.sha256, "seed": seed, "episodes_per_class": args.episodes,
+           "failure_rates": rates}
+    if args.out:
+        write_json(Path(args.out) / "table.json", out)
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    for m in banks:
+        print(m, " / ".join(f"{100 * rates[c][m]['rate']:.2f}" for c in rates), "% (local / backup / remote / none)")
+        for c in rates:
+            print(f"    {c} {rates[c][m]['per_relay']} {rates[c][m]['kinds']}")
     return 0
 
 
