@@ -23,7 +23,7 @@ from collections.abc import Callable
 import numpy as np
 
 from emulator.plant.scenarios import EvalClass, Scenarios
-from trainer.evaluate import EvalConfig, RunResult, _batched
+from trainer.evaluate import EvalConfig, RunResult, _batched, batches
 from trainer.failures import Failure, episode_failed
 from trainer.plant import Plant
 from trainer.sim import FeederSim
@@ -71,7 +71,7 @@ def versus(plant: Plant, banks: dict, scen: Scenarios, cfg: EvalConfig, seed: in
 def trace(plant: Plant, bank, teacher: Callable, scen: Scenarios, cfg: EvalConfig, seed: int, episode: int,
           watch: str, lo: int = 0, hi: int = 100) -> dict:
     """Samples ``lo``..``hi - 1`` of ``episode`` of ``scen`` run as ``versus`` runs it (its batch of
-    ``cfg.batch`` episodes, noise seed ``seed`` + the batch's first index). The trace runs to ``hi``
+    ``cfg.batch`` episodes and its noise seed, ``trainer.evaluate.batches``). The trace runs to ``hi``
     even where the evaluation stops early (every episode of the batch settled), so a trip it reports
     after that point is not in the evaluation's record."""
     names = plant.section.names
@@ -80,11 +80,11 @@ def trace(plant: Plant, bank, teacher: Callable, scen: Scenarios, cfg: EvalConfi
     if not 0 <= episode < len(scen):
         raise ValueError(f"episode {episode} is not among the {len(scen)} episodes drawn")
     k = names.index(watch)
-    start = episode // cfg.batch * cfg.batch
-    part = scen.subset(np.arange(start, min(start + cfg.batch, len(scen))))
-    e = episode - start
+    idx, part_seed = next((idx, s) for idx, s in batches(len(scen), cfg, seed) if idx[0] <= episode <= idx[-1])
+    part = scen.subset(idx)
+    e = episode - int(idx[0])
     horizon = int(round(cfg.horizon_cycles * plant.samples_per_cycle))
-    sim = FeederSim(plant, horizon, np.random.default_rng(seed + start))
+    sim = FeederSim(plant, horizon, np.random.default_rng(part_seed))
     sim.reset(part)
     bank.reset(len(part))
     h = plant.agent.history

@@ -152,14 +152,23 @@ def run_episodes(plant: Plant, bank, scen: Scenarios, horizon_steps: int, settle
     return RunResult(rec, classify(rec), sim.open_step.copy(), n + 1)
 
 
+def batches(n: int, cfg: EvalConfig, seed: int) -> list[tuple[np.ndarray, int]]:
+    """How the evaluation splits ``n`` episodes: (episode indices, noise seed) per batch of ``cfg.batch``,
+    the seed ``seed`` + the batch's first index."""
+    return [(np.arange(i, min(i + cfg.batch, n)), seed + i) for i in range(0, n, cfg.batch)]
+
+
+def even_split(n: int, parts: int) -> list[int]:
+    """``n`` split into ``parts`` counts differing by at most one, the larger first."""
+    return [n // parts + (1 if k < n % parts else 0) for k in range(parts)]
+
+
 def _batched(plant, bank, scen, cfg: EvalConfig, seed: int) -> RunResult:
     spc = plant.samples_per_cycle
     horizon = int(round(cfg.horizon_cycles * spc))
     settle = int(round(cfg.settle_cycles * spc))
-    parts = []
-    for i in range(0, len(scen), cfg.batch):
-        idx = np.arange(i, min(i + cfg.batch, len(scen)))
-        parts.append(run_episodes(plant, bank, scen.subset(idx), horizon, settle, seed + i))
+    parts = [run_episodes(plant, bank, scen.subset(idx), horizon, settle, s)
+             for idx, s in batches(len(scen), cfg, seed)]
     cat = lambda f: np.concatenate([getattr(p.record, f) for p in parts])  # noqa: E731
     rec = EpisodeRecord(**{f: cat(f) for f in EpisodeRecord.__dataclass_fields__})
     return RunResult(rec, np.concatenate([p.kinds for p in parts]),
@@ -173,8 +182,7 @@ def class_scenarios(plant: Plant, cls: EvalClass, n: int, seed: int,
     relays = [r for r in names if cls is not EvalClass.BACKUP or plant.section.relays[r].children]
     rng = np.random.default_rng(seed)
     parts, who = [], []
-    for k, relay in enumerate(relays):
-        m = n // len(relays) + (1 if k < n % len(relays) else 0)
+    for relay, m in zip(relays, even_split(n, len(relays)), strict=True):
         parts.append(plant.sampler.sample(rng, m, cls=cls, relay=relay, trend_range=trend_range))
         who.append(np.full(m, names.index(relay)))
     return Scenarios.concat(parts), np.concatenate(who)

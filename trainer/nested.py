@@ -338,7 +338,7 @@ def validation_scenarios(plant: Plant, rng: np.random.Generator, stage: list[str
     """A stage's ``select_episodes`` validation episodes: ``select_eval_share`` of them drawn as the
     evaluation draws Table V (``trainer.evaluate.class_scenarios``, the four classes in equal parts),
     the rest from the stage's training mix."""
-    from trainer.evaluate import CLASSES, class_scenarios
+    from trainer.evaluate import CLASSES, class_scenarios, even_split
 
     n_eval = int(round(cfg.select_eval_share * cfg.select_episodes))
     parts = []
@@ -346,8 +346,7 @@ def validation_scenarios(plant: Plant, rng: np.random.Generator, stage: list[str
         parts.append(training_scenarios(plant, rng, cfg.select_episodes - n_eval, stage, cfg))
     if n_eval:
         seed = int(rng.integers(2**31))
-        for k, cls in enumerate(CLASSES.values()):
-            m = n_eval // len(CLASSES) + (1 if k < n_eval % len(CLASSES) else 0)
+        for k, (cls, m) in enumerate(zip(CLASSES.values(), even_split(n_eval, len(CLASSES)), strict=True)):
             if m:
                 parts.append(class_scenarios(plant, cls, m, seed + k)[0])
     return Scenarios.concat(parts)
@@ -509,9 +508,12 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
         ep_reward = np.zeros((b, R))
         # learners follow the exploration schedule; relays of earlier stages that keep learning
         # (freeze_trained = false) explore at the schedule's end value
-        eps = {r: agents[names[r]].epsilon(done_eps if r in learners else 10**9) for r in updating}
-        for r in updating:   # the learning-rate schedule likewise
-            agents[names[r]].set_episode(done_eps if r in learners else 10**9)
+        # (the learning-rate schedule likewise)
+        eps = {}
+        for r in updating:
+            episode = done_eps if r in learners else 10**9
+            eps[r] = agents[names[r]].epsilon(episode)
+            agents[names[r]].set_episode(episode)
         nstep = {r: NStepAccumulator(dqn.n_step, dqn.gamma, b) for r in updating}
         guided = np.arange(b) < int(cfg.guide_fraction * b)     # the batch's first episodes (< b)
         late = np.zeros(b, dtype=bool)
