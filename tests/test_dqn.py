@@ -140,6 +140,49 @@ def test_normalizer_current_range_from_zero():
         ObsNormalizer.fit_normal(x, normal, 24, 1.0, np.inf, from_zero=mask)
 
 
+def test_normalizer_shift_puts_zero_current_at_input_zero(tmp_path):
+    """fit_normal(shift_from_zero=True): the from_zero magnitudes get ``shift = clip`` (``levels`` grid
+    steps), so zero current is input 0 and the top 2 clip; invert undoes it; the codes (input minus
+    shift) are from_zero's. A shift off the grid, or without from_zero, is refused. save_checkpoint
+    folds the shift into the first bias: the loaded policy has no shift and the same Q-values."""
+    rng = np.random.default_rng(6)
+    n = 2000
+    x = np.zeros((n, 26), np.float32)
+    x[:, :24] = rng.normal(1.0, 0.1, (n, 24))
+    normal = np.ones(n, bool)
+    mask = np.tile([True] * 3 + [False] * 3, 4)
+    full = np.concatenate([mask, [False, False]])
+    z = ObsNormalizer.fit_normal(x, normal, 24, 1.0, 24.0, 127, from_zero=mask)
+    s = ObsNormalizer.fit_normal(x, normal, 24, 1.0, 24.0, 127, from_zero=mask, shift_from_zero=True)
+    assert np.array_equal(s.shift[full], np.full(12, np.float32(127) * s.step)) and not s.shift[~full].any()
+    assert np.array_equal(s.shift_steps()[full], np.full(12, 127.0))
+    probe = rng.normal(1.0, 3.0, (50, 26)).astype(np.float32)
+    probe[0, :24] = 0.0
+    y = s.apply(probe)
+    assert np.allclose(y[0, full], 0.0, atol=1e-5)
+    assert np.array_equal(np.rint(y / s.step) - s.shift_steps(), np.rint(z.apply(probe) / z.step))   # the codes
+    np.testing.assert_allclose(s.invert(y), z.invert(z.apply(probe)), rtol=1e-6)
+    free = ObsNormalizer.fit_normal(x, normal, 24, 1.0, 24.0, 0, from_zero=mask, shift_from_zero=True)
+    assert np.array_equal(free.shift[full], np.full(12, np.float32(24.0)))   # no grid: the clip
+    with pytest.raises(ValueError, match="needs from_zero"):
+        ObsNormalizer.fit_normal(x, normal, 24, 1.0, 24.0, 127, shift_from_zero=True)
+    with pytest.raises(ValueError, match="whole grid steps"):
+        ObsNormalizer(z.mean, z.inv_std, z.clip, z.step, np.full(26, 0.5 * z.step, np.float32))
+    with pytest.raises(ValueError, match="shift"):
+        ObsNormalizer(z.mean, z.inv_std, z.clip, z.step, np.zeros(25, np.float32))
+    for net in (QNetwork(), _qat_net(4, (30.0, 60.0))):
+        if net.qat:
+            net.in_scale.fill_(float(s.step))
+        save_checkpoint(tmp_path / "R4", net, s, {})
+        net2, s2, _ = load_checkpoint(tmp_path / "R4")
+        assert not s2.shift.any() and np.array_equal(s2.mean, s.mean) and s2.step == s.step
+        with torch.no_grad():
+            q_shift = net(torch.from_numpy(s.apply(probe))).numpy()
+            q_fold = net2(torch.from_numpy(s2.apply(probe))).numpy()
+        np.testing.assert_allclose(q_fold, q_shift, rtol=1e-4, atol=1e-4)
+        assert np.array_equal(q_fold.argmax(1), q_shift.argmax(1))
+
+
 def test_checkpoint_round_trip(tmp_path):
     net = QNetwork()
     nz = ObsNormalizer(np.linspace(0, 1, 26), np.linspace(1, 2, 26), 24.0)

@@ -350,6 +350,11 @@ def test_current_from_zero_reaches_the_relays_normalizer(quick_plant):
     top = centred.mean[:24][cur] + z.clip / centred.inv_std[:24][cur]
     assert np.allclose(z.mean[:24][cur], top / 2, rtol=1e-6)
     assert np.array_equal(z.mean[:24][~cur], centred.mean[:24][~cur])
+    # current_zero_input: the same codes, zero current at input 0
+    agent = dataclasses.replace(plant.agent, current_zero_input=True)
+    s = fit_normalizer(dataclasses.replace(plant, agent=agent), np.random.default_rng(3), 16, r4)
+    assert np.allclose(s.apply(np.zeros((1, 26), np.float32))[0, :24][cur], 0.0, atol=1e-5)
+    assert np.array_equal(s.mean, z.mean) and np.array_equal(s.shift[:24][cur], np.full(12, 127 * s.step))
 
 
 def test_validation_episodes_mix_the_stage_and_the_evaluation(quick_plant):

@@ -413,6 +413,7 @@ def test_configs_match_paper_toml():
     ({"through_fault_clip_frac": 1.5}, "through_fault_clip_frac"),
     ({"through_fault_clip_frac": "x"}, "through_fault_clip_frac"),
     ({"current_from_zero": 1}, "current_from_zero"), ({"current_from_zero": "true"}, "current_from_zero"),
+    ({"current_zero_input": 1}, "current_zero_input"), ({"current_zero_input": True}, "needs current_from_zero"),
 ])
 def test_agent_config_validation(kw, key):
     with pytest.raises(ValueError, match=key):

@@ -352,8 +352,7 @@ class DQNAgent:
             rows = np.flatnonzero(pick == k)
             if len(rows):
                 for x in (obs, next_obs):
-                    raw = x[rows] / norm.inv_std + norm.mean
-                    x[rows] = norm.apply(raw[:, perm])
+                    x[rows] = norm.apply(norm.invert(x[rows])[:, perm])
 
     def td_target(self, batch: ReplayBatch) -> torch.Tensor:
         """The regression target (b,) of a batch (normalized observations), with torch, no gradient."""

@@ -271,7 +271,8 @@ def fit_normalizer(plant: Plant, rng: np.random.Generator, episodes: int, relay_
     at ``norm_std_floor_i_pu`` (currents; with ``through_fault_clip_frac`` raised to keep the relay's
     through-fault current below the clip, ``through_fault_peak_pu`` on ``episodes`` faults per
     downstream zone) and ``norm_std_floor_v_pu`` (voltages), and a clip at ``obs_clip``, on the grid
-    of ``input_levels`` (docs/relay_agent.md section 3a, network input)."""
+    of ``input_levels``, the currents from zero with ``current_from_zero`` and shifted to input 0 at
+    zero current with ``current_zero_input`` (docs/relay_agent.md section 3a, network input)."""
     agent = plant.agent
     through = through_fault_peak_pu(plant, rng, episodes, relay_index) if agent.through_fault_clip_frac > 0 else 0.0
     sim = FeederSim(plant, plant.episode_steps, rng)
@@ -283,7 +284,7 @@ def fit_normalizer(plant: Plant, rng: np.random.Generator, episodes: int, relay_
         normal.append(~sim.faulted)
     return ObsNormalizer.fit_normal(np.concatenate(obs), np.concatenate(normal), agent.n_magnitudes,
                                     agent.std_floors(through), agent.obs_clip, agent.input_levels,
-                                    agent.from_zero())
+                                    agent.from_zero(), agent.current_zero_input)
 
 
 def training_scenarios(plant: Plant, rng: np.random.Generator, n: int, learners: list[str],

@@ -442,7 +442,9 @@ class AgentConfig:
     ``norm_std_floor_v_pu`` (the current floor raised per relay with ``through_fault_clip_frac``, see
     ``std_floors``), and ``input_levels``, the int8 input grid the network is trained on
     (``obs_clip / input_levels`` per code, zero point 0; 0: no grid, the float input), whose current
-    magnitudes start at zero current with ``current_from_zero`` (see ``from_zero``); and
+    magnitudes start at zero current with ``current_from_zero`` (see ``from_zero``), and with
+    ``current_zero_input`` zero current is also the training network's input 0 (the normalizer's
+    ``shift``, folded into the first bias when saved: the firmware's codes do not change); and
     ``primary_deadline_cycles``, the time after inception by which a primary relay that has not
     tripped counts as failed (its backup is then due)."""
 
@@ -456,6 +458,7 @@ class AgentConfig:
     input_levels: int = 0
     through_fault_clip_frac: float = 0.0
     current_from_zero: bool = False
+    current_zero_input: bool = False
     primary_deadline_cycles: float = 2.0
 
     def __post_init__(self):
@@ -478,6 +481,10 @@ class AgentConfig:
             raise ValueError(f"[agent] through_fault_clip_frac must be a number in 0..1 (0: off), got {v!r}")
         if not isinstance(self.current_from_zero, bool):
             raise ValueError(f"[agent] current_from_zero must be true or false, got {self.current_from_zero!r}")
+        if not isinstance(self.current_zero_input, bool):
+            raise ValueError(f"[agent] current_zero_input must be true or false, got {self.current_zero_input!r}")
+        if self.current_zero_input and not self.current_from_zero:
+            raise ValueError("[agent] current_zero_input = true needs current_from_zero = true")
 
     @classmethod
     def from_mapping(cls, data: Mapping) -> AgentConfig:
