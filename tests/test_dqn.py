@@ -112,17 +112,21 @@ def test_normalizer_fit_normal():
         ObsNormalizer.fit_normal(x, normal, 24, 0.05, 0.0)
 
 
+def _current_samples(seed: int, n: int = 2000):
+    """(rng, obs, normal mask, the current magnitudes' mask (24,), the same over all 26 features):
+    ``n`` rows of normal operation with every magnitude near 1 pu, breaker and counter 0."""
+    rng = np.random.default_rng(seed)
+    x = np.zeros((n, 26), np.float32)
+    x[:, :24] = rng.normal(1.0, 0.1, (n, 24))
+    mask = np.tile([True] * 3 + [False] * 3, 4)
+    return rng, x, np.ones(n, bool), mask, np.concatenate([mask, [False, False]])   # breaker, counter
+
+
 def test_normalizer_current_range_from_zero():
     """fit_normal(from_zero=mask): the masked magnitudes' range [mean - clip std, mean + clip std]
     becomes [0, top]: zero current on -clip, the same top on +clip, twice the resolution; the other
     features keep their fit."""
-    rng = np.random.default_rng(5)
-    n = 2000
-    x = np.zeros((n, 26), np.float32)
-    x[:, :24] = rng.normal(1.0, 0.1, (n, 24))
-    normal = np.ones(n, bool)
-    mask = np.tile([True] * 3 + [False] * 3, 4)
-    full = np.concatenate([mask, [False, False]])   # breaker, counter
+    rng, x, normal, mask, full = _current_samples(5)
     centred = ObsNormalizer.fit_normal(x, normal, 24, 1.0, 24.0, 127)
     z = ObsNormalizer.fit_normal(x, normal, 24, 1.0, 24.0, 127, from_zero=mask)
     top = centred.mean[full].astype(np.float64) + 24.0 / centred.inv_std[full]
@@ -145,13 +149,7 @@ def test_normalizer_shift_puts_zero_current_at_input_zero(tmp_path):
     steps), so zero current is input 0 and the top 2 clip; invert undoes it; the codes (input minus
     shift) are from_zero's. A shift off the grid, or without from_zero, is refused. save_checkpoint
     folds the shift into the first bias: the loaded policy has no shift and the same Q-values."""
-    rng = np.random.default_rng(6)
-    n = 2000
-    x = np.zeros((n, 26), np.float32)
-    x[:, :24] = rng.normal(1.0, 0.1, (n, 24))
-    normal = np.ones(n, bool)
-    mask = np.tile([True] * 3 + [False] * 3, 4)
-    full = np.concatenate([mask, [False, False]])
+    rng, x, normal, mask, full = _current_samples(6)
     z = ObsNormalizer.fit_normal(x, normal, 24, 1.0, 24.0, 127, from_zero=mask)
     s = ObsNormalizer.fit_normal(x, normal, 24, 1.0, 24.0, 127, from_zero=mask, shift_from_zero=True)
     assert np.array_equal(s.shift[full], np.full(12, np.float32(127) * s.step)) and not s.shift[~full].any()
