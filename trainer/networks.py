@@ -351,7 +351,8 @@ class ObsNormalizer:
         return np.rint(self.shift / self.step).astype(np.float32)
 
     def apply(self, obs) -> np.ndarray:
-        """``min(max((obs - mean) * inv_std, -clip), clip)`` in float32 (subtract, multiply, clip)."""
+        """``min(max((obs - mean) * inv_std, -clip), clip)`` in float32 (subtract, multiply, clip), then
+        the grid (``step > 0``) and the ``shift`` (class docstring)."""
         x = np.asarray(obs, dtype=np.float32)
         y = (x - self.mean) * self.inv_std
         if np.isfinite(self.clip):  # inf: the clip is the identity (NaN stays NaN either way)
