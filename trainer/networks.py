@@ -117,10 +117,16 @@ def fake_quant_bias(b: np.ndarray, s_x, s_w: np.ndarray) -> np.ndarray:
     ``float32(code) * s_b``. ``s_x`` None: ``b`` unchanged (its input scale is not known)."""
     if s_x is None:
         return b
+    code, s_b = bias_codes(b, s_x, s_w)
+    return (code.astype(np.float32) * s_b).astype(np.float32)
+
+
+def bias_codes(b: np.ndarray, s_x, s_w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """ORT's int32 codes of the bias ``b`` (out,) (float64, whole numbers) and their scale ``s_b =
+    float32(s_x) * s_w`` (float32), as ``fake_quant_bias`` rounds them."""
     s_b = (np.float32(s_x) * np.asarray(s_w, np.float32)).astype(np.float32)
     code = np.rint(np.asarray(b, np.float64) / s_b.astype(np.float64))
-    code = np.clip(code, np.iinfo(np.int32).min, np.iinfo(np.int32).max)
-    return (code.astype(np.float32) * s_b).astype(np.float32)
+    return np.clip(code, np.iinfo(np.int32).min, np.iinfo(np.int32).max), s_b
 
 
 def _fake_quant_t(v: torch.Tensor, s: torch.Tensor, zp: int, qmin: int, qmax: int) -> torch.Tensor:
@@ -383,7 +389,7 @@ def input_step(clip: float, levels: int) -> np.float32:
 def fold_input_shift(net: QNetwork, normalizer: ObsNormalizer) -> tuple[QNetwork, ObsNormalizer]:
     """The same policy with the normalizer's ``shift`` moved into the first layer's bias: ``W (x + shift)
     + b = W x + (b + W shift)``. With QAT on a grid the sum is taken in the int32 bias codes
-    (``rint(b / s_b) + w_code @ shift_steps``, times ``s_b``), so the folded network's int8 model is
+    (``bias_codes`` plus ``w_code @ shift_steps``, times ``s_b``), so the folded network's int8 model is
     exactly the shifted one's; otherwise in float64. Returns copies (``net``, ``normalizer`` untouched);
     no shift: both as they are."""
     if not normalizer.shift.any():
@@ -394,9 +400,8 @@ def fold_input_shift(net: QNetwork, normalizer: ObsNormalizer) -> tuple[QNetwork
     b = lin.bias.detach().numpy()
     if net.qat and normalizer.step > 0:
         s_w = weight_scales(w)
-        s_b = (np.float32(normalizer.step) * s_w).astype(np.float32)
+        code, s_b = bias_codes(b, normalizer.step, s_w)
         w_code = np.clip(np.rint(w / s_w[:, None]), W_QMIN, W_QMAX).astype(np.float64)
-        code = np.rint(np.asarray(b, np.float64) / s_b.astype(np.float64))
         code += w_code @ normalizer.shift_steps().astype(np.float64)
         new_b = (code.astype(np.float32) * s_b).astype(np.float32)
     else:
