@@ -22,6 +22,9 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 CONFIG_DIR = REPO_ROOT / "configs"
 DEFAULT_CONFIG = CONFIG_DIR / "quick.toml"
 SCHEMA_CONFIG = CONFIG_DIR / "paper.toml"
+# free-form tables keyed by relay name, replaced whole by a config (not merged key by key):
+# key -> (what the values are, a value of their type, whether the table may be empty)
+MAPPINGS = {"relay_lines": ("strings", "", False), "guide_pickup_mult_relay": ("numbers", 0.0, True)}
 
 
 @dataclass(frozen=True)
@@ -85,14 +88,16 @@ def _check_tree(values: dict, schema: dict, where: str, path: str) -> None:
         if key not in schema:
             raise UserError(f"{path}: unknown config key '{name}'")
         ref = schema[key]
-        if isinstance(ref, dict) and key != "relay_lines":
+        if key in MAPPINGS:
+            kind, ref_value, may_be_empty = MAPPINGS[key]
+            if not isinstance(value, dict) or not (value or may_be_empty) or not all(
+                    isinstance(k, str) and _type_ok(v, ref_value) for k, v in value.items()):
+                raise UserError(f"{path}: config key '{name}' must be a {'' if may_be_empty else 'non-empty '}"
+                                f"table of {kind}")
+        elif isinstance(ref, dict):
             if not isinstance(value, dict):
                 raise UserError(f"{path}: config key '{name}' must be a table")
             _check_tree(value, ref, name, path)
-        elif isinstance(ref, dict):  # free-form mapping of strings (relay name -> line name)
-            if not isinstance(value, dict) or not value or not all(
-                    isinstance(k, str) and isinstance(v, str) for k, v in value.items()):
-                raise UserError(f"{path}: config key '{name}' must be a non-empty table of strings")
         elif not _type_ok(value, ref):
             raise UserError(f"{path}: config key '{name}' has the wrong type "
                             f"(got {type(value).__name__} {value!r}, expected {type(ref).__name__})")
@@ -100,7 +105,7 @@ def _check_tree(values: dict, schema: dict, where: str, path: str) -> None:
 
 def _merge(base: dict, values: dict) -> None:
     for key, value in values.items():
-        if isinstance(value, dict) and isinstance(base.get(key), dict) and key != "relay_lines":
+        if isinstance(value, dict) and isinstance(base.get(key), dict) and key not in MAPPINGS:
             _merge(base[key], value)
         else:
             base[key] = copy.deepcopy(value)

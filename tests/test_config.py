@@ -24,6 +24,8 @@ def test_seed_override():
     ("[nonsense]\nx = 1\n", "nonsense"),
     ("[dqn\n", "not valid TOML"),
     ("[feeder]\nrelay_lines = { R1 = 3 }\n", "feeder.relay_lines"),
+    ("[nested]\nguide_pickup_mult_relay = { R2 = 'low' }\n", "nested.guide_pickup_mult_relay"),
+    ("[nested]\nguide_pickup_mult_relay = 1.1\n", "nested.guide_pickup_mult_relay"),
     ("[scenario.rf]\nweights = ['a']\n", "scenario.rf.weights"),
 ])
 def test_bad_config_is_one_clear_error(tmp_path, text, needle):
@@ -32,6 +34,14 @@ def test_bad_config_is_one_clear_error(tmp_path, text, needle):
     with pytest.raises(UserError) as exc:
         load_config(p)
     assert needle in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_relay_tables_are_replaced_whole(tmp_path):
+    """A table keyed by relay name is a value, not a section: a config's table replaces the default's."""
+    p = tmp_path / "per.toml"
+    p.write_text("[nested]\nguide_pickup_mult_relay = { R2 = 1.1, R3 = 1 }\n")
+    assert load_config(p).section("nested")["guide_pickup_mult_relay"] == {"R2": 1.1, "R3": 1}
+    assert load_config().section("nested")["guide_pickup_mult_relay"] == {}
 
 
 def test_missing_config_file(tmp_path):

@@ -109,6 +109,26 @@ def test_graded_pickup_sits_above_normal_operation(quick_plant):
         graded_settings(quick_plant, pickup=1.0)
     with pytest.raises(ValueError, match="pickup_mult"):
         graded_policies(quick_plant, pickup_mult=-1.0)
+    with pytest.raises(ValueError, match="pickup_mult_relay names 'R9'"):
+        graded_policies(quick_plant, pickup_mult_relay={"R9": 1.1})
+    with pytest.raises(ValueError, match="pickup_mult"):
+        graded_policies(quick_plant, pickup_mult_relay={"R2": -1.0})
+
+
+def test_graded_pickup_per_relay(quick_plant):
+    """``pickup_mult_relay`` moves the named relays' pickups only: a current between the two pickups
+    arms R2 at 1.1 x its peak and not at 1.5 x; R1 is untouched."""
+    from trainer.graded import normal_currents_pu, normal_peak_pu
+
+    names = quick_plant.section.names
+    peak = dict(zip(names, normal_peak_pu(normal_currents_pu(quick_plant), quick_plant.samples_per_cycle), strict=True))
+    base = graded_policies(quick_plant, ResetRule.DECLINE, pickup_mult=1.5)
+    per = graded_policies(quick_plant, ResetRule.DECLINE, pickup_mult=1.5, pickup_mult_relay={"R2": 1.1})
+    for r, armed in (("R2", True), ("R1", False)):
+        i_pu = 1.3 * float(peak[r])
+        obs = _obs([[0.4 * i_pu, 0.6 * i_pu, 0.8 * i_pu, i_pu]], 0)        # a rise to 1.3 x the peak
+        assert base[r](obs).tolist() == [0]
+        assert (per[r](obs)[0] > 0) == armed
 
 
 def test_graded_decline_holds_under_a_depressed_voltage():
@@ -142,3 +162,18 @@ def test_graded_window_arming_catches_a_slow_rise():
         assert upstream(slow).tolist() == want
     with pytest.raises(ValueError, match="arm"):
         graded_policy(2, 0.1, (1, 5, 7, 9), ResetRule.DECLINE, arm="window")
+
+
+def test_graded_level_arming_follows_the_pickup_alone():
+    """Arm.LEVEL arms an idle relay whenever its current is above the pickup, rising or not (a steady
+    fault current after a spurious reset re-arms it); at or below the pickup it holds; armed, it
+    counts down while the current stays up. It needs a pickup."""
+    from trainer.graded import Arm
+
+    level = graded_policy(2, 0.1, (1, 5, 7, 9), ResetRule.DECLINE, pickup_pu=2.0, arm=Arm.LEVEL)
+    assert level(_obs([[2.5, 2.5, 2.5, 2.5]], 0)).tolist() == [7]      # steady above the pickup
+    assert level(_obs([[2.6, 2.55, 2.5, 2.45]], 0)).tolist() == [7]    # slowly falling, still above it
+    assert level(_obs([[1.9, 1.95, 2.0, 2.0]], 0)).tolist() == [0]     # at the pickup: no
+    assert level(_obs([[2.5, 2.5, 2.5, 2.5]], 5)).tolist() == [0]      # armed: count down
+    with pytest.raises(ValueError, match="needs a pickup"):
+        graded_policy(2, 0.1, (1, 5, 7, 9), ResetRule.DECLINE, arm=Arm.LEVEL)

@@ -59,13 +59,18 @@ def test_nested_config_validation():
             NestedConfig.from_dict({key: 1})
     assert NestedConfig.from_dict({}).guide_pickup_mult is None      # the graded rule's own default
     assert NestedConfig.from_dict({"guide_pickup_mult": 0}).guide_pickup_mult == 0
-    for key, bad in (("guide_rel", 0.0), ("guide_rel", 1.5), ("guide_v_hold_pu", -0.1), ("guide_arm", "level"),
+    for key, bad in (("guide_rel", 0.0), ("guide_rel", 1.5), ("guide_v_hold_pu", -0.1), ("guide_arm", "ramp"),
                      ("guide_dropout", 0.0), ("guide_dropout", 1.2)):
         with pytest.raises(ValueError, match=key):
             NestedConfig.from_dict({key: bad})
     chosen = NestedConfig.from_dict({"guide_rel": 0.92, "guide_v_hold_pu": 0.9, "guide_arm": "window"})
-    assert chosen.guide_settings() == {"pickup_mult": None, "rel": 0.92, "v_hold_pu": 0.9, "arm": "window",
-                                       "dropout": None}
+    assert chosen.guide_settings() == {"pickup_mult": None, "pickup_mult_relay": {}, "rel": 0.92, "v_hold_pu": 0.9,
+                                       "arm": "window", "dropout": None}
+    for bad in ({"R2": -1.0}, {"R2": True}, {"R2": "1.1"}, [1.1]):
+        with pytest.raises(ValueError, match="guide_pickup_mult_relay"):
+            NestedConfig.from_dict({"guide_pickup_mult_relay": bad})
+    per = NestedConfig.from_dict({"guide_pickup_mult": 1.25, "guide_pickup_mult_relay": {"R2": 1.1}})
+    assert per.guide_settings()["pickup_mult_relay"] == {"R2": 1.1}
 
 
 def test_guided_episodes_feed_the_buffer_but_not_the_curves(quick_plant):

@@ -7,7 +7,8 @@ definite-time relays, with the counter as the timer:
 * a relay arms its counter when its largest phase current rises by more than ``delta`` (pu) from one
   sample to the next (relays of height 3 and more wait for three rising samples in a row), or, with
   ``Arm.WINDOW``, by more than ``delta`` over its history (a high-impedance fault's slow rise through
-  the pickup);
+  the pickup), or, with ``Arm.LEVEL``, whenever the current is above the pickup, as an overcurrent
+  element's pickup does (an idle relay sees a standing fault current and re-arms);
 * the counter value grows with the relay's height in the relay tree (``counters[h]``), so a
   downstream relay trips first;
 * an armed relay resets when the current says its downstream relay has cleared the fault, by one of
@@ -35,6 +36,9 @@ has a pickup, as an overcurrent element does: ``pickup_mult`` times the largest 
 in normal operation (``normal_peak_pu``). It arms only above the pickup and resets (drops out) when
 the current is at or below ``dropout`` times it (the drop-out ratio; 1, the default: at the pickup;
 an overcurrent element's 0.95 keeps a fault whose current hovers at the pickup from chattering).
+``pickup_mult_relay`` ({relay: multiplier}, default none) sets it per relay over ``pickup_mult``: an
+upstream relay's pickup can sit closer to its load than a leaf's, whose robustness to load growth the
+evaluation sweeps.
 A policy that learns from this one then never needs to tell a noise-level rise from a fault's
 start, a distinction finer than its int8 input grid (docs/relay_agent.md section 3a), and a counter
 armed in normal operation is reset instead of running out. Run it through the evaluation classes
@@ -66,14 +70,15 @@ class Arm(enum.Enum):
     STEP = "step"          # the current rose by more than delta in the latest sample(s)
     WINDOW = "window"      # ... or by more than delta over the history (a slow high-impedance rise)
     WINDOW_UPSTREAM = "window_upstream"   # WINDOW for relays with downstream relays, STEP for leaves
+    LEVEL = "level"        # above the pickup, whatever the rise (an overcurrent element's pickup; needs one)
 
 
 # the settings each rule was tuned with on configs/paper.toml (tick 1 and tick 4; docs section 9)
 DEFAULTS = {
-    ResetRule.FLAT: {"counters": (1, 5, 9, 9), "delta_mult": 5.0, "pickup_mult": 0.0, "rel": 0.9,
-                     "v_hold_pu": 0.0, "v_rise_pu": 0.02, "arm": Arm.STEP, "dropout": 1.0},
-    ResetRule.DECLINE: {"counters": (1, 5, 7, 9), "delta_mult": 3.0, "pickup_mult": 1.5, "rel": 0.9,
-                        "v_hold_pu": 0.0, "v_rise_pu": 0.02, "arm": Arm.STEP, "dropout": 1.0},
+    ResetRule.FLAT: {"counters": (1, 5, 9, 9), "delta_mult": 5.0, "pickup_mult": 0.0, "pickup_mult_relay": {},
+                     "rel": 0.9, "v_hold_pu": 0.0, "v_rise_pu": 0.02, "arm": Arm.STEP, "dropout": 1.0},
+    ResetRule.DECLINE: {"counters": (1, 5, 7, 9), "delta_mult": 3.0, "pickup_mult": 1.5, "pickup_mult_relay": {},
+                        "rel": 0.9, "v_hold_pu": 0.0, "v_rise_pu": 0.02, "arm": Arm.STEP, "dropout": 1.0},
 }
 
 
@@ -140,6 +145,9 @@ def graded_policy(height: int, delta_pu: float, counters: tuple[int, ...], rule:
     need = min(3, history - 1) if height >= 3 else 1
     n_mag = N_CHANNELS * history
     window = arm is Arm.WINDOW or (arm is Arm.WINDOW_UPSTREAM and height >= 1)
+    level = arm is Arm.LEVEL
+    if level and pickup_pu is None:
+        raise ValueError("arm 'level' needs a pickup (pickup_mult > 0)")
 
     def act(obs: np.ndarray) -> np.ndarray:
         x = obs[:, :n_mag].reshape(len(obs), history, N_CHANNELS)                # oldest first
@@ -150,6 +158,8 @@ def graded_policy(height: int, delta_pu: float, counters: tuple[int, ...], rule:
         start = rising[:, :need].all(axis=1)
         if window:
             start = start | (m[:, -1] - m[:, 0] > delta_pu)
+        if level:
+            start = np.ones(len(obs), dtype=bool)                                # the pickup decides
         if rule is ResetRule.FLAT:
             cleared = ~rising[:, :stop_samples].any(axis=1)
         elif rule is ResetRule.DECLINE:
@@ -182,6 +192,7 @@ def graded_settings(plant: Plant, rule: ResetRule | None = None, **given) -> tup
         raise ValueError(f"unknown graded setting {sorted(unknown)[0]!r}")
     settings = {**DEFAULTS[rule], **{k: v for k, v in given.items() if v is not None}}
     settings["counters"] = tuple(settings["counters"])
+    settings["pickup_mult_relay"] = dict(settings["pickup_mult_relay"])
     settings["arm"] = Arm(settings["arm"])
     return rule, settings
 
@@ -193,18 +204,25 @@ def graded_policies(plant: Plant, rule: ResetRule | None = None, stop_samples: i
     agent = plant.agent
     if any(not 1 <= c <= agent.counter_max for c in s["counters"]):
         raise ValueError(f"counters must be 1..{agent.counter_max}, got {s['counters']}")
-    if not s["pickup_mult"] >= 0:
-        raise ValueError(f"pickup_mult must be >= 0 (0: no pickup), got {s['pickup_mult']}")
+    names = plant.section.names
+    unknown = set(s["pickup_mult_relay"]) - set(names)
+    if unknown:
+        raise ValueError(f"pickup_mult_relay names {sorted(unknown)[0]!r}, not a relay of the section "
+                         f"({', '.join(names)})")
+    mult = [s["pickup_mult_relay"].get(r, s["pickup_mult"]) for r in names]
+    if not all(m >= 0 for m in mult):
+        raise ValueError(f"pickup_mult must be >= 0 (0: no pickup), got {s['pickup_mult']} "
+                         f"(per relay: {s['pickup_mult_relay']})")
     currents = normal_currents_pu(plant)
     delta = noise_delta_pu(currents, s["delta_mult"])
-    pickup = s["pickup_mult"] * normal_peak_pu(currents, plant.samples_per_cycle) if s["pickup_mult"] else None
+    peak = normal_peak_pu(currents, plant.samples_per_cycle)
     return {r: graded_policy(plant.section.relays[r].height, float(delta[i]), s["counters"], rule,
                              stop_samples=stop_samples, rel=s["rel"], history=agent.history,
                              counter_max=agent.counter_max,
-                             pickup_pu=None if pickup is None else float(pickup[i]),
+                             pickup_pu=float(mult[i] * peak[i]) if mult[i] else None,
                              v_hold_pu=s["v_hold_pu"], v_rise_pu=s["v_rise_pu"], arm=s["arm"],
                              dropout=s["dropout"])
-            for i, r in enumerate(plant.section.names)}
+            for i, r in enumerate(names)}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -49,7 +49,7 @@ from __future__ import annotations
 import enum
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 import torch
@@ -138,6 +138,8 @@ class NestedConfig:
     # the graded policy's pickup (beyond the paper; None: its reset rule's default, trainer.graded.DEFAULTS;
     # 0: no pickup), in times the largest normal-operation phase current the relay sees
     guide_pickup_mult: float | None = None
+    # ... per relay ({relay: multiplier}, over guide_pickup_mult; empty: none)
+    guide_pickup_mult_relay: dict = field(default_factory=dict)
     # more of the graded policy's settings (beyond the paper; None: the rule's default): the decline's
     # fraction ``rel``, the voltage hold ``v_hold_pu`` (0: off), the arming rule ``arm`` (trainer.graded.Arm)
     # and the pickup's drop-out ratio ``dropout`` (1: resets at the pickup)
@@ -177,6 +179,12 @@ class NestedConfig:
         p = cfg.guide_pickup_mult
         if p is not None and (isinstance(p, bool) or not isinstance(p, (int, float)) or not 0 <= p < float("inf")):
             raise ValueError(f"nested.guide_pickup_mult must be a number >= 0 (0: no pickup), got {p!r}")
+        per = cfg.guide_pickup_mult_relay
+        if not isinstance(per, dict) or not all(
+                isinstance(r, str) and not isinstance(m, bool) and isinstance(m, (int, float))
+                and 0 <= m < float("inf") for r, m in per.items()):
+            raise ValueError("nested.guide_pickup_mult_relay must be a table of relay names to numbers >= 0 "
+                             f"(0: no pickup), got {per!r}")
         if cfg.guide_rel is not None and not 0 < cfg.guide_rel <= 1:
             raise ValueError(f"nested.guide_rel must be in (0, 1], got {cfg.guide_rel!r}")
         if cfg.guide_v_hold_pu is not None and not 0 <= cfg.guide_v_hold_pu < float("inf"):
@@ -214,7 +222,8 @@ class NestedConfig:
     def guide_settings(self) -> dict:
         """The graded policy's settings the config chooses (for ``trainer.graded.graded_policies``;
         None: the rule's default)."""
-        return {"pickup_mult": self.guide_pickup_mult, "rel": self.guide_rel,
+        return {"pickup_mult": self.guide_pickup_mult, "pickup_mult_relay": dict(self.guide_pickup_mult_relay),
+                "rel": self.guide_rel,
                 "v_hold_pu": self.guide_v_hold_pu, "arm": self.guide_arm, "dropout": self.guide_dropout}
 
 
