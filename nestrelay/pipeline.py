@@ -38,10 +38,17 @@ def typed_section(config, name: str, build, values: dict | None = None):
         raise UserError(f"{config.path}: {exc}") from None
 
 
-def nested_config(config):
-    from trainer.nested import NestedConfig
+def nested_config(config, plant=None):
+    """The ``[nested]`` section; with ``plant``, its relay names and teacher settings checked against it."""
+    from trainer.nested import NestedConfig, check_plant
 
-    return typed_section(config, "nested", NestedConfig.from_dict)
+    cfg = typed_section(config, "nested", NestedConfig.from_dict)
+    if plant is not None:
+        try:
+            check_plant(plant, cfg)
+        except ValueError as exc:
+            raise UserError(f"{config.path}: {exc}") from None
+    return cfg
 
 
 def dqn_config(config):
@@ -118,7 +125,7 @@ def run_training(config, out: Path, seeds: int | None = None, progress: bool = T
 
     torch.set_num_threads(1)
     plant = build_plant_or_fail(config)
-    ncfg = nested_config(config)
+    ncfg = nested_config(config, plant)
     dqn = dqn_config(config)
     n_seeds = seeds or ncfg.seeds
     seed_list = [ncfg.seed + k for k in range(n_seeds)]

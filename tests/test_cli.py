@@ -30,6 +30,20 @@ def test_train_bad_config_value(tmp_path):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.parametrize("text, needle", [
+    ('[nested]\nguide_pickup_mult_relay = { R9 = 1.1 }\n', "guide_pickup_mult_relay: unknown relay 'R9'"),
+    ('[nested]\nuntrained = "graded"\nguide_arm = "level"\nguide_pickup_mult = 0\n', '"level" needs a pickup'),
+    ('[nested]\nphase_rotation = ["R9"]\n', "phase_rotation: unknown relay 'R9'"),
+])
+def test_train_config_against_the_section(tmp_path, text, needle):
+    """Keys that name relays or need the teacher's pickup are checked against the feeder's section
+    before training: one line, status 2, nothing written."""
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text)
+    _one_line_status_2(run_cli("train", "--config", str(bad), "--out", str(tmp_path / "o")), needle)
+    assert not (tmp_path / "o").exists()
+
+
 def test_evaluate_missing_policies_folder(tmp_path):
     _one_line_status_2(run_cli("evaluate", "--policies", str(tmp_path / "nope")), "no such folder")
 

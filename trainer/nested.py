@@ -59,7 +59,7 @@ from emulator.plant.scenarios import EvalClass, Scenarios
 from trainer.buffers import NStepAccumulator
 from trainer.dqn import DQNAgent, DQNConfig
 from trainer.failures import classify, episode_failed
-from trainer.graded import Arm, graded_policies
+from trainer.graded import Arm, graded_policies, graded_settings
 from trainer.networks import ObsNormalizer
 from trainer.plant import Plant
 from trainer.relay import phase_rotations
@@ -410,13 +410,24 @@ def expert_labels(guide: Callable, obs: np.ndarray, next_obs: np.ndarray, reset_
     return np.where(armed & (guide(peek) == reset_action), reset_action, expert)
 
 
+def check_plant(plant: Plant, cfg: NestedConfig) -> None:
+    """The config's relay names and teacher settings against ``plant`` (a ValueError naming the key)."""
+    names = plant.section.names
+    for key in ("phase_rotation", "guide_pickup_mult_relay"):
+        unknown = sorted(set(getattr(cfg, key)) - set(names))
+        if unknown:
+            raise ValueError(f"nested.{key}: unknown relay {unknown[0]!r} (the section's: {', '.join(names)})")
+    _, s = graded_settings(plant, **cfg.guide_settings())
+    if s["arm"] is Arm.LEVEL and not all(s["pickup_mult_relay"].get(r, s["pickup_mult"]) for r in names):
+        raise ValueError('nested.guide_arm = "level" needs a pickup at every relay '
+                         "(guide_pickup_mult and guide_pickup_mult_relay > 0)")
+
+
 def train_nested(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, seed: int,
                  progress: bool = True, only: list[str] | None = None) -> NestedResult:
     """Run the nested schedule; ``only`` restricts it to the stages holding these relays (a leaf
     relay can be trained alone: its stage does not depend on the others)."""
-    unknown = sorted(set(cfg.phase_rotation) - set(plant.section.names))
-    if unknown:
-        raise ValueError(f"nested.phase_rotation: unknown relay {unknown[0]!r}")
+    check_plant(plant, cfg)
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)

@@ -60,7 +60,7 @@ def run(args):
     if args.table:
         return _table(args, config, plant, learned, policies, seed)
     ecfg = eval_config(config)
-    teachers = graded_policies(plant, **nested_config(config).guide_settings())
+    teachers = graded_policies(plant, **nested_config(config, plant).guide_settings())
     try:
         scen = diagnose.zone_scenarios(plant, args.relay, CLASSES[args.cls], args.episodes, seed)
         if args.trace is None:
