@@ -177,3 +177,8 @@ def test_graded_level_arming_follows_the_pickup_alone():
     assert level(_obs([[2.5, 2.5, 2.5, 2.5]], 5)).tolist() == [0]      # armed: count down
     with pytest.raises(ValueError, match="needs a pickup"):
         graded_policy(2, 0.1, (1, 5, 7, 9), ResetRule.DECLINE, arm=Arm.LEVEL)
+    for height, want in ((0, [0]), (1, [5]), (2, [7])):     # level_upstream: a leaf arms on a rise only
+        upstream = graded_policy(height, 0.1, (1, 5, 7, 9), ResetRule.DECLINE, pickup_pu=2.0,
+                                 arm=Arm.LEVEL_UPSTREAM)
+        assert upstream(_obs([[2.5, 2.5, 2.5, 2.5]], 0)).tolist() == want
+        assert upstream(_obs([[1.95, 2.02, 2.09, 2.16]], 0)).tolist() == [[1, 5, 7][height]]   # a slow rise

@@ -8,7 +8,9 @@ definite-time relays, with the counter as the timer:
   sample to the next (relays of height 3 and more wait for three rising samples in a row), or, with
   ``Arm.WINDOW``, by more than ``delta`` over its history (a high-impedance fault's slow rise through
   the pickup), or, with ``Arm.LEVEL``, whenever the current is above the pickup, as an overcurrent
-  element's pickup does (an idle relay sees a standing fault current and re-arms);
+  element's pickup does (an idle relay sees a standing fault current and re-arms); ``Arm.LEVEL_UPSTREAM``
+  so only upstream of the leaves, which keep ``Arm.WINDOW`` (a level-armed leaf arms as load growth
+  carries its current past the pickup: run P38, docs/relay_agent.md section 9);
 * the counter value grows with the relay's height in the relay tree (``counters[h]``), so a
   downstream relay trips first;
 * an armed relay resets when the current says its downstream relay has cleared the fault, by one of
@@ -71,6 +73,7 @@ class Arm(enum.Enum):
     WINDOW = "window"      # ... or by more than delta over the history (a slow high-impedance rise)
     WINDOW_UPSTREAM = "window_upstream"   # WINDOW for relays with downstream relays, STEP for leaves
     LEVEL = "level"        # above the pickup, whatever the rise (an overcurrent element's pickup; needs one)
+    LEVEL_UPSTREAM = "level_upstream"     # LEVEL for relays with downstream relays, WINDOW for leaves
 
 
 # the settings each rule was tuned with on configs/paper.toml (tick 1 and tick 4; docs section 9)
@@ -144,10 +147,11 @@ def graded_policy(height: int, delta_pu: float, counters: tuple[int, ...], rule:
     k = counters[min(height, len(counters) - 1)]
     need = min(3, history - 1) if height >= 3 else 1
     n_mag = N_CHANNELS * history
-    window = arm is Arm.WINDOW or (arm is Arm.WINDOW_UPSTREAM and height >= 1)
-    level = arm is Arm.LEVEL
+    window = arm is Arm.WINDOW or (arm is Arm.WINDOW_UPSTREAM and height >= 1) or \
+        (arm is Arm.LEVEL_UPSTREAM and height == 0)
+    level = arm is Arm.LEVEL or (arm is Arm.LEVEL_UPSTREAM and height >= 1)
     if level and pickup_pu is None:
-        raise ValueError("arm 'level' needs a pickup (pickup_mult > 0)")
+        raise ValueError(f"arm {arm.value!r} needs a pickup (pickup_mult > 0)")
 
     def act(obs: np.ndarray) -> np.ndarray:
         x = obs[:, :n_mag].reshape(len(obs), history, N_CHANNELS)                # oldest first

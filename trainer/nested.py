@@ -418,8 +418,9 @@ def check_plant(plant: Plant, cfg: NestedConfig) -> None:
         if unknown:
             raise ValueError(f"nested.{key}: unknown relay {unknown[0]!r} (the section's: {', '.join(names)})")
     _, s = graded_settings(plant, **cfg.guide_settings())
-    if s["arm"] is Arm.LEVEL and not all(s["pickup_mult_relay"].get(r, s["pickup_mult"]) for r in names):
-        raise ValueError('nested.guide_arm = "level" needs a pickup at every relay '
+    if s["arm"] in (Arm.LEVEL, Arm.LEVEL_UPSTREAM) and not all(
+            s["pickup_mult_relay"].get(r, s["pickup_mult"]) for r in names):
+        raise ValueError(f'nested.guide_arm = "{s["arm"].value}" needs a pickup at every relay '
                          "(guide_pickup_mult and guide_pickup_mult_relay > 0)")
 
 
