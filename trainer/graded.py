@@ -159,11 +159,12 @@ def graded_policy(height: int, delta_pu: float, counters: tuple[int, ...], rule:
         m = i.max(axis=2)
         d = i[:, 1:] - i[:, :-1]                                                 # (B, m-1, 3)
         rising = d.max(axis=2)[:, ::-1] > delta_pu                               # [:, 0]: the latest step
-        start = rising[:, :need].all(axis=1)
-        if window:
-            start = start | (m[:, -1] - m[:, 0] > delta_pu)
         if level:
             start = np.ones(len(obs), dtype=bool)                                # the pickup decides
+        else:
+            start = rising[:, :need].all(axis=1)
+            if window:
+                start = start | (m[:, -1] - m[:, 0] > delta_pu)
         if rule is ResetRule.FLAT:
             cleared = ~rising[:, :stop_samples].any(axis=1)
         elif rule is ResetRule.DECLINE:
@@ -201,6 +202,19 @@ def graded_settings(plant: Plant, rule: ResetRule | None = None, **given) -> tup
     return rule, settings
 
 
+def pickup_mults(settings: dict, names: list[str]) -> list[float]:
+    """Each relay's pickup multiplier (0: no pickup): ``pickup_mult_relay``'s, else ``pickup_mult``."""
+    unknown = set(settings["pickup_mult_relay"]) - set(names)
+    if unknown:
+        raise ValueError(f"pickup_mult_relay names {sorted(unknown)[0]!r}, not a relay of the section "
+                         f"({', '.join(names)})")
+    mult = [settings["pickup_mult_relay"].get(r, settings["pickup_mult"]) for r in names]
+    if not all(m >= 0 for m in mult):
+        raise ValueError(f"pickup_mult must be >= 0 (0: no pickup), got {settings['pickup_mult']} "
+                         f"(per relay: {settings['pickup_mult_relay']})")
+    return mult
+
+
 def graded_policies(plant: Plant, rule: ResetRule | None = None, stop_samples: int = 2,
                     **given) -> dict[str, Callable]:
     """Every relay's graded policy, for ``trainer.evaluate.CallableBank`` (settings: ``graded_settings``)."""
@@ -209,14 +223,7 @@ def graded_policies(plant: Plant, rule: ResetRule | None = None, stop_samples: i
     if any(not 1 <= c <= agent.counter_max for c in s["counters"]):
         raise ValueError(f"counters must be 1..{agent.counter_max}, got {s['counters']}")
     names = plant.section.names
-    unknown = set(s["pickup_mult_relay"]) - set(names)
-    if unknown:
-        raise ValueError(f"pickup_mult_relay names {sorted(unknown)[0]!r}, not a relay of the section "
-                         f"({', '.join(names)})")
-    mult = [s["pickup_mult_relay"].get(r, s["pickup_mult"]) for r in names]
-    if not all(m >= 0 for m in mult):
-        raise ValueError(f"pickup_mult must be >= 0 (0: no pickup), got {s['pickup_mult']} "
-                         f"(per relay: {s['pickup_mult_relay']})")
+    mult = pickup_mults(s, names)
     currents = normal_currents_pu(plant)
     delta = noise_delta_pu(currents, s["delta_mult"])
     peak = normal_peak_pu(currents, plant.samples_per_cycle)

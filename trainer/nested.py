@@ -59,7 +59,7 @@ from emulator.plant.scenarios import EvalClass, Scenarios
 from trainer.buffers import NStepAccumulator
 from trainer.dqn import DQNAgent, DQNConfig
 from trainer.failures import classify, episode_failed
-from trainer.graded import Arm, graded_policies, graded_settings
+from trainer.graded import Arm, graded_policies, graded_settings, pickup_mults
 from trainer.networks import ObsNormalizer
 from trainer.plant import Plant
 from trainer.relay import phase_rotations
@@ -418,8 +418,7 @@ def check_plant(plant: Plant, cfg: NestedConfig) -> None:
         if unknown:
             raise ValueError(f"nested.{key}: unknown relay {unknown[0]!r} (the section's: {', '.join(names)})")
     _, s = graded_settings(plant, **cfg.guide_settings())
-    if s["arm"] in (Arm.LEVEL, Arm.LEVEL_UPSTREAM) and not all(
-            s["pickup_mult_relay"].get(r, s["pickup_mult"]) for r in names):
+    if s["arm"] in (Arm.LEVEL, Arm.LEVEL_UPSTREAM) and not all(pickup_mults(s, names)):
         raise ValueError(f'nested.guide_arm = "{s["arm"].value}" needs a pickup at every relay '
                          "(guide_pickup_mult and guide_pickup_mult_relay > 0)")
 
