@@ -175,6 +175,14 @@ def markdown(report: dict) -> str:
             for i, x in enumerate(d["increase_pct"]):
                 lines.append(f"| +{x}% | " + " | ".join(_pct(d[m][i]) for m in methods) + " |")
             lines.append("")
+            if "kinds" in d and d["increase_pct"]:
+                top = d["increase_pct"][-1]
+                lines.append(f"Failures at +{top}% by relay and kind:")
+                lines.append("")
+                for m in methods:
+                    kinds = ", ".join(f"{k} {n}" for k, n in d["kinds"][m][-1].items())
+                    lines.append(f"- {METHOD_LABELS[m]}: {kinds or 'none'}")
+                lines.append("")
     sec = report.get("security")
     if sec:
         lines += ["## Security in normal operation", "", "| method | false trips per hour | simulated hours |",

@@ -115,3 +115,18 @@ def test_level_floor_counts_the_faults_below_a_robust_pickup(quick_plant):
         who = kept[(cname, "rl")][1]
         pooled = sum(v * (who == quick_plant.section.names.index(r)).sum() for r, v in high[cname]["per_relay"].items())
         assert pooled / len(who) == pytest.approx(high[cname]["rate"])
+
+
+def test_robustness_names_which_relay_failed_how(quick_plant):
+    """A bank that never trips fails every local fault of R5 as R5's missed primary, at every point."""
+    cfg = ev.EvalConfig(episodes_per_class=150, horizon_cycles=30, batch=30, robustness_pct=(0, 15))
+    rob = ev.robustness(quick_plant, {"rl": ev.RLBank(quick_plant, {})}, cfg, seed=4, progress=False)
+    for sweep in ("peak_load", "mean_load"):
+        d = rob[sweep]
+        assert d["n"] == 30 and len(d["kinds"]["rl"]) == 2
+        for rate, kinds in zip(d["rl"], d["kinds"]["rl"], strict=True):
+            assert kinds["R5 FN_PRIMARY"] == 10                  # the 10 local faults of 30 episodes
+            assert rate >= round(10 / 30, 6)                        # rates carry six decimals
+            assert all(k.split()[0] in quick_plant.section.names for k in kinds)
+    assert ev.kind_counts(np.array([[0, Failure.FN_PRIMARY], [Failure.FP_NO_FAULT, Failure.FN_PRIMARY]]),
+                          ["A", "B"]) == {"A FP_NO_FAULT": 1, "B FN_PRIMARY": 2}

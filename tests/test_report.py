@@ -12,7 +12,8 @@ REPORT = {
     "level_floor": {"over_pct": 15.0, "local_fault": {**ROW, "rate": 0.0032}, "backup": {**ROW, "rate": 0.007}},
     "response_time_ms": {"rl": {"primary": STAT, "backup": STAT}},
     "robustness": {s: {"increase_pct": [0, 15], "rl": [0.0, 0.01], "threshold": [0.1, 0.5],
-                       "ci": {"rl": [[0, 0.1], [0, 0.1]], "threshold": [[0, 0.2], [0.3, 0.7]]}, "n": 30}
+                       "ci": {"rl": [[0, 0.1], [0, 0.1]], "threshold": [[0, 0.2], [0.3, 0.7]]},
+                       "kinds": {"rl": [{}, {"R1 FP_NO_FAULT": 1}], "threshold": [{}, {}]}, "n": 30}
                    for s in ("peak_load", "mean_load")},
     "security": {"rl": {"false_trips_per_hour": 0.0, "hours": 1.0}},
     "training": {"wall_s": 90.0, "seeds": [0], "freeze_trained": True,
@@ -34,3 +35,5 @@ def test_markdown_has_every_section():
     assert ("Level floor: in 0.32% [0.10%, 5.00%] of the local fault episodes and 0.70% [0.10%, 5.00%] "
             "of the backup") in md
     assert "below 1.15 times its normal-operation peak" in md
+    assert "Failures at +15% by relay and kind:" in md and "- RL (float): R1 FP_NO_FAULT 1" in md
+    assert "- Threshold: none" in md

@@ -17,13 +17,12 @@ The thirteenth and fourteenth sessions' ``runs/diag/vsteach.py`` and ``trace.py`
 
 from __future__ import annotations
 
-from collections import Counter
 from collections.abc import Callable
 
 import numpy as np
 
 from emulator.plant.scenarios import EvalClass, Scenarios
-from trainer.evaluate import EvalConfig, RunResult, _batched, batches
+from trainer.evaluate import EvalConfig, _batched, batches, kind_counts
 from trainer.failures import Failure, episode_failed
 from trainer.plant import Plant
 from trainer.sim import FeederSim
@@ -34,13 +33,6 @@ def zone_scenarios(plant: Plant, relay: str, cls: EvalClass, n: int, seed: int) 
     if relay not in plant.section.names:
         raise ValueError(f"unknown relay {relay!r} (expected one of {', '.join(plant.section.names)})")
     return plant.sampler.sample(np.random.default_rng(seed), n, cls=cls, relay=relay)
-
-
-def _kinds(plant: Plant, res: RunResult) -> dict[str, int]:
-    names = plant.section.names
-    b, r = np.nonzero(res.kinds)
-    c = Counter(f"{names[q]} {Failure(int(res.kinds[e, q])).name}" for e, q in zip(b, r, strict=True))
-    return dict(sorted(c.items()))
 
 
 def versus(plant: Plant, banks: dict, scen: Scenarios, cfg: EvalConfig, seed: int, listed: int = 40) -> dict:
@@ -64,7 +56,7 @@ def versus(plant: Plant, banks: dict, scen: Scenarios, cfg: EvalConfig, seed: in
                      "trip_step": {m: res[m].record.trip_step[b].tolist() for m in banks}})
     return {"episodes": len(scen), "seed": seed,
             "failed": {m: int(f.sum()) for m, f in failed.items()},
-            "kinds": {m: _kinds(plant, r) for m, r in res.items()},
+            "kinds": {m: kind_counts(r.kinds, names) for m, r in res.items()},
             f"only_{first}": int(only.sum()), "listed": rows}
 
 

@@ -275,6 +275,15 @@ def _rate(failed: np.ndarray) -> dict:
     return {"rate": k / n if n else 0.0, "ci": [round(lo, 6), round(hi, 6)], "n": n, "failures": k}
 
 
+def kind_counts(kinds: np.ndarray, names: list[str] | None = None) -> dict:
+    """How often each failure kind occurs in ``kinds`` (B, R): ``{kind: n}``, or with the relays'
+    ``names`` ``{"R1 FP_NO_FAULT": n}`` per relay and kind (relays in section order)."""
+    if names is None:
+        bad = kinds[kinds != Failure.OK]
+        return {Failure(k).name: int((bad == k).sum()) for k in np.unique(bad)}
+    return {f"{relay} {name}": n for q, relay in enumerate(names) for name, n in kind_counts(kinds[:, q]).items()}
+
+
 def failure_rates(plant: Plant, banks: dict, cfg: EvalConfig, seed: int, progress: bool = True,
                   keep: dict | None = None) -> dict:
     """Table V: ``{class: {method: {rate, ci, n, per_relay, kinds}}}`` on identical episodes."""
@@ -289,8 +298,7 @@ def failure_rates(plant: Plant, banks: dict, cfg: EvalConfig, seed: int, progres
             entry = _rate(failed)
             entry["per_relay"] = {names[r]: round(float(failed[who == r].mean()), 6)
                                   for r in range(len(names)) if (who == r).any()}
-            kinds = res.kinds[res.kinds != Failure.OK]
-            entry["kinds"] = {Failure(k).name: int((kinds == k).sum()) for k in np.unique(kinds)}
+            entry["kinds"] = kind_counts(res.kinds)
             out[cname][method] = entry
             if keep is not None:
                 keep[(cname, method)] = (scen, who, res)
@@ -352,22 +360,25 @@ def robustness(plant: Plant, banks: dict, cfg: EvalConfig, seed: int, relay: str
                progress: bool = True) -> dict:
     """Failure rate of ``relay``'s scenarios (local fault, remote fault, no fault in equal parts) as
     the load grows past the training range: peak load (trend only at the top, widened by x%) and
-    mean load (the whole range shifted up by x%), policies and settings untouched."""
+    mean load (the whole range shifted up by x%), policies and settings untouched. Per point and
+    method also which relay failed how (``kinds``: ``{"R1 FP_NO_FAULT": n}``, see ``kind_counts``)."""
     out = {}
     n = max(30, cfg.episodes_per_class // 5)
     classes = [EvalClass.LOCAL_FAULT, EvalClass.REMOTE_FAULT, EvalClass.NO_FAULT]
     for sweep, fn in (("peak_load", peak_trend_range), ("mean_load", mean_trend_range)):
         res = {"increase_pct": list(cfg.robustness_pct), **{m: [] for m in banks}, "ci": {m: [] for m in banks},
-               "n": n}
+               "kinds": {m: [] for m in banks}, "n": n}
         for x in tqdm(cfg.robustness_pct, desc=f"robustness {sweep}", disable=not progress, leave=False):
             tr = fn(plant.scenario, float(x))
             rng = np.random.default_rng(seed + int(x))
             scen = Scenarios.concat([plant.sampler.sample(rng, n // 3, cls=c, relay=relay, trend_range=tr)
                                     for c in classes])
             for m, bank in banks.items():
-                r = _rate(episode_failed(_batched(plant, bank, scen, cfg, seed).kinds))
+                kinds = _batched(plant, bank, scen, cfg, seed).kinds
+                r = _rate(episode_failed(kinds))
                 res[m].append(round(r["rate"], 6))
                 res["ci"][m].append(r["ci"])
+                res["kinds"][m].append(kind_counts(kinds, plant.section.names))
         out[sweep] = res
     return out
 
