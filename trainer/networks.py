@@ -90,9 +90,18 @@ def fake_quant(v: np.ndarray, s, zp: int, qmin: int, qmax: int, mask: bool = Fal
     return (code, inside) if mask else code
 
 
+def weight_codes(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The int8 codes of ``w`` (out, in), ``clamp(rint(w / s_w), -128, 127)`` (float32, whole numbers),
+    and their per-channel scales ``s_w`` (``weight_scales``), as ORT quantizes the weights."""
+    s_w = weight_scales(w)
+    code = np.rint(np.asarray(w, np.float32) / s_w[:, None])
+    return np.clip(code, np.float32(W_QMIN), np.float32(W_QMAX)), s_w
+
+
 def fake_quant_weight(w: np.ndarray) -> np.ndarray:
     """``w`` (out, in) with the int8 per-channel symmetric rounding ORT applies (float32)."""
-    return fake_quant(w, weight_scales(w)[:, None], 0, W_QMIN, W_QMAX)
+    code, s_w = weight_codes(w)
+    return code * s_w[:, None]
 
 
 def observe_max(a_max: np.ndarray, i: int, batch_max) -> None:
@@ -399,10 +408,9 @@ def fold_input_shift(net: QNetwork, normalizer: ObsNormalizer) -> tuple[QNetwork
     w = lin.weight.detach().numpy()
     b = lin.bias.detach().numpy()
     if net.qat and normalizer.step > 0:
-        s_w = weight_scales(w)
+        w_code, s_w = weight_codes(w)
         code, s_b = bias_codes(b, normalizer.step, s_w)
-        w_code = np.clip(np.rint(w / s_w[:, None]), W_QMIN, W_QMAX).astype(np.float64)
-        code += w_code @ normalizer.shift_steps().astype(np.float64)
+        code += w_code.astype(np.float64) @ normalizer.shift_steps().astype(np.float64)
         new_b = (code.astype(np.float32) * s_b).astype(np.float32)
     else:
         w_eff = fake_quant_weight(w) if net.qat else w
