@@ -94,7 +94,7 @@ def weight_codes(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The int8 codes of ``w`` (out, in), ``clamp(rint(w / s_w), -128, 127)`` (float32, whole numbers),
     and their per-channel scales ``s_w`` (``weight_scales``), as ORT quantizes the weights."""
     s_w = weight_scales(w)
-    code = np.rint(np.asarray(w, np.float32) / s_w[:, None])
+    code = np.rint(np.asarray(w, np.float32) / s_w[:, None]) + np.float32(0.0)   # -0 -> +0, as fake_quant's zero point
     return np.clip(code, np.float32(W_QMIN), np.float32(W_QMAX)), s_w
 
 
