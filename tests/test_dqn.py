@@ -229,7 +229,7 @@ def test_qat_formulas_are_onnxruntimes():
     from onnx import TensorProto
     from onnxruntime.quantization.quant_utils import compute_data_quant_params, quantize_nparray
 
-    from trainer.networks import act_scale, fake_quant, fake_quant_weight, weight_scales
+    from trainer.networks import act_scale, fake_quant, fake_quant_weight, weight_codes, weight_scales
 
     rng = np.random.default_rng(0)
     w = (rng.normal(size=(64, 128)) * rng.uniform(1e-3, 2, (64, 1))).astype(np.float32)
@@ -240,6 +240,7 @@ def test_qat_formulas_are_onnxruntimes():
         assert int(zp) == 0 and s_ort.dtype == np.float32 and s[n] == s_ort, n
         codes = quantize_nparray(TensorProto.INT8, w[n], s_ort, zp)
         assert np.array_equal(fake_quant_weight(w)[n], (codes.astype(np.float32) * s_ort).astype(np.float32))
+        assert np.array_equal(weight_codes(w)[0][n], codes.astype(np.float32))
     assert s[3] == 1.0
     h = rng.normal(0, 3, (500, 64)).astype(np.float32)
     h[0, :3] = [-0.5 * act_scale(7.3), 255.5 * act_scale(7.3), 1e9]   # half-way points, far above
