@@ -182,3 +182,22 @@ def test_graded_level_arming_follows_the_pickup_alone():
                                  arm=Arm.LEVEL_UPSTREAM)
         assert upstream(_obs([[2.5, 2.5, 2.5, 2.5]], 0)).tolist() == want
         assert upstream(_obs([[1.95, 2.02, 2.09, 2.16]], 0)).tolist() == [[1, 5, 7][height]]   # a slow rise
+
+
+def test_graded_cli_reports_each_class_by_relay_and_kind(capsys):
+    """``python -m trainer.graded``: the teacher alone on the four classes, failures named by relay."""
+    import json
+    from pathlib import Path
+
+    from trainer.graded import main
+
+    quick = Path(__file__).resolve().parents[1] / "configs" / "quick.toml"
+    assert main(["--config", str(quick), "--episodes", "20", "--counters", "1,5,7,9"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["counters"] == [1, 5, 7, 9] and set(out["classes"]) == {"local_fault", "backup", "remote_fault",
+                                                                        "no_fault"}
+    for row in out["classes"].values():
+        assert 0.0 <= row["failure_rate"] <= 1.0
+        for key, n in row["kinds"].items():
+            relay, kind = key.split()
+            assert relay in {"R1", "R2", "R3", "R4", "R5"} and Failure[kind] != Failure.OK and n >= 1

@@ -239,8 +239,8 @@ def graded_policies(plant: Plant, rule: ResetRule | None = None, stop_samples: i
 def main(argv: list[str] | None = None) -> int:
     from nestrelay.config import load_config
     from nestrelay.pipeline import build_plant_or_fail
-    from trainer.evaluate import CLASSES, CallableBank, EvalConfig, _batched, class_scenarios
-    from trainer.failures import Failure, episode_failed
+    from trainer.evaluate import CLASSES, CallableBank, EvalConfig, _batched, class_scenarios, kind_counts
+    from trainer.failures import episode_failed
     from trainer.nested import NestedConfig
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -278,12 +278,8 @@ def main(argv: list[str] | None = None) -> int:
         scen, who = class_scenarios(plant, cls, args.episodes, seed)
         res = _batched(plant, bank, scen, EvalConfig(episodes_per_class=args.episodes, batch=500), seed)
         failed = episode_failed(res.kinds)
-        kinds = {}
-        for q, relay in enumerate(names):
-            for v in np.unique(res.kinds[:, q]):
-                if v:
-                    kinds[f"{relay} {Failure(v).name}"] = int((res.kinds[:, q] == v).sum())
-        out["classes"][cname] = {"seed": seed, "failure_rate": round(float(failed.mean()), 4), "kinds": kinds}
+        out["classes"][cname] = {"seed": seed, "failure_rate": round(float(failed.mean()), 4),
+                                 "kinds": kind_counts(res.kinds, names)}
     print(json.dumps(out, indent=2))
     return 0
 
