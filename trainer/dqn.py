@@ -74,8 +74,6 @@ from trainer.networks import (
     ACT_QMAX,
     ACT_QMIN,
     ACT_ZP,
-    W_QMAX,
-    W_QMIN,
     ObsNormalizer,
     QNetwork,
     act_scale,
@@ -83,7 +81,7 @@ from trainer.networks import (
     fake_quant_bias,
     layer_in_scales,
     observe_max,
-    weight_scales,
+    weight_codes,
 )
 
 
@@ -280,8 +278,7 @@ class DQNAgent:
         per layer, ``_mlp`` rounds the bias once the layer's input scale is known; else ``layers`` itself."""
         if not self.cfg.qat:
             return layers
-        return [(fake_quant(w, s_w[:, None], 0, W_QMIN, W_QMAX), b, s_w)
-                for w, b in layers for s_w in (weight_scales(w),)]
+        return [(code * s_w[:, None], b, s_w) for (w, b) in layers for code, s_w in (weight_codes(w),)]
 
     # ---------------------------------------------------------------- acting
     def epsilon(self, episode: int) -> float:

@@ -211,10 +211,10 @@ class QNetwork(nn.Module):
             layers = []
             for i, lin in enumerate(linears):
                 w = lin.weight.detach().numpy()
-                s_w = weight_scales(w)
+                code, s_w = weight_codes(w)
                 b = fake_quant_bias(lin.bias.detach().numpy(), in_scales[i], s_w)
                 s_out = act_scale(a_max[i]) if i < len(linears) - 1 and a_max[i] > 0 else None
-                layers.append((torch.from_numpy(fake_quant(w, s_w[:, None], 0, W_QMIN, W_QMAX)),
+                layers.append((torch.from_numpy(code * s_w[:, None]),
                                torch.from_numpy(np.array(b, np.float32)),
                                None if s_out is None else torch.tensor(s_out)))
             self._rounded_layers_cache, self._rounded_key = layers, key
