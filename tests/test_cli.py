@@ -34,6 +34,7 @@ def test_train_bad_config_value(tmp_path):
     ('[nested]\nguide_pickup_mult_relay = { R9 = 1.1 }\n', "guide_pickup_mult_relay: unknown relay 'R9'"),
     ('[nested]\nuntrained = "graded"\nguide_arm = "level"\nguide_pickup_mult = 0\n', '"level" needs a pickup'),
     ('[nested]\nphase_rotation = ["R9"]\n', "phase_rotation: unknown relay 'R9'"),
+    ('[nested]\nphase_rotation = ["R5"]\n', "phase_rotation: relay 'R5' is not three-phase"),
 ])
 def test_train_config_against_the_section(tmp_path, text, needle):
     """Keys that name relays or need the teacher's pickup are checked against the feeder's section

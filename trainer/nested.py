@@ -32,8 +32,8 @@ learners follow the hand-written graded policy there (trainer/graded.py) and lea
 With ``[dqn] expert_weight > 0`` (beyond the paper) every transition a learner stores is labelled with
 the graded policy's action in its observation, in every episode (DAgger-style: the expert labels the
 states the learner itself visits), and DQN's large-margin loss pulls the greedy policy toward it.
-A three-phase learner listed in ``phase_rotation`` (beyond the paper) trains on phase-rotated copies of
-its sampled transitions too (symmetry augmentation, trainer/dqn.py).
+A learner listed in ``phase_rotation`` (beyond the paper; three-phase relays only, ``check_plant``) trains
+on phase-rotated copies of its sampled transitions too (symmetry augmentation, trainer/dqn.py).
 Exploration: epsilon decays linearly from ``eps_start`` to ``eps_end`` over ``eps_decay_episodes`` of
 the relay's own stage (trainer/dqn.py), and (beyond the paper) Adam's rate from ``learning_rate`` to
 ``lr_end`` over ``lr_decay_episodes``.
@@ -111,7 +111,7 @@ class NestedConfig:
     # primary deadline of a fault still present); the rest of the episode is stationary and is truncated
     tail_cycles: float = 0.0
     # phase rotation (beyond the paper; empty = off): the relays whose sampled transitions get symmetry
-    # augmentation by the cyclic phase rotations, if three-phase (trainer/dqn.py, trainer.relay.phase_rotations)
+    # augmentation by cyclic phase rotations, three-phase relays only (trainer/dqn.py, trainer.relay.phase_rotations)
     phase_rotation: tuple[str, ...] = ()
     # guided episodes (beyond the paper; 0 = off): in this fraction of each batch's episodes the
     # stage's learners act by the hand-written graded policy (trainer/graded.py, its reset rule by the
@@ -417,6 +417,9 @@ def check_plant(plant: Plant, cfg: NestedConfig) -> None:
         unknown = sorted(set(getattr(cfg, key)) - set(names))
         if unknown:
             raise ValueError(f"nested.{key}: unknown relay {unknown[0]!r} (the section's: {', '.join(names)})")
+    single = [r for r in names if r in cfg.phase_rotation and not plant.calibration.present[names.index(r)].all()]
+    if single:
+        raise ValueError(f"nested.phase_rotation: relay {single[0]!r} is not three-phase (its phases cannot rotate)")
     _, s = graded_settings(plant, **cfg.guide_settings())
     if s["arm"] in (Arm.LEVEL, Arm.LEVEL_UPSTREAM) and not all(pickup_mults(s, names)):
         raise ValueError(f'nested.guide_arm = "{s["arm"].value}" needs a pickup at every relay '
@@ -481,11 +484,10 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
     curves: dict[str, RelayCurve] = {}
     for r in learners:
         norm = fit_normalizer(plant, rng, cfg.normalizer_episodes, r)
-        three_phase = bool(plant.calibration.present[r].all())
         agents[names[r]] = DQNAgent(dqn, plant.agent.n_obs, plant.agent.n_actions,
                                     seed=int(rng.integers(2**31)), normalizer=norm,
                                     symmetries=phase_rotations(plant.agent.history)
-                                    if names[r] in cfg.phase_rotation and three_phase else ())
+                                    if names[r] in cfg.phase_rotation else ())
         curves[names[r]] = RelayCurve([], [])
     frozen = [names.index(r) for r in agents if names.index(r) not in learners and cfg.freeze_trained]
     updating = learners + ([] if cfg.freeze_trained else
