@@ -417,7 +417,7 @@ def check_plant(plant: Plant, cfg: NestedConfig) -> None:
         unknown = sorted(set(getattr(cfg, key)) - set(names))
         if unknown:
             raise ValueError(f"nested.{key}: unknown relay {unknown[0]!r} (the section's: {', '.join(names)})")
-    single = [r for r in names if r in cfg.phase_rotation and not plant.calibration.present[names.index(r)].all()]
+    single = [r for r in cfg.phase_rotation if len(plant.section.relays[r].phases) < 3]
     if single:
         raise ValueError(f"nested.phase_rotation: relay {single[0]!r} is not three-phase (its phases cannot rotate)")
     _, s = graded_settings(plant, **cfg.guide_settings())
