@@ -69,7 +69,7 @@ def _tables_from_qdq(qdq: bytes, summary: dict):
     norm = summary["normalization"]
     fields = tables_fields(params, np.array(norm["mean"], np.float32), np.array(norm["inv_std"], np.float32),
                            np.array(summary["k_ch"], np.float64), summary["samples_per_cycle"], summary["tick"],
-                           obs_clip=float(norm["clip"]))
+                           obs_clip=float(norm["clip"]), sup_pu=summary["sup_pu"])
     return Tables.from_arrays(fields), params
 
 
@@ -122,7 +122,7 @@ def run_export(config, policies_dir: Path, out: Path, progress: bool = True, par
         prov = f"nestrelay export of policy_{relay}.pt sha256 {pt_hash[:16]}, feeder {plant.feeder_hash[:16]}"
         try:
             arts = export_policy(relay, net, norm, calib, np.array(cal["k_ch"]), plant.samples_per_cycle,
-                                 plant.agent.tick, prov, parity_obs_raw=par)
+                                 plant.agent.tick, prov, parity_obs_raw=par, sup_pu=cal["sup_pu"])
         except UserError:  # ExportError is one: already one clear line
             raise
         except Exception as exc:  # onnx/onnxruntime failures: one line naming the relay

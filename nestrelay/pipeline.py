@@ -179,8 +179,6 @@ def run_evaluation(config, policies_dir: Path, out: Path, episodes: int | None =
 
     from nestrelay import report as rp
     from trainer import evaluate as ev
-    from trainer.graded import normal_currents_pu, normal_peak_pu
-
     torch.set_num_threads(1)
     plant = build_plant_or_fail(config)
     ecfg = eval_config(config, episodes)
@@ -198,7 +196,7 @@ def run_evaluation(config, policies_dir: Path, out: Path, episodes: int | None =
     kept = {}
     failure_rates = ev.failure_rates(plant, banks, ecfg, seed + 100, progress, keep=kept)
     response, samples = ev.response_times(plant, kept, list(banks))
-    peak_pu = normal_peak_pu(normal_currents_pu(plant), plant.samples_per_cycle)
+    peak_pu = plant.calibration.i_peak_pu
     floor = ev.level_floor(plant, kept, max(ecfg.robustness_pct, default=0) / 100, peak_pu)
     robustness = ev.robustness(plant, banks, ecfg, seed + 200, progress=progress)
     hours = ecfg.security_hours if security_hours is None else security_hours

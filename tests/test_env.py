@@ -5,6 +5,15 @@ from pettingzoo.test import parallel_api_test
 from trainer.env import RelayEnv, RelayParallelEnv
 
 
+def unsupervised(plant):
+    """``plant`` with the overcurrent supervision off (docs/relay_agent.md section 4a): in normal
+    operation it would hold every relay's counter, and these tests arm in normal operation."""
+    import dataclasses
+
+    cal = plant.calibration
+    return dataclasses.replace(plant, calibration=dataclasses.replace(cal, sup_pu=np.zeros_like(cal.sup_pu)))
+
+
 def test_gymnasium_env_passes_checker(quick_plant):
     env = RelayEnv(quick_plant, "R5", policies={"R4": lambda obs: 0})
     check_env(env, skip_render_check=True)
@@ -24,6 +33,7 @@ def test_pettingzoo_parallel_env_passes_api_test(quick_plant):
 
 
 def test_trip_terminates_and_rewards_follow_table_iii(quick_plant):
+    quick_plant = unsupervised(quick_plant)
     env = RelayEnv(quick_plant, "R5")
     obs, info = env.reset(seed=1)
     # set 1, then countdown: the trip comes at the tick-th countdown, before any fault (fault_step >= 8)
@@ -40,7 +50,7 @@ def test_trip_terminates_and_rewards_follow_table_iii(quick_plant):
 def test_arm_cost_only_charges_setting_a_counter_without_fault(quick_plant):
     import dataclasses
 
-    plant = dataclasses.replace(quick_plant, reward=dataclasses.replace(quick_plant.reward, arm_cost=3.0))
+    plant = dataclasses.replace(unsupervised(quick_plant), reward=dataclasses.replace(quick_plant.reward, arm_cost=3.0))
     env = RelayEnv(plant, "R5")
     env.reset(seed=1)
     _, r_set, *_ = env.step(5)      # arming with no fault present: hold +3 minus the cost
@@ -51,7 +61,8 @@ def test_arm_cost_only_charges_setting_a_counter_without_fault(quick_plant):
 def test_armed_cost_charges_every_armed_step_without_fault(quick_plant):
     import dataclasses
 
-    plant = dataclasses.replace(quick_plant, reward=dataclasses.replace(quick_plant.reward, armed_cost=2.0))
+    plant = dataclasses.replace(unsupervised(quick_plant), reward=dataclasses.replace(quick_plant.reward,
+                                                                                        armed_cost=2.0))
     env = RelayEnv(plant, "R5")
     env.reset(seed=1)
     hold = plant.reward.normal_hold

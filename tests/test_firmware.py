@@ -22,15 +22,16 @@ FW = os.path.join(ROOT, "firmware")
 
 
 def random_tables(rng: np.random.Generator, *, spc: int = 16, tick: int = 1, ties: bool = False,
-                  relu: bool = True) -> rfw.Tables:
+                  relu: bool = True, sup_pu: float = 0.0) -> rfw.Tables:
     """A random but realistic table set (hidden outputs spread over the int8 range, Q-values over
-    about +-40)."""
+    about +-40); supervision level ``sup_pu`` (0: off)."""
     k_ch = rng.uniform(0.3, 1.5, rfw.N_CH) * 2.0 / (spc * 16384 * 20000)  # ~1 pu at 20000 codes peak
     k_ch[rng.random(rfw.N_CH) < 0.2] = 0.0  # some absent channels
     f = {
         "samples_per_cycle": spc,
         "tick": tick,
         "k_ch": k_ch,
+        "sup_pu": np.float32(sup_pu),
         "obs_mean": rng.normal(0.5, 0.3, rfw.N_OBS).astype(np.float32),
         "obs_inv_std": rng.uniform(0.5, 4.0, rfw.N_OBS).astype(np.float32),
         "obs_clip": np.float32(2.5),  # random_obs reaches |xn| > 2.5 on ~10% of the features
@@ -218,7 +219,7 @@ def test_objects_no_heap_no_printf_no_mutable_globals(static_lib):
 def test_field_list_matches_header():
     names = [name for name, _ in rfw.ffi.typeof("rfw_tables_t").fields]
     assert names == [f[0] for f in rfw.FIELDS]
-    assert rfw.version() == 0x020000
+    assert rfw.version() == 0x030000
 
 
 def test_coefficient_table_is_current():
@@ -243,7 +244,8 @@ def test_checksum_matches_zlib():
     [
         (dict(version=1), "RFW_E_VERSION"),  # the layout before obs_clip
         (dict(version=2), "RFW_E_VERSION"),  # the layout with int8 Q-values (zp3, out_scale)
-        (dict(version=4), "RFW_E_VERSION"),
+        (dict(version=3), "RFW_E_VERSION"),  # the layout before sup_pu
+        (dict(version=5), "RFW_E_VERSION"),
         (dict(n_obs=25), "RFW_E_SHAPE"),
         (dict(h1=127), "RFW_E_SHAPE"),
         (dict(samples_per_cycle=17), "RFW_E_SHAPE"),
@@ -259,6 +261,9 @@ def test_checksum_matches_zlib():
         (dict(obs_clip=np.float32(-24)), "RFW_E_PARAM"),
         (dict(obs_clip=np.float32(np.nan)), "RFW_E_PARAM"),
         (dict(obs_clip=np.float32(np.inf)), "RFW_E_PARAM"),
+        (dict(sup_pu=np.float32(-0.5)), "RFW_E_PARAM"),
+        (dict(sup_pu=np.float32(np.nan)), "RFW_E_PARAM"),
+        (dict(sup_pu=np.float32(np.inf)), "RFW_E_PARAM"),
     ],
 )
 def test_init_refuses_bad_tables(change, status):
@@ -339,7 +344,7 @@ def probe_tables(mean, inv_std, clip, in_scale, feats) -> rfw.Tables:
     for j, i in enumerate(feats):
         w1[j, i] = w2[j, j] = w3[j, j] = 1
     return rfw.Tables.from_arrays({
-        "samples_per_cycle": 16, "tick": 1, "k_ch": z(rfw.N_CH),
+        "samples_per_cycle": 16, "tick": 1, "k_ch": z(rfw.N_CH), "sup_pu": np.float32(0),
         "obs_mean": mean, "obs_inv_std": inv_std, "obs_clip": np.float32(clip),
         "in_scale": np.float32(in_scale), "in_zp": 0,
         "w1": w1, "b1": z(rfw.H1, int), "m1": np.ones(rfw.H1, np.float32), "zp1": 0,
@@ -477,7 +482,7 @@ def test_float_output_and_first_maximum():
     tied = T.replace(b3=b3c, m3=np.full(rfw.N_ACT, 0.5, np.float32))
     q, a = rfw.policy(tied, obs)
     assert np.all(a == 7) and np.all(q[:, 7] == q[:, 8]) and np.all(q[:, 7] == np.float32(4.5))
-    assert run_composed(tied, rfw.Firmware(tied), waveform_codes(rng, 16, 8), open_at=8) == [7] * 8
+    assert run_composed(tied, rfw.Firmware(tied), waveform_codes(rng, 16, 8), open_at=8) == ([7] * 8, 0)
 
 
 @pytest.mark.parametrize("tick", [1, 2, 5])
@@ -526,14 +531,15 @@ def waveform_codes(rng, spc: int, t_len: int, step_at: int = 100) -> np.ndarray:
     return np.clip(noisy, -32768, 32767).astype(np.int16)
 
 
-def run_composed(T: rfw.Tables, fw: rfw.Firmware, codes: np.ndarray, open_at: int) -> list[int]:
+def run_composed(T: rfw.Tables, fw: rfw.Firmware, codes: np.ndarray, open_at: int) -> tuple[list[int], int]:
     """Run fw over codes and check every step against numpy front end + observation (section 3) +
-    numpy policy + doc counter machine. Returns the actions."""
+    numpy policy + supervision (section 4a, written out) + doc counter machine. Returns the actions
+    and the number of supervised steps."""
     spc, tick = int(T["samples_per_cycle"]), int(T["tick"])
     fw.prefill(codes[:spc])
     fe, cm = RefFrontEnd(T["k_ch"], spc), RefCounter(tick)
     hist = [fe.prefill(codes[:spc], 0)] * 4
-    actions, trips = [], 0
+    actions, trips, held = [], 0, 0
     for n in range(len(codes) - spc):
         breaker = n < open_at
         pu = fe.step(n, codes[spc + n])
@@ -541,24 +547,29 @@ def run_composed(T: rfw.Tables, fw: rfw.Firmware, codes: np.ndarray, open_at: in
         remaining = np.float32(cm.counter) - np.float32(cm.phase) / np.float32(tick)   # section 3
         obs = np.concatenate(hist + [np.float32([1.0 if breaker else 0.0, remaining])])
         q_ref, a_ref = ref_policy(T, obs[None])
-        trip_ref = cm.step(int(a_ref[0]))
+        supervised = bool(max(pu[0], pu[1], pu[2]) < T["sup_pu"])
+        a_exec = 10 if supervised else int(a_ref[0])
+        trip_ref = cm.step(a_exec)
         action, counter, trip = fw.step(codes[spc + n], breaker)
         np.testing.assert_array_equal(fw.last.obs, obs.astype(np.float32))
         assert fw.last.q.dtype == np.float32
         np.testing.assert_array_equal(fw.last.q.view(np.uint32), q_ref[0].view(np.uint32))
-        assert (action, counter, trip, fw.last.tripped) == (int(a_ref[0]), cm.counter, trip_ref, cm.tripped)
+        assert (action, counter, trip, fw.last.tripped) == (a_exec, cm.counter, trip_ref, cm.tripped)
+        assert fw.last.supervised == supervised
         actions.append(action)
         trips += trip
+        held += supervised
     assert trips <= 1
-    return actions
+    return actions, held
 
 
 def test_step_equals_composed_reference():
-    """rfw_step == numpy front end + observation + numpy policy + doc counter machine, random tables."""
+    """rfw_step == numpy front end + observation + numpy policy + supervision + doc counter machine,
+    random tables, the supervision off and at a level the waveforms cross."""
     rng = np.random.default_rng(30)
-    seen = set()
-    for tick, spc in ((1, 16), (3, 12)):
-        T = random_tables(rng, spc=spc, tick=tick)
+    seen, held, steps = set(), 0, 0
+    for tick, spc, sup_pu in ((1, 16, 0.0), (3, 12, 0.0), (1, 16, 2.5), (3, 12, 2.5)):
+        T = random_tables(rng, spc=spc, tick=tick, sup_pu=sup_pu)
         # centre the output layer so that several actions compete
         acc = _ref_acc(T, random_obs(rng, T, 2000), "3")
         bonus = np.zeros(rfw.N_ACT)
@@ -567,15 +578,19 @@ def test_step_equals_composed_reference():
         T = T.replace(b3=np.rint(b3).astype(np.int64))
         fw = rfw.Firmware(T)
         for _episode in range(3):
-            seen.update(run_composed(T, fw, waveform_codes(rng, spc, 400), open_at=300))
-    assert len(seen) >= 3
+            actions, h = run_composed(T, fw, waveform_codes(rng, spc, 400), open_at=300)
+            seen.update(actions)
+            held, steps = held + h, steps + len(actions)
+    assert len(seen) >= 3 and 0 < held < steps / 2
 
 
 @pytest.mark.parametrize("tick", [1, 4])
-def test_step_trip_path(tick):
-    """A hand-built network: 'set 1' while the counter is 0, countdown otherwise -> trips, latch."""
+@pytest.mark.parametrize("sup_pu", [0.0, 1e6])
+def test_step_trip_path(tick, sup_pu):
+    """A hand-built network: 'set 1' while the counter is 0, countdown otherwise -> trips, latch;
+    under a supervision level above every current: reset at every step, never a trip."""
     rng = np.random.default_rng(40)
-    T = random_tables(rng, tick=tick)
+    T = random_tables(rng, tick=tick, sup_pu=sup_pu)
     z = np.zeros
     w1, w2, w3 = z((rfw.H1, rfw.N_OBS), int), z((rfw.H2, rfw.H1), int), z((rfw.N_ACT, rfw.H2), int)
     w1[0, 25] = w2[0, 0] = w3[0, 0] = 1  # q[0] = 16 * counter
@@ -590,7 +605,10 @@ def test_step_trip_path(tick):
     )
     fw = rfw.Firmware(T)
     for _episode in range(2):  # prefill starts a new episode (counter machine reset)
-        actions = run_composed(T, fw, waveform_codes(rng, 16, 20), open_at=20)
+        actions, held = run_composed(T, fw, waveform_codes(rng, 16, 20), open_at=20)
+        if sup_pu:
+            assert actions == [10] * 20 and held == 20 and not fw.tripped
+            continue
         assert actions[:2] == [1, 0] and fw.tripped
         assert actions[1 + tick:] == [1] * (len(actions) - 1 - tick)  # latched: counter stays 0
 
@@ -643,11 +661,12 @@ def test_counter_machine_equals_trainer(tick):
 
 
 def test_step_equals_trainer_pipeline():
-    """Firmware.step == trainer FrontEnd + History + build_observation + C policy + trainer counter."""
+    """Firmware.step == trainer FrontEnd + History + build_observation + C policy + trainer supervise
+    + trainer counter."""
     relay = pytest.importorskip("trainer.relay")
     rng = np.random.default_rng(300)
     spc, tick = 16, 2
-    T = random_tables(rng, spc=spc, tick=tick)
+    T = random_tables(rng, spc=spc, tick=tick, sup_pu=1.0)
     acc = _ref_acc(T, random_obs(rng, T, 2000), "3")
     b3 = T["b3"] - acc.mean(axis=0) + np.where(np.arange(11) < 3, 0.8, 0.0) * acc.std(axis=0)
     T = T.replace(b3=np.rint(b3).astype(np.int64))
@@ -656,13 +675,18 @@ def test_step_equals_trainer_pipeline():
     fw.prefill(codes[:spc], 0)
     front, hist, cm = relay.FrontEnd(T["k_ch"], spc), relay.History(1), relay.CounterMachine(1, tick)
     hist.prefill(front.prefill(codes[None, :spc], 0))
+    held = 0
     for n in range(300):
         closed = np.array([n < 250])
-        hist.push(front.step(n, codes[None, spc + n]))
+        mag = front.step(n, codes[None, spc + n])
+        hist.push(mag)
         obs = relay.build_observation(hist, closed, cm.remaining())
         q, a = rfw.policy(T, obs)
+        a = relay.supervise(a, mag, T["sup_pu"])
         trip = cm.step(a)
         action, counter, fw_trip = fw.step(codes[spc + n], bool(closed[0]))
         np.testing.assert_array_equal(fw.last.obs, obs[0])
         np.testing.assert_array_equal(fw.last.q.view(np.uint32), q[0].view(np.uint32))
         assert (action, counter, fw_trip) == (int(a[0]), int(cm.counter[0]), bool(trip[0]))
+        held += fw.last.supervised
+    assert 0 < held < 300

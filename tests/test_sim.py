@@ -97,3 +97,45 @@ def test_learning_window_follows_the_last_event(quick_plant):
     last = [20 + deadline + tail, max(20 + deadline, 60 + quick_plant.agent.op_steps(16)) + tail]
     for e in range(2):
         assert inside[: last[e] + 1, e].all() and not inside[last[e] + 1:, e].any()
+
+
+def _always_arm(sim: FeederSim, scen, steps: int) -> FeederSim:
+    """Every relay: 'set 1' while its counter is idle, countdown otherwise (trips ``tick`` steps in)."""
+    obs = sim.reset(scen)
+    for _ in range(steps):
+        obs = sim.step(np.where(obs[:, :, -1] == 0, 1, 0)).obs
+    return sim
+
+
+def test_supervision_holds_relays_below_their_level(quick_plant):
+    """docs/relay_agent.md section 4a: below ``sup_pu`` (supervision_mult times the normal-operation
+    peak) every action is reset, so a relay that arms at every step never trips in normal operation;
+    a bolted fault lifts the hold; ``sup_pu = 0`` is off. The caller's actions are not changed."""
+    from dataclasses import replace
+
+    from trainer.graded import normal_currents_pu, normal_peak_pu
+    from trainer.relay import supervise
+
+    cal = quick_plant.calibration
+    peak = normal_peak_pu(normal_currents_pu(quick_plant), quick_plant.samples_per_cycle)
+    np.testing.assert_array_equal(cal.i_peak_pu, peak)
+    assert quick_plant.agent.supervision_mult == 1.15 and cal.sup_pu.dtype == np.float32
+    np.testing.assert_array_equal(cal.sup_pu, (1.15 * peak).astype(np.float32))
+    normal = quick_plant.sampler.sample(np.random.default_rng(7), 16, cls=EvalClass.NO_FAULT)
+    held = _always_arm(FeederSim(quick_plant, 40, np.random.default_rng(0)), normal, 40)
+    assert np.all(held.trip_step < 0)
+    off = replace(quick_plant, calibration=replace(cal, sup_pu=np.zeros_like(cal.sup_pu)))
+    free = _always_arm(FeederSim(off, 40, np.random.default_rng(0)), normal, 40)
+    tick = quick_plant.agent.tick
+    assert np.all(free.trip_step == tick)
+    fault = quick_plant.sampler.sample(np.random.default_rng(8), 8, cls=EvalClass.LOCAL_FAULT, relay="R5")
+    fault.faults.rf_ohm[:] = 0.0
+    fault.fault_step[:] = 20
+    sim = _always_arm(FeederSim(quick_plant, 40, np.random.default_rng(0)), fault, 40)
+    r5 = quick_plant.section.names.index("R5")
+    assert np.all((sim.trip_step[:, r5] > 20) & (sim.trip_step[:, r5] <= 22 + tick))
+    acts = np.ones((2, 5), dtype=np.int64)
+    mag = np.zeros((2, 5, 6), np.float32)
+    mag[0, :, 1] = cal.sup_pu            # at the level: not held (strictly below holds)
+    np.testing.assert_array_equal(supervise(acts, mag, cal.sup_pu[None]), [[1] * 5, [10] * 5])
+    assert np.all(acts == 1)

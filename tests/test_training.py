@@ -77,8 +77,11 @@ def test_export_parity_on_recorded_observations(quick_plant, preset_r5):
     calib, par = obs[:-10000], obs[-10000:]
     cal = quick_plant.relay_calibration("R5")
     arts = export_policy("R5", agent.q, agent.normalizer, calib, np.array(cal["k_ch"]),
-                         quick_plant.samples_per_cycle, quick_plant.agent.tick, "test", parity_obs_raw=par)
+                         quick_plant.samples_per_cycle, quick_plant.agent.tick, "test", parity_obs_raw=par,
+                         sup_pu=cal["sup_pu"])
     summary = json.loads(arts["summary_R5.json"])
+    # the plant's supervision level travels into the C tables (float32, inside the checksum)
+    assert cal["sup_pu"] > 0 and summary["sup_pu"] == cal["sup_pu"]
     assert summary["parity"]["reference_eq_ort_rows"] == 10000
     assert summary["parity"]["int8_float_action_agreement"] >= 0.995, summary["parity"]
     tables, params = _tables_from_qdq(arts["policy_R5.int8.onnx"], summary)

@@ -226,7 +226,7 @@ def graded_policies(plant: Plant, rule: ResetRule | None = None, stop_samples: i
     mult = pickup_mults(s, names)
     currents = normal_currents_pu(plant)
     delta = noise_delta_pu(currents, s["delta_mult"])
-    peak = normal_peak_pu(currents, plant.samples_per_cycle)
+    peak = plant.calibration.i_peak_pu       # normal_peak_pu of the same currents (trainer.plant)
     return {r: graded_policy(plant.section.relays[r].height, float(delta[i]), s["counters"], rule,
                              stop_samples=stop_samples, rel=s["rel"], history=agent.history,
                              counter_max=agent.counter_max,

@@ -2,7 +2,8 @@
 
 ``build_plant(config)`` assembles everything from a validated config (nestrelay/config.py). The
 calibration follows docs/relay_agent.md section 6: per relay, the nominal voltage of its bus, its
-base-case load current, and ADC full scales that keep the largest bolted fault current on scale.
+base-case load current, ADC full scales that keep the largest bolted fault current on scale, and the
+largest phase current of normal operation, which sets the overcurrent supervision (section 4a).
 """
 
 from __future__ import annotations
@@ -31,6 +32,8 @@ class Calibration:
     full_scale: np.ndarray     # (R, 6) peak ADC full scale (0 = absent channel)
     nominal: np.ndarray        # (R, 6) RMS nominal per channel (per-unit base)
     k_ch: np.ndarray           # (R, 6) float64 DFT magnitude -> per unit (0 = absent)
+    i_peak_pu: np.ndarray      # (R,) largest phase-current magnitude (pu) of normal operation
+    sup_pu: np.ndarray         # (R,) float32 supervision level supervision_mult * i_peak_pu (0: off)
 
     def as_dict(self) -> dict:
         return {k: np.asarray(getattr(self, k)).tolist() for k in self.__dataclass_fields__}
@@ -59,7 +62,8 @@ class Plant:
                 "v_nom_v": float(c.v_nom_v[r]), "i_nom_a": float(c.i_nom_a[r]),
                 "i_max_a": float(c.i_max_a[r]),
                 "full_scale": c.full_scale[r].tolist(), "k_ch": c.k_ch[r].tolist(),
-                "present": c.present[r].tolist()}
+                "present": c.present[r].tolist(), "i_peak_pu": float(c.i_peak_pu[r]),
+                "sup_pu": float(c.sup_pu[r])}
 
     @property
     def observation_spec(self) -> dict:
@@ -123,7 +127,21 @@ def calibrate(feeder: Feeder, solver: PlantSolver, section: RelaySection, scenar
                                                 np.repeat(v_nom[:, None], 3, 1)], axis=1), 0.0)
     k = np.where(present, k_channel(np.where(present, fs, 1.0), np.where(present, nominal, 1.0),
                                     waveform.samples_per_cycle), 0.0)
-    return Calibration(v_nom, i_nom, i_max, present, fs, nominal, k)
+    return Calibration(v_nom, i_nom, i_max, present, fs, nominal, k, np.zeros(R), np.zeros(R, np.float32))
+
+
+def with_supervision(plant: Plant) -> Calibration:
+    """``plant.calibration`` with the normal-operation peak current (``trainer.graded.normal_peak_pu``
+    of ``normal_currents_pu``: 200 no-fault episodes over the scenario's load range, noise on, a fixed
+    seed) and the supervision level ``float32(supervision_mult * i_peak_pu)`` (doc section 4a). The
+    null action those episodes run is the same with or without the supervision."""
+    from dataclasses import replace
+
+    from trainer.graded import normal_currents_pu, normal_peak_pu
+
+    peak = normal_peak_pu(normal_currents_pu(plant), plant.samples_per_cycle).astype(np.float64)
+    return replace(plant.calibration, i_peak_pu=peak,
+                   sup_pu=(plant.agent.supervision_mult * peak).astype(np.float32))
 
 
 def build_plant(config) -> Plant:
@@ -145,5 +163,7 @@ def build_plant(config) -> Plant:
     sampler = ScenarioSampler(section, feeder.lines, feeder.bus_names,
                               {b.name: b.phases for b in feeder.buses}, len(feeder.loads), scenario, steps)
     cal = calibrate(feeder, solver, section, scenario, waveform, relay_lines)
-    return Plant(feeder, solver, section, sampler, scenario, waveform, agent, rewards, spc,
-                 float(d["sampling"]["frequency_hz"]), steps, cal, relay_lines)
+    plant = Plant(feeder, solver, section, sampler, scenario, waveform, agent, rewards, spc,
+                  float(d["sampling"]["frequency_hz"]), steps, cal, relay_lines)
+    plant.calibration = with_supervision(plant)
+    return plant

@@ -17,6 +17,9 @@ document and parity-tested bit for bit against these functions). Summary:
   ``norm_std_floor_i_pu`` (currents) and ``norm_std_floor_v_pu`` (voltages) (all ``AgentConfig``).
 - **Counter machine** (section 4): actions 0 countdown, 1..9 set, 10 reset; a trip is issued when an
   active counter counts down to 0; the trip latches and later actions are ignored.
+- **Overcurrent supervision** (section 4a, beyond the paper): while the largest phase-current magnitude
+  ``pu(n)`` is below the relay's ``sup_pu`` (float32 compare; 0: off) the action becomes reset; see
+  ``supervise``.
 - **Breaker** (section 5): a trip at step ``n`` to a closed, non-stuck breaker opens it at step
   ``n + op_steps`` (the plant sees it open from sample ``n + op_steps + 1``; so does the observation).
   A stuck breaker never opens and its failure is known at step ``n + op_steps``. No reclosing.
@@ -27,7 +30,7 @@ Calling order per step ``n`` (one relay; the caller stacks relays)::
     mag = front.step(n, codes_n)              # (B, 6) float32
     hist.push(mag)
     obs = build_observation(hist, brk.closed, cm.remaining())
-    trip = cm.step(actions)                   # actions chosen from obs
+    trip = cm.step(supervise(actions, mag, sup_pu))   # actions chosen from obs
     brk.command(trip, n, stuck)               # call every step, with trip all False if none
     opened = brk.opens_now(n)                 # plant: these breakers are open from sample n+1 on
     r = reward(cfg, zone, fault_present, primary_failed, trip)
@@ -301,6 +304,14 @@ class CounterMachine:
         return trip
 
 
+def supervise(actions, mag_pu, sup_pu) -> np.ndarray:
+    """Section 4a: ``actions`` (...) int with reset (10) wherever the largest phase-current magnitude of
+    ``mag_pu`` (..., 6) float32 (the step's ``pu(n)``) is below ``sup_pu`` (broadcast against
+    ``actions``, float32; 0: off, as magnitudes are >= 0). A new array; ``actions`` is not changed."""
+    i_max = np.asarray(mag_pu, dtype=np.float32)[..., :3].max(axis=-1)
+    return np.where(i_max < np.asarray(sup_pu, dtype=np.float32), N_ACTIONS - 1, np.asarray(actions))
+
+
 # --------------------------------------------------------------------------------------------------
 # Breaker (section 5)
 # --------------------------------------------------------------------------------------------------
@@ -446,7 +457,9 @@ class AgentConfig:
     ``current_zero_input`` zero current is also the training network's input 0 (the normalizer's
     ``shift``, folded into the first bias when saved: the firmware's codes do not change); and
     ``primary_deadline_cycles``, the time after inception by which a primary relay that has not
-    tripped counts as failed (its backup is then due)."""
+    tripped counts as failed (its backup is then due); and ``supervision_mult`` (beyond the paper; 0:
+    off), the overcurrent supervision's level in multiples of the relay's normal-operation peak current
+    (section 4a; ``Calibration.sup_pu``)."""
 
     history: int = 4
     counter_max: int = 9
@@ -460,6 +473,7 @@ class AgentConfig:
     current_from_zero: bool = False
     current_zero_input: bool = False
     primary_deadline_cycles: float = 2.0
+    supervision_mult: float = 0.0
 
     def __post_init__(self):
         for key in ("history", "counter_max", "tick"):
@@ -483,6 +497,9 @@ class AgentConfig:
             raise ValueError(f"[agent] current_from_zero must be true or false, got {self.current_from_zero!r}")
         if not isinstance(self.current_zero_input, bool):
             raise ValueError(f"[agent] current_zero_input must be true or false, got {self.current_zero_input!r}")
+        v = self.supervision_mult
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
+            raise ValueError(f"[agent] supervision_mult must be a finite number >= 0 (0: off), got {v!r}")
         if self.current_zero_input and not self.current_from_zero:
             raise ValueError("[agent] current_zero_input = true needs current_from_zero = true")
 

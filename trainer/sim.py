@@ -1,12 +1,14 @@
 """Batched co-simulation of the relay section: B episodes, every relay, stepped sample by sample.
 
-Each step ``n``: the plant's phasors of the current network state give one sample per channel
-(waveform synthesis with DC offset, noise and ADC codes), every relay's front end turns them into
-per-unit magnitudes and an observation, the relays choose actions (or, for the conventional
-baselines, trip decisions), the counter machines issue trips, breakers open after their operating
-time unless stuck, and the network state changes (fault inception, breaker opening) are solved
-event-driven for just the episodes that changed. Rewards follow docs/relay_agent.md section 7; the
-episode record feeds the failure classifier (trainer/failures.py).
+Each step ``n``: the plant's phasors of the current network state give one sample per channel (waveform
+synthesis with DC offset, noise and ADC codes), every relay's front end turns them into per-unit
+magnitudes and an observation, the relays choose actions (or, for the conventional baselines, trip
+decisions), the overcurrent supervision holds the relays whose currents are below their level
+(docs/relay_agent.md section 4a; actions only), the counter machines issue trips, breakers open
+after their operating time unless stuck, and the network state changes (fault inception, breaker
+opening) are solved event-driven for just the episodes that changed. Rewards follow
+docs/relay_agent.md section 7; the episode record feeds the failure classifier
+(trainer/failures.py).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from emulator.plant.section import Zone
 from emulator.plant.waveforms import StepSynth, adc_codes
 from trainer.failures import EpisodeRecord
 from trainer.plant import Plant
-from trainer.relay import Breaker, CounterMachine, FrontEnd, History, build_observation, reward
+from trainer.relay import Breaker, CounterMachine, FrontEnd, History, build_observation, reward, supervise
 
 
 @dataclass
@@ -44,6 +46,7 @@ class FeederSim:
         cal = plant.calibration
         self.fs = cal.full_scale.reshape(-1)            # (R*6,) peak full scale per channel
         self.present = cal.present                       # (R, 6) bool
+        self.sup_pu = cal.sup_pu                         # (R,) float32 supervision levels (0: off)
         self.op_steps = plant.agent.op_steps(self.N)
         self.deadline = plant.agent.deadline_steps(self.N)
         # zone tables: zone_of[owner + 1, r] for owner index -1..R-1
@@ -166,13 +169,17 @@ class FeederSim:
         return self.n <= ev + tail_steps
 
     def step(self, actions: np.ndarray | None = None, trips: np.ndarray | None = None) -> StepResult:
-        """Advance one sample. ``actions`` (B, R) int feed the counter machines; ``trips`` (B, R) bool,
-        where given, are direct trip decisions (conventional relays) and bypass the counter."""
+        """Advance one sample. ``actions`` (B, R) int, chosen on the current observation, feed the counter
+        machines through the overcurrent supervision (``trainer.relay.supervise``; the caller's array is
+        not changed); ``trips`` (B, R) bool, where given, are direct trip decisions (conventional relays)
+        and bypass both."""
         B, R, n = self.B, self.R, self.n
         live = ~self.counter.tripped.reshape(B, R)
         if actions is None:
             actions = np.zeros((B, R), dtype=np.int64)
-        trip = self.counter.step(np.asarray(actions).reshape(B * R)).reshape(B, R)
+        else:
+            actions = supervise(actions, self.mag, self.sup_pu[None, :])
+        trip = self.counter.step(actions.reshape(B * R)).reshape(B, R)
         if trips is not None:
             direct = np.asarray(trips, bool) & live
             self.counter.tripped.reshape(B, R)[direct] = True
@@ -184,8 +191,8 @@ class FeederSim:
             rew[:, r] = reward(self.plant.reward, self.zone[:, r], present, pf, trip[:, r])
         cost = self.plant.reward.arm_cost
         if cost:
-            a = np.asarray(actions)
-            rew -= np.float32(cost) * ((a >= 1) & (a <= self.plant.agent.counter_max) & ~present[:, None])
+            arm = (actions >= 1) & (actions <= self.plant.agent.counter_max)
+            rew -= np.float32(cost) * (arm & ~present[:, None])
         cost = self.plant.reward.armed_cost
         if cost:
             rew -= np.float32(cost) * (self.counter.active.reshape(B, R) & ~present[:, None])

@@ -22,7 +22,7 @@
 extern "C" {
 #endif
 
-#define RFW_VERSION_MAJOR 2 /* 2: float Q-values (tables version 3) */
+#define RFW_VERSION_MAJOR 3 /* 2: float Q-values (tables version 3); 3: overcurrent supervision (tables 4) */
 #define RFW_VERSION_MINOR 0
 #define RFW_VERSION_PATCH 0
 /* (major << 16) | (minor << 8) | patch */
@@ -76,7 +76,9 @@ typedef struct {
 } rfw_state_t;
 
 typedef struct {
-    int32_t action;           /* argmax of q (first max wins), 0..10 */
+    int32_t action;           /* the action the counter machine got: argmax of q (first max wins),
+                                 0..10, or reset (10) where supervised */
+    int32_t supervised;       /* 1 if the supervision held the relay (largest phase current < sup_pu) */
     int32_t counter;          /* counter after this step's update (shown in the next observation) */
     int32_t trip;             /* 1 if the trip command is issued at this step */
     int32_t tripped;          /* latched trip state after this step */
@@ -97,7 +99,8 @@ const char *rfw_status_str(rfw_status_t s);
 uint32_t rfw_checksum(const rfw_tables_t *t);
 
 /* Validate t (version, shapes, samples_per_cycle supported and <= RFW_MAX_SPC, checksum, tick >= 1,
- * zero points in int8, finite positive in_scale and obs_clip, finite k_ch >= 0, finite normalisation,
+ * zero points in int8, finite positive in_scale and obs_clip, finite k_ch >= 0 and sup_pu >= 0,
+ * finite normalisation,
  * multipliers and output scales m3) and reset *st. On failure *st is left with magic 0. */
 rfw_status_t rfw_init(rfw_state_t *st, const rfw_tables_t *t);
 
@@ -108,7 +111,9 @@ rfw_status_t rfw_init(rfw_state_t *st, const rfw_tables_t *t);
 rfw_status_t rfw_prefill(rfw_state_t *st, const rfw_tables_t *t, const int16_t codes[][RFW_N_CH],
                          uint32_t n_samples, int64_t n0);
 
-/* One sample: front end, observation, policy, counter machine. out may not be NULL. */
+/* One sample: front end, observation, policy, overcurrent supervision (docs/relay_agent.md section
+ * 4a: the action is reset while every phase-current magnitude is below t->sup_pu), counter machine.
+ * out may not be NULL. */
 rfw_status_t rfw_step(rfw_state_t *st, const rfw_tables_t *t, const int16_t codes[RFW_N_CH],
                       int breaker_closed, rfw_output_t *out);
 

@@ -11,7 +11,8 @@
 
 #include <stdint.h>
 
-#define RFW_TABLES_VERSION 3u  /* 2: obs_clip added; 3: float output layer (zp3, out_scale removed) */
+#define RFW_TABLES_VERSION 4u  /* 2: obs_clip added; 3: float output layer (zp3, out_scale removed);
+                                  4: sup_pu (the overcurrent supervision, doc section 4a) */
 #define RFW_N_CH 6          /* i_a i_b i_c v_a v_b v_c */
 #define RFW_HISTORY 4       /* m past steps in the observation */
 #define RFW_N_OBS 26        /* RFW_HISTORY * RFW_N_CH + breaker + counter */
@@ -26,6 +27,9 @@ typedef struct {
     uint32_t samples_per_cycle;     /* N of the DFT, <= RFW_MAX_SPC */
     uint32_t tick;                  /* samples per counter unit, >= 1 */
     double k_ch[RFW_N_CH];          /* DFT magnitude -> per unit, per channel (0 = absent) */
+    float sup_pu;                   /* overcurrent supervision (doc section 4a): while the largest phase-
+                                       current magnitude (pu) is below it, the action is reset (10);
+                                       0 = off; finite, >= 0 */
     float obs_mean[RFW_N_OBS];      /* input normalization: xn = (obs - mean) * inv_std, */
     float obs_inv_std[RFW_N_OBS];
     float obs_clip;                 /* then xn = min(max(xn, -clip), clip); finite, > 0 (doc 3a) */

@@ -1,5 +1,5 @@
 /* rfw_step.c: episode start (prefill) and the per-sample step: front end, observation (section 3),
- * policy, counter machine. */
+ * policy, overcurrent supervision (section 4a), counter machine. */
 #include <string.h>
 
 #include "rfw_internal.h"
@@ -11,6 +11,20 @@ static rfw_status_t rfw_state_check(const rfw_state_t *st, const rfw_tables_t *t
         return RFW_E_STATE;
     }
     return RFW_OK;
+}
+
+/* Section 4a: 1 while the largest phase-current magnitude is below the supervision level (float32
+ * compares; sup_pu 0: never, magnitudes are >= 0). */
+static int rfw_supervised(const rfw_tables_t *t, const float pu[RFW_N_CH])
+{
+    float i_max = pu[0];
+    if (pu[1] > i_max) {
+        i_max = pu[1];
+    }
+    if (pu[2] > i_max) {
+        i_max = pu[2];
+    }
+    return i_max < t->sup_pu;
 }
 
 rfw_status_t rfw_prefill(rfw_state_t *st, const rfw_tables_t *t, const int16_t codes[][RFW_N_CH],
@@ -73,6 +87,10 @@ rfw_status_t rfw_step(rfw_state_t *st, const rfw_tables_t *t, const int16_t code
     out->obs[RFW_HISTORY * RFW_N_CH + 1] = (float)st->cm.counter - (float)st->cm.phase / (float)t->tick;
 
     rfw_policy_core(t, out->obs, out->q, &action);
+    out->supervised = rfw_supervised(t, pu);
+    if (out->supervised) {
+        action = RFW_ACT_RESET;
+    }
     s = rfw_counter_step(&st->cm, t->tick, (int)action, &trip);
     if (s != RFW_OK) {
         return s; /* unreachable: argmax is 0..10 */

@@ -80,6 +80,7 @@ uint32_t rfw_checksum(const rfw_tables_t *t)
     c = rfw_crc_u32(c, t->samples_per_cycle);
     c = rfw_crc_u32(c, t->tick);
     c = rfw_crc_f64s(c, t->k_ch, RFW_N_CH);
+    c = rfw_crc_f32s(c, &t->sup_pu, 1u);
     c = rfw_crc_f32s(c, t->obs_mean, RFW_N_OBS);
     c = rfw_crc_f32s(c, t->obs_inv_std, RFW_N_OBS);
     c = rfw_crc_f32s(c, &t->obs_clip, 1u);
@@ -136,7 +137,8 @@ rfw_status_t rfw_check_tables_light(const rfw_tables_t *t)
     if (!rfw_zp_ok(t->in_zp) || !rfw_zp_ok(t->zp1) || !rfw_zp_ok(t->zp2)) {
         return RFW_E_PARAM;
     }
-    if (!rfw_pos_finite(t->in_scale) || !rfw_pos_finite(t->obs_clip)) {
+    if (!rfw_pos_finite(t->in_scale) || !rfw_pos_finite(t->obs_clip) || !isfinite(t->sup_pu) ||
+        t->sup_pu < 0.0f) {
         return RFW_E_PARAM;
     }
     return RFW_OK;
