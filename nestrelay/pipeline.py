@@ -205,7 +205,12 @@ def run_evaluation(config, policies_dir: Path, out: Path, episodes: int | None =
     settings = {"threshold": {"pickup_a": dict(zip(names, np.round(th_pick, 3).tolist(), strict=True)),
                               "delay_steps": dict(zip(names, th_delay.tolist(), strict=True))},
                 "inverse_time": {"pickup_a": dict(zip(names, np.round(it_pick, 3).tolist(), strict=True)),
-                                 "time_dial": dict(zip(names, np.round(it_td, 4).tolist(), strict=True))}}
+                                 "time_dial": dict(zip(names, np.round(it_td, 4).tolist(), strict=True))},
+                # the RL relays' overcurrent supervision (docs/relay_agent.md section 4a; 0: off)
+                "rl": {"supervision_mult": plant.agent.supervision_mult,
+                       "supervision_a": dict(zip(names, np.round(plant.calibration.sup_pu.astype(float)
+                                                                 * plant.calibration.i_nom_a, 3).tolist(),
+                                                 strict=True))}}
     pdf_summary = {r: {k: {"p5": round(float(np.percentile(v, 5)), 3), "median": round(float(np.median(v)), 3),
                            "p95": round(float(np.percentile(v, 95)), 3)} for k, v in d.items()}
                    for r, d in study.items()}

@@ -218,6 +218,11 @@ def markdown(report: dict) -> str:
         for r in st["threshold"]["pickup_a"]:
             lines.append(f"| {r} | {st['threshold']['pickup_a'][r]} | {st['threshold']['delay_steps'][r]} | "
                          f"{st['inverse_time']['pickup_a'][r]} | {st['inverse_time']['time_dial'][r]} |")
+        sup = st.get("rl", {})
+        if sup.get("supervision_mult"):
+            levels = ", ".join(f"{r} {a} A" for r, a in sup["supervision_a"].items())
+            lines += ["", f"RL overcurrent supervision ({sup['supervision_mult']} times the normal-operation "
+                          f"peak; below it the counter is held reset, `docs/relay_agent.md` section 4a): {levels}."]
         lines.append("")
     plots = report.get("plots")
     if plots:
