@@ -179,6 +179,7 @@ def run_evaluation(config, policies_dir: Path, out: Path, episodes: int | None =
 
     from nestrelay import report as rp
     from trainer import evaluate as ev
+
     torch.set_num_threads(1)
     plant = build_plant_or_fail(config)
     ecfg = eval_config(config, episodes)

@@ -304,12 +304,13 @@ class CounterMachine:
         return trip
 
 
-def supervise(actions, mag_pu, sup_pu) -> np.ndarray:
-    """Section 4a: ``actions`` (...) int with reset (10) wherever the largest phase-current magnitude of
-    ``mag_pu`` (..., 6) float32 (the step's ``pu(n)``) is below ``sup_pu`` (broadcast against
-    ``actions``, float32; 0: off, as magnitudes are >= 0). A new array; ``actions`` is not changed."""
+def supervise(actions, mag_pu, sup_pu, reset_action: int = N_ACTIONS - 1) -> np.ndarray:
+    """Section 4a: ``actions`` (...) int with ``reset_action`` (10; ``CounterMachine.reset_action``)
+    wherever the largest phase-current magnitude of ``mag_pu`` (..., 6) float32 (the step's ``pu(n)``)
+    is below ``sup_pu`` (broadcast against ``actions``, float32; 0: off, as magnitudes are >= 0). A new
+    array; ``actions`` is not changed."""
     i_max = np.asarray(mag_pu, dtype=np.float32)[..., :3].max(axis=-1)
-    return np.where(i_max < np.asarray(sup_pu, dtype=np.float32), N_ACTIONS - 1, np.asarray(actions))
+    return np.where(i_max < np.asarray(sup_pu, dtype=np.float32), reset_action, np.asarray(actions))
 
 
 # --------------------------------------------------------------------------------------------------

@@ -178,7 +178,7 @@ class FeederSim:
         if actions is None:
             actions = np.zeros((B, R), dtype=np.int64)
         else:
-            actions = supervise(actions, self.mag, self.sup_pu[None, :])
+            actions = supervise(actions, self.mag, self.sup_pu[None, :], self.counter.reset_action)
         trip = self.counter.step(actions.reshape(B * R)).reshape(B, R)
         if trips is not None:
             direct = np.asarray(trips, bool) & live

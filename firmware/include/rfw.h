@@ -100,8 +100,8 @@ uint32_t rfw_checksum(const rfw_tables_t *t);
 
 /* Validate t (version, shapes, samples_per_cycle supported and <= RFW_MAX_SPC, checksum, tick >= 1,
  * zero points in int8, finite positive in_scale and obs_clip, finite k_ch >= 0 and sup_pu >= 0,
- * finite normalisation,
- * multipliers and output scales m3) and reset *st. On failure *st is left with magic 0. */
+ * finite normalisation, multipliers and output scales m3) and reset *st. On failure *st is left
+ * with magic 0. */
 rfw_status_t rfw_init(rfw_state_t *st, const rfw_tables_t *t);
 
 /* Start an episode: fill the ring with the pre-fault cycle codes[0..n_samples-1] = samples
