@@ -3,15 +3,9 @@ from gymnasium.utils.env_checker import check_env
 from pettingzoo.test import parallel_api_test
 
 from trainer.env import RelayEnv, RelayParallelEnv
+from trainer.plant import without_supervision as unsupervised
 
-
-def unsupervised(plant):
-    """``plant`` with the overcurrent supervision off (docs/relay_agent.md section 4a): in normal
-    operation it would hold every relay's counter, and these tests arm in normal operation."""
-    import dataclasses
-
-    cal = plant.calibration
-    return dataclasses.replace(plant, calibration=dataclasses.replace(cal, sup_pu=np.zeros_like(cal.sup_pu)))
+# these tests arm in normal operation, where the supervision (docs section 4a) would hold the counter
 
 
 def test_gymnasium_env_passes_checker(quick_plant):

@@ -391,3 +391,28 @@ def test_validation_episodes_mix_the_stage_and_the_evaluation(quick_plant):
     assert len(v) == 10 and same(v, Scenarios.concat([stage, *table_v]))
     with pytest.raises(ValueError, match="select_eval_share"):
         NestedConfig.from_dict({**load_config().section("nested"), "select_eval_share": 1.5})
+
+
+def test_learners_train_without_the_supervision_unless_asked(quick_plant):
+    """``supervised_training = false``: the learners' plant has the supervision off (the same run as on
+    a plant without it); ``true``: a random learner's arming in normal operation is held, so it never
+    pays the arm cost (docs/relay_agent.md section 4a)."""
+    from nestrelay.config import load_config
+    from trainer.plant import without_supervision
+
+    cfg = load_config()
+    dqn = DQNConfig.from_mapping({**cfg.section("dqn"), "learning_starts": 10**6, "eps_decay_episodes": 10**6})
+    base = {**cfg.section("nested"), "episodes_per_relay": 32, "parallel_envs": 32, "select_every": 0,
+            "candidates": 1, "mix_local": 0.0, "mix_backup": 0.0, "mix_remote": 0.0, "mix_none": 1.0}
+
+    def run(plant, supervised: bool):
+        ncfg = NestedConfig.from_dict({**base, "supervised_training": supervised})
+        res = train_nested(plant, dqn, ncfg, seed=4, progress=False, only=["R5"])
+        return list(res.curves["R5"].reward), res.agents["R5"].n_transitions
+
+    off = run(quick_plant, False)
+    assert quick_plant.calibration.sup_pu.min() > 0     # the caller's plant keeps its supervision
+    assert off == run(without_supervision(quick_plant), True)
+    on = run(quick_plant, True)
+    # held: every learning step a plain hold, the same reward in every episode
+    assert quick_plant.reward.arm_cost > 0 and len(set(on[0])) == 1 and min(on[0]) > max(off[0])

@@ -111,9 +111,8 @@ def test_supervision_holds_relays_below_their_level(quick_plant):
     """docs/relay_agent.md section 4a: below ``sup_pu`` (supervision_mult times the normal-operation
     peak) every action is reset, so a relay that arms at every step never trips in normal operation;
     a bolted fault lifts the hold; ``sup_pu = 0`` is off. The caller's actions are not changed."""
-    from dataclasses import replace
-
     from trainer.graded import normal_currents_pu, normal_peak_pu
+    from trainer.plant import without_supervision
     from trainer.relay import supervise
 
     cal = quick_plant.calibration
@@ -124,7 +123,7 @@ def test_supervision_holds_relays_below_their_level(quick_plant):
     normal = quick_plant.sampler.sample(np.random.default_rng(7), 16, cls=EvalClass.NO_FAULT)
     held = _always_arm(FeederSim(quick_plant, 40, np.random.default_rng(0)), normal, 40)
     assert np.all(held.trip_step < 0)
-    off = replace(quick_plant, calibration=replace(cal, sup_pu=np.zeros_like(cal.sup_pu)))
+    off = without_supervision(quick_plant)
     free = _always_arm(FeederSim(off, 40, np.random.default_rng(0)), normal, 40)
     tick = quick_plant.agent.tick
     assert np.all(free.trip_step == tick)

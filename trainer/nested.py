@@ -61,7 +61,7 @@ from trainer.dqn import DQNAgent, DQNConfig
 from trainer.failures import classify, episode_failed
 from trainer.graded import Arm, graded_policies, graded_settings, pickup_mults
 from trainer.networks import ObsNormalizer
-from trainer.plant import Plant
+from trainer.plant import Plant, without_supervision
 from trainer.relay import phase_rotations
 from trainer.sim import FeederSim
 
@@ -133,6 +133,11 @@ class NestedConfig:
     # function of the network's input (at R2-R4 the labels change on 12-29% as many states as the
     # teacher arms or resets on). Its learners did worse (P16I, docs section 9)
     label_input_view: bool = False
+    # the overcurrent supervision ([agent] supervision_mult, docs section 4a) in the learners' plant
+    # (beyond the paper; false: the learners train without it, the relays run with it from evaluation
+    # and export on, as a supervising element is added to a relay; on the preset training with it
+    # failed more Table V episodes, docs section 9)
+    supervised_training: bool = False
     # the relays not trained yet (beyond the paper: "graded"; the paper: "null", see Untrained)
     untrained: Untrained = Untrained.NULL
     # the graded policy's pickup (beyond the paper; None: its reset rule's default, trainer.graded.DEFAULTS;
@@ -205,7 +210,8 @@ class NestedConfig:
                              "must meet the same earlier relays)")
         if cfg.seed < 0:
             raise ValueError(f"nested.seed must be >= 0, got {cfg.seed}")
-        for name in ("freeze_trained", "train_equal_height_together", "label_reset_lead", "label_input_view"):
+        for name in ("freeze_trained", "train_equal_height_together", "label_reset_lead", "label_input_view",
+                     "supervised_training"):
             if not isinstance(getattr(cfg, name), bool):
                 raise ValueError(f"nested.{name} must be true or false, got {getattr(cfg, name)!r}")
         mix = (cfg.mix_local, cfg.mix_backup, cfg.mix_remote, cfg.mix_none, cfg.mix_outer)
@@ -431,6 +437,8 @@ def train_nested(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, seed: int,
     """Run the nested schedule; ``only`` restricts it to the stages holding these relays (a leaf
     relay can be trained alone: its stage does not depend on the others)."""
     check_plant(plant, cfg)
+    if not cfg.supervised_training:
+        plant = without_supervision(plant)
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)

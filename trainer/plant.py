@@ -144,6 +144,14 @@ def with_supervision(plant: Plant) -> Calibration:
                    sup_pu=(plant.agent.supervision_mult * peak).astype(np.float32))
 
 
+def without_supervision(plant: Plant) -> Plant:
+    """``plant`` with its supervision levels at 0 (off; doc section 4a), everything else shared."""
+    from dataclasses import replace
+
+    cal = plant.calibration
+    return replace(plant, calibration=replace(cal, sup_pu=np.zeros_like(cal.sup_pu)))
+
+
 def build_plant(config) -> Plant:
     """Everything the trainer needs from a validated ``nestrelay.config.Config``."""
     from emulator.feeders import feeder_path
