@@ -219,6 +219,7 @@ def export_policy(
         },
         "k_ch": [float(v) for v in np.asarray(k_ch, np.float64)],
         "sup_pu": float(fields["sup_pu"]),   # the float32 level the tables hold
+        "tables_version": int(fields["version"]),
         "samples_per_cycle": int(samples_per_cycle),
         "tick": int(tick),
     }

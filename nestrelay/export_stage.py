@@ -12,6 +12,8 @@ from __future__ import annotations
 import hashlib
 import json
 import subprocess
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -153,11 +155,39 @@ def run_export(config, policies_dir: Path, out: Path, progress: bool = True, par
     return result
 
 
-def load_firmware_policies(folder: Path) -> dict:
-    """``{relay: obs (n, 26) -> actions (n,)}`` running the exported int8 tables in the C firmware.
-    Every artifact used is checked against the manifest's hashes first."""
+@dataclass(frozen=True)
+class FirmwarePolicy:
+    """One relay's exported table set run by the C firmware's policy: obs (n, 26) float32 -> actions
+    (n,). ``sup_pu``: the supervision level the tables hold (docs/relay_agent.md section 4a), which the
+    simulator applies from the plant's calibration (``check_supervision``)."""
+
+    tables: object   # firmware.rfw.Tables
+
+    def __call__(self, obs):
+        from firmware.rfw import policy
+
+        return policy(self.tables, obs)[1]
+
+    @property
+    def sup_pu(self) -> np.float32:
+        return np.float32(self.tables["sup_pu"])
+
+
+def check_supervision(plant, policies: Mapping[str, FirmwarePolicy]) -> None:
+    """UserError unless every firmware policy's tables hold the plant's supervision level: the
+    evaluation applies the plant's (``FeederSim.step``), a relay the one in its tables."""
+    for relay, p in policies.items():
+        want = plant.calibration.sup_pu[plant.section.names.index(relay)]
+        if p.sup_pu != want:
+            raise UserError(f"export: {relay}'s tables hold the supervision level {float(p.sup_pu):.6g} pu, the "
+                            f"config's is {float(want):.6g} pu ([agent] supervision_mult): export again with it")
+
+
+def load_firmware_policies(folder: Path) -> dict[str, FirmwarePolicy]:
+    """``{relay: FirmwarePolicy}`` running the exported int8 tables in the C firmware. Every artifact
+    used is checked against the manifest's hashes first, and its table version against the firmware's."""
     from export.manifest import verify_artifact
-    from firmware.rfw import policy
+    from firmware.layout import TABLES_VERSION
 
     folder = Path(folder)
     try:
@@ -173,6 +203,11 @@ def load_firmware_policies(folder: Path) -> dict:
             verify_artifact(manifest, f"summary_{relay}.json", summ)
         except OSError as exc:
             raise UserError(f"export artifact missing: {exc.filename}") from None
-        tables, _ = _tables_from_qdq(qdq, json.loads(summ))
-        out[relay] = lambda obs, t=tables: policy(t, obs)[1]
+        summary = json.loads(summ)
+        version = summary.get("tables_version")
+        if version != TABLES_VERSION:
+            raise UserError(f"{folder}: {relay}'s export has table version {version or '3 or older'}, the "
+                            f"firmware's is {TABLES_VERSION} (the supervision level, docs/relay_agent.md "
+                            "section 4a): run nestrelay export again")
+        out[relay] = FirmwarePolicy(_tables_from_qdq(qdq, summary)[0])
     return out

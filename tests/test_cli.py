@@ -74,3 +74,22 @@ def test_corrupt_int8_onnx_in_an_export_is_refused(tmp_path):
     with pytest.raises(UserError) as exc:
         load_firmware_policies(tmp_path)
     assert "\n" not in str(exc.value) and "policy_R5.int8.onnx" in str(exc.value)
+
+
+def test_export_of_an_older_table_version_is_refused(tmp_path):
+    """An export from before the supervision level (table version 3, no ``tables_version``) is refused
+    in one line naming the relay and what to do, before its tables are built."""
+    import hashlib
+    import json
+
+    from nestrelay.errors import UserError
+    from nestrelay.export_stage import load_firmware_policies
+
+    files = {"policy_R5.int8.onnx": b"qdq bytes", "summary_R5.json": b'{"k_ch": [0, 0, 0, 0, 0, 0]}'}
+    for name, data in files.items():
+        (tmp_path / name).write_bytes(data)
+    (tmp_path / "manifest.json").write_text(json.dumps({
+        "artifacts": {n: {"sha256": hashlib.sha256(d).hexdigest()} for n, d in files.items()},
+        "parity": {"R5": {}}}))
+    with pytest.raises(UserError, match=r"R5's export has table version 3 or older.*run nestrelay export again"):
+        load_firmware_policies(tmp_path)

@@ -68,7 +68,14 @@ def test_export_parity_on_recorded_observations(quick_plant, preset_r5):
     import json
 
     from export.pipeline import export_policy
-    from nestrelay.export_stage import _tables_from_qdq, c_parity, record_observations
+    from nestrelay.errors import UserError
+    from nestrelay.export_stage import (
+        FirmwarePolicy,
+        _tables_from_qdq,
+        c_parity,
+        check_supervision,
+        record_observations,
+    )
 
     agent = preset_r5.agents["R5"]
     loaded = {"R5": (agent.q, agent.normalizer, {})}
@@ -87,6 +94,10 @@ def test_export_parity_on_recorded_observations(quick_plant, preset_r5):
     tables, params = _tables_from_qdq(arts["policy_R5.int8.onnx"], summary)
     cp = c_parity(tables, params, arts["policy_R5.int8.onnx"], par, agent.normalizer)
     assert cp["c_equals_reference"] and cp["c_equals_ort"] and cp["c_actions_equal_reference"]
+    # the evaluation applies the plant's supervision level: the tables must hold the same one
+    check_supervision(quick_plant, {"R5": FirmwarePolicy(tables)})
+    with pytest.raises(UserError, match="R5's tables hold the supervision level 0 pu"):
+        check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(sup_pu=np.float32(0)))})
 
 
 def test_model_selection_keeps_the_best_validated_network(quick_plant):

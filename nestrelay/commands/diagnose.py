@@ -93,6 +93,9 @@ def _table(args, config, plant, learned, policies: Path, seed: int) -> int:
     banks = {"rl": learned}
     int8 = int8_policies_for(policies)
     if int8:
+        from nestrelay.export_stage import check_supervision
+
+        check_supervision(plant, int8)
         banks["rl_int8"] = CallableBank(plant, int8)
     rates = failure_rates(plant, banks, eval_config(config, args.episodes), seed, progress=False)
     out = {"config": config.path, "config_sha256": config.sha256, "seed": seed, "episodes_per_class": args.episodes,
