@@ -130,7 +130,7 @@ def calibrate(feeder: Feeder, solver: PlantSolver, section: RelaySection, scenar
     return Calibration(v_nom, i_nom, i_max, present, fs, nominal, k, np.zeros(R), np.zeros(R, np.float32))
 
 
-def with_supervision(plant: Plant) -> Calibration:
+def supervision_calibration(plant: Plant) -> Calibration:
     """``plant.calibration`` with the normal-operation peak current (``trainer.graded.normal_peak_pu``
     of ``normal_currents_pu``: 200 no-fault episodes over the scenario's load range, noise on, a fixed
     seed) and the supervision level ``float32(supervision_mult * i_peak_pu)`` (doc section 4a). The
@@ -173,5 +173,5 @@ def build_plant(config) -> Plant:
     cal = calibrate(feeder, solver, section, scenario, waveform, relay_lines)
     plant = Plant(feeder, solver, section, sampler, scenario, waveform, agent, rewards, spc,
                   float(d["sampling"]["frequency_hz"]), steps, cal, relay_lines)
-    plant.calibration = with_supervision(plant)
+    plant.calibration = supervision_calibration(plant)
     return plant
