@@ -183,6 +183,15 @@ def check_supervision(plant, policies: Mapping[str, FirmwarePolicy]) -> None:
                             f"config's is {float(want):.6g} pu ([agent] supervision_mult): export again with it")
 
 
+def firmware_bank(plant, policies: Mapping[str, FirmwarePolicy]):
+    """The evaluation's bank (``trainer.evaluate.CallableBank``) of the firmware policies, once their
+    tables are shown to hold the plant's supervision level (``check_supervision``)."""
+    from trainer.evaluate import CallableBank
+
+    check_supervision(plant, policies)
+    return CallableBank(plant, policies)
+
+
 def load_firmware_policies(folder: Path) -> dict[str, FirmwarePolicy]:
     """``{relay: FirmwarePolicy}`` running the exported int8 tables in the C firmware. Every artifact
     used is checked against the manifest's hashes first, and its table version against the firmware's."""

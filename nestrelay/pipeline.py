@@ -191,10 +191,9 @@ def run_evaluation(config, policies_dir: Path, out: Path, episodes: int | None =
     it_pick, it_td = ev.inverse_time_settings(plant, bcfg)
     banks = {"rl": ev.RLBank(plant, {r: (net, norm) for r, (net, norm, _) in loaded.items()})}
     if int8_policies:
-        from nestrelay.export_stage import check_supervision
+        from nestrelay.export_stage import firmware_bank
 
-        check_supervision(plant, int8_policies)
-        banks["rl_int8"] = ev.CallableBank(plant, int8_policies)
+        banks["rl_int8"] = firmware_bank(plant, int8_policies)
     banks["threshold"] = ev.ThresholdBank(plant, th_pick, th_delay)
     banks["inverse_time"] = ev.InverseTimeRelays(plant, it_pick, it_td, bcfg)
     kept = {}

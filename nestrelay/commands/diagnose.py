@@ -88,15 +88,14 @@ def _table(args, config, plant, learned, policies: Path, seed: int) -> int:
     """Table V (``trainer.evaluate.failure_rates``) of rl and rl_int8 alone: the evaluation's episodes
     (seed 100 + the config's seed + 1000 per class), ``--episodes`` per class, no baselines."""
     from nestrelay.pipeline import eval_config, int8_policies_for, write_json
-    from trainer.evaluate import CallableBank, failure_rates
+    from trainer.evaluate import failure_rates
 
     banks = {"rl": learned}
     int8 = int8_policies_for(policies)
     if int8:
-        from nestrelay.export_stage import check_supervision
+        from nestrelay.export_stage import firmware_bank
 
-        check_supervision(plant, int8)
-        banks["rl_int8"] = CallableBank(plant, int8)
+        banks["rl_int8"] = firmware_bank(plant, int8)
     rates = failure_rates(plant, banks, eval_config(config, args.episodes), seed, progress=False)
     out = {"config": config.path, "config_sha256": config.sha256, "seed": seed, "episodes_per_class": args.episodes,
            "failure_rates": rates}
