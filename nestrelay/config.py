@@ -24,7 +24,8 @@ DEFAULT_CONFIG = CONFIG_DIR / "quick.toml"
 SCHEMA_CONFIG = CONFIG_DIR / "paper.toml"
 # free-form tables keyed by relay name, replaced whole by a config (not merged key by key):
 # key -> (what the values are, a value of their type, whether the table may be empty)
-MAPPINGS = {"relay_lines": ("strings", "", False), "guide_pickup_mult_relay": ("numbers", 0.0, True)}
+MAPPINGS = {"relay_lines": ("strings", "", False), "guide_pickup_mult_relay": ("numbers", 0.0, True),
+            "label_pickup_mult_relay": ("numbers", 0.0, True)}
 
 
 @dataclass(frozen=True)

@@ -71,6 +71,12 @@ def test_nested_config_validation():
             NestedConfig.from_dict({"guide_pickup_mult_relay": bad})
     per = NestedConfig.from_dict({"guide_pickup_mult": 1.25, "guide_pickup_mult_relay": {"R2": 1.1}})
     assert per.guide_settings()["pickup_mult_relay"] == {"R2": 1.1}
+    with pytest.raises(ValueError, match="label_pickup_mult_relay"):
+        NestedConfig.from_dict({"label_pickup_mult_relay": {"R3": -1}})
+    own = NestedConfig.from_dict({"guide_pickup_mult_relay": {"R2": 1.1, "R3": 1.2},
+                                  "label_pickup_mult_relay": {"R3": 1.15}})
+    assert own.guide_settings()["pickup_mult_relay"] == {"R2": 1.1, "R3": 1.15}             # the teacher
+    assert own.guide_settings(labels=False)["pickup_mult_relay"] == {"R2": 1.1, "R3": 1.2}  # the stand-in
 
 
 def test_guided_episodes_feed_the_buffer_but_not_the_curves(quick_plant):
@@ -416,3 +422,26 @@ def test_learners_train_without_the_supervision_unless_asked(quick_plant):
     on = run(quick_plant, True)
     # held: every learning step a plain hold, the same reward in every episode
     assert quick_plant.reward.arm_cost > 0 and len(set(on[0])) == 1 and min(on[0]) > max(off[0])
+
+
+def test_a_label_pickup_leaves_the_relays_stand_in_alone(quick_plant):
+    """``label_pickup_mult_relay`` changes a relay's teacher for its own learner only: a downstream
+    learner trained beside its stand-in trains to the byte as without it (``guide_pickup_mult_relay``,
+    which moves the stand-in too, does not)."""
+    from nestrelay.config import load_config
+
+    cfg = load_config()
+    dqn = DQNConfig.from_mapping({**cfg.section("dqn"), "learning_starts": 64})
+    nets = {}
+    for how, extra in (("none", {}), ("label", {"label_pickup_mult_relay": {"R4": 0}}),
+                       ("guide", {"guide_pickup_mult_relay": {"R4": 0}})):
+        ncfg = NestedConfig.from_dict({**cfg.section("nested"), "episodes_per_relay": 16, "select_every": 0,
+                                       "untrained": "graded", **extra})
+        agent = train_nested(quick_plant, dqn, ncfg, seed=2, progress=False, only=["R5"]).agents["R5"]
+        nets[how] = (agent.n_transitions, [p.detach().clone() for p in agent.q.parameters()])
+
+    def same(a, b):
+        return a[0] == b[0] and all(torch.equal(x, y) for x, y in zip(a[1], b[1], strict=True))
+
+    assert same(nets["none"], nets["label"])
+    assert not same(nets["none"], nets["guide"])   # R4, its backup, without a pickup: other backup trips

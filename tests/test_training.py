@@ -122,7 +122,7 @@ def test_model_selection_keeps_the_best_validated_network(quick_plant):
     val_seed = int(rng.integers(2**31))
     names = quick_plant.section.names
     assert ncfg.untrained is Untrained.GRADED   # as the preset trains: the other relays act graded
-    graded = graded_policies(quick_plant, **ncfg.guide_settings())
+    graded = graded_policies(quick_plant, **ncfg.guide_settings(labels=False))
     stand_ins = {i: graded[n] for i, n in enumerate(names) if n != "R5"}
     again = validation_failure(quick_plant, result.agents, val, np.random.default_rng(val_seed), stand_ins)
     assert again == result.validation["R5"]

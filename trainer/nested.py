@@ -145,6 +145,10 @@ class NestedConfig:
     guide_pickup_mult: float | None = None
     # ... per relay ({relay: multiplier}, over guide_pickup_mult; empty: none)
     guide_pickup_mult_relay: dict = field(default_factory=dict)
+    # ... per relay for its own learner's labels and demonstrations only ({relay: multiplier}, over
+    # guide_pickup_mult_relay; empty: none): where the relay stands in for the learners of earlier
+    # stages (untrained = "graded") it keeps the pickup above (docs section 9)
+    label_pickup_mult_relay: dict = field(default_factory=dict)
     # more of the graded policy's settings (beyond the paper; None: the rule's default): the decline's
     # fraction ``rel``, the voltage hold ``v_hold_pu`` (0: off), the arming rule ``arm`` (trainer.graded.Arm)
     # and the pickup's drop-out ratio ``dropout`` (1: resets at the pickup)
@@ -184,12 +188,13 @@ class NestedConfig:
         p = cfg.guide_pickup_mult
         if p is not None and (isinstance(p, bool) or not isinstance(p, (int, float)) or not 0 <= p < float("inf")):
             raise ValueError(f"nested.guide_pickup_mult must be a number >= 0 (0: no pickup), got {p!r}")
-        per = cfg.guide_pickup_mult_relay
-        if not isinstance(per, dict) or not all(
-                isinstance(r, str) and not isinstance(m, bool) and isinstance(m, (int, float))
-                and 0 <= m < float("inf") for r, m in per.items()):
-            raise ValueError("nested.guide_pickup_mult_relay must be a table of relay names to numbers >= 0 "
-                             f"(0: no pickup), got {per!r}")
+        for key in ("guide_pickup_mult_relay", "label_pickup_mult_relay"):
+            per = getattr(cfg, key)
+            if not isinstance(per, dict) or not all(
+                    isinstance(r, str) and not isinstance(m, bool) and isinstance(m, (int, float))
+                    and 0 <= m < float("inf") for r, m in per.items()):
+                raise ValueError(f"nested.{key} must be a table of relay names to numbers >= 0 "
+                                 f"(0: no pickup), got {per!r}")
         if cfg.guide_rel is not None and not 0 < cfg.guide_rel <= 1:
             raise ValueError(f"nested.guide_rel must be in (0, 1], got {cfg.guide_rel!r}")
         if cfg.guide_v_hold_pu is not None and not 0 <= cfg.guide_v_hold_pu < float("inf"):
@@ -225,10 +230,12 @@ class NestedConfig:
                              "has; a leaf has no backup or outer ones)")
         return cfg
 
-    def guide_settings(self) -> dict:
+    def guide_settings(self, labels: bool = True) -> dict:
         """The graded policy's settings the config chooses (for ``trainer.graded.graded_policies``;
-        None: the rule's default)."""
-        return {"pickup_mult": self.guide_pickup_mult, "pickup_mult_relay": dict(self.guide_pickup_mult_relay),
+        None: the rule's default): as the teacher of each relay's own learner (``labels``: its labels
+        and demonstrations), else as the stand-in of a relay not trained yet."""
+        per = {**self.guide_pickup_mult_relay, **(self.label_pickup_mult_relay if labels else {})}
+        return {"pickup_mult": self.guide_pickup_mult, "pickup_mult_relay": per,
                 "rel": self.guide_rel,
                 "v_hold_pu": self.guide_v_hold_pu, "arm": self.guide_arm, "dropout": self.guide_dropout}
 
@@ -419,17 +426,18 @@ def expert_labels(guide: Callable, obs: np.ndarray, next_obs: np.ndarray, reset_
 def check_plant(plant: Plant, cfg: NestedConfig) -> None:
     """The config's relay names and teacher settings against ``plant`` (a ValueError naming the key)."""
     names = plant.section.names
-    for key in ("phase_rotation", "guide_pickup_mult_relay"):
+    for key in ("phase_rotation", "guide_pickup_mult_relay", "label_pickup_mult_relay"):
         unknown = sorted(set(getattr(cfg, key)) - set(names))
         if unknown:
             raise ValueError(f"nested.{key}: unknown relay {unknown[0]!r} (the section's: {', '.join(names)})")
     single = [r for r in cfg.phase_rotation if len(plant.section.relays[r].phases) < 3]
     if single:
         raise ValueError(f"nested.phase_rotation: relay {single[0]!r} is not three-phase (its phases cannot rotate)")
-    _, s = graded_settings(plant, **cfg.guide_settings())
-    if s["arm"] in (Arm.LEVEL, Arm.LEVEL_UPSTREAM) and not all(pickup_mults(s, names)):
-        raise ValueError(f'nested.guide_arm = "{s["arm"].value}" needs a pickup at every relay '
-                         "(guide_pickup_mult and guide_pickup_mult_relay > 0)")
+    for labels in (True, False):
+        _, s = graded_settings(plant, **cfg.guide_settings(labels))
+        if s["arm"] in (Arm.LEVEL, Arm.LEVEL_UPSTREAM) and not all(pickup_mults(s, names)):
+            raise ValueError(f'nested.guide_arm = "{s["arm"].value}" needs a pickup at every relay '
+                             "(guide_pickup_mult, guide_pickup_mult_relay and label_pickup_mult_relay > 0)")
 
 
 def train_nested(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, seed: int,
@@ -452,6 +460,10 @@ def train_nested(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, seed: int,
     # the graded policy (its reset rule by the tick), where demonstrations, labels or stand-ins need it
     needed = cfg.guide_fraction > 0 or dqn.expert_weight > 0 or cfg.untrained is Untrained.GRADED
     guides = graded_policies(plant, **cfg.guide_settings()) if needed else {}
+    stand_ins = {}   # the graded policy as the stand-in of a relay not trained yet
+    if cfg.untrained is Untrained.GRADED:
+        stand_ins = (graded_policies(plant, **cfg.guide_settings(labels=False)) if cfg.label_pickup_mult_relay
+                     else guides)
 
     for stage in stages:
         val_scen, val_seed = None, 0
@@ -462,7 +474,7 @@ def train_nested(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, seed: int,
         for cand in range(cfg.candidates):
             label = "+".join(stage) + (f" #{cand + 1}" if cfg.candidates > 1 else "")
             trained, cand_curves, score, checks = _train_stage(plant, dqn, cfg, rng, stage, agents, val_scen,
-                                                               val_seed, progress, label, guides)
+                                                               val_seed, progress, label, guides, stand_ins)
             for r in stage:
                 history.setdefault(r, []).extend((cand, ep, sc) for ep, sc in checks)
             if best is None or score < best[2]:
@@ -476,9 +488,11 @@ def train_nested(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, seed: int,
 
 def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random.Generator, stage: list[str],
                  trained: dict[str, DQNAgent], val_scen: Scenarios | None, val_seed: int, progress: bool,
-                 label: str, guides: dict[str, Callable]) -> tuple[dict, dict, float, list]:
+                 label: str, guides: dict[str, Callable],
+                 stand_in_guides: dict[str, Callable]) -> tuple[dict, dict, float, list]:
     """Train one candidate of a stage's learners with the relays of earlier stages in ``trained``
-    (``guides``: the graded policy per relay, for guided episodes, expert labels and stand-ins).
+    (``guides``: the graded policy per relay as its learner's teacher, for guided episodes and expert
+    labels; ``stand_in_guides``: as the stand-in of a relay not trained yet, empty for untrained = "null").
     With ``select_every``, the learners' networks are validated every ``select_every`` episodes (and
     at the end) and the best snapshot is kept. Returns (learner agents, curves, validation score of the
     kept networks, [(episode, score) of every check])."""
@@ -503,8 +517,7 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
     best_score, best_snap = float("inf"), None
     checks: list[tuple[int, float]] = []
     labels = dqn.expert_weight > 0   # the learners' transitions carry the graded policy's action
-    stand_ins = ({i: guides[n] for i, n in enumerate(names) if n not in agents}
-                 if cfg.untrained is Untrained.GRADED else {})
+    stand_ins = {i: stand_in_guides[n] for i, n in enumerate(names) if n not in agents and n in stand_in_guides}
 
     reset_lead = plant.agent.n_actions - 1 if cfg.label_reset_lead else None   # the reset action
     n_mag = plant.agent.n_magnitudes
