@@ -434,7 +434,8 @@ def test_a_label_pickup_leaves_the_relays_stand_in_alone(quick_plant):
     dqn = DQNConfig.from_mapping({**cfg.section("dqn"), "learning_starts": 64})
     nets = {}
     for how, extra in (("none", {}), ("label", {"label_pickup_mult_relay": {"R4": 0}}),
-                       ("guide", {"guide_pickup_mult_relay": {"R4": 0}})):
+                       ("guide", {"guide_pickup_mult_relay": {"R4": 0}}),
+                       ("own", {"label_pickup_mult_relay": {"R5": 0}})):
         ncfg = NestedConfig.from_dict({**cfg.section("nested"), "episodes_per_relay": 16, "select_every": 0,
                                        "untrained": "graded", **extra})
         agent = train_nested(quick_plant, dqn, ncfg, seed=2, progress=False, only=["R5"]).agents["R5"]
@@ -445,3 +446,4 @@ def test_a_label_pickup_leaves_the_relays_stand_in_alone(quick_plant):
 
     assert same(nets["none"], nets["label"])
     assert not same(nets["none"], nets["guide"])   # R4, its backup, without a pickup: other backup trips
+    assert not same(nets["none"], nets["own"])     # R5's own teacher without a pickup: other labels
