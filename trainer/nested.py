@@ -146,8 +146,8 @@ class NestedConfig:
     # ... per relay ({relay: multiplier}, over guide_pickup_mult; empty: none)
     guide_pickup_mult_relay: dict = field(default_factory=dict)
     # ... per relay for its own learner's labels and demonstrations only ({relay: multiplier}, over
-    # guide_pickup_mult_relay; empty: none): where the relay stands in for the learners of earlier
-    # stages (untrained = "graded") it keeps the pickup above (docs section 9)
+    # guide_pickup_mult_relay; empty: none): as the stand-in of the relay, untrained, beside the
+    # learners of earlier stages (untrained = "graded") it keeps the pickup above (docs section 9)
     label_pickup_mult_relay: dict = field(default_factory=dict)
     # more of the graded policy's settings (beyond the paper; None: the rule's default): the decline's
     # fraction ``rel``, the voltage hold ``v_hold_pu`` (0: off), the arming rule ``arm`` (trainer.graded.Arm)
