@@ -571,6 +571,47 @@ def test_decision_share_draws_from_the_arm_and_reset_states():
         assert np.all(y == y[0]) and y[0] == pytest.approx(1.5)   # row 3: reward 1.5, terminal
 
 
+def test_mistake_share_draws_from_the_recent_mistakes():
+    """``mistake_share``: the share after the decision share comes from the last ``mistake_capacity``
+    transitions stored as mistakes; one overwritten since, or pushed out of the ring, is never drawn;
+    shares over the batch are refused."""
+    buf = ReplayBuffer(100, 3, mistake_capacity=3)
+    buf.add(*_rows(0, 40), expert=np.where(np.arange(40) == 2, 10, 0), mistake=np.isin(np.arange(40), [5, 9]))
+    buf.add(*_rows(40, 20), mistake=np.isin(np.arange(20), [0, 3]))   # writes 40, 43: 5 drops out
+    assert buf.n_mistakes == 4 and sorted(buf.mistake_writes.tolist()) == [9, 40, 43]
+    idx = buf.indices(np.random.default_rng(1), 400, 0.25, 0.5)
+    assert set(idx[:100].tolist()) == {2} and set(idx[100:300].tolist()) == {9, 40, 43}
+    assert np.array_equal(buf.indices(np.random.default_rng(2), 64, 0.0, 0.0),
+                          np.random.default_rng(2).integers(0, 60, size=64))
+    with pytest.raises(ValueError, match="exceed the batch"):
+        buf.indices(np.random.default_rng(3), 8, 0.5, 0.75)
+    small = ReplayBuffer(8, 3, mistake_capacity=4)
+    small.add(*_rows(0, 4), mistake=np.array([False, True, False, False]))   # slot 1 holds a mistake
+    small.add(*_rows(4, 6))                                                  # ...overwritten (write 9)
+    idx = small.indices(np.random.default_rng(4), 200, 0.0, 1.0)
+    assert len(set(idx.tolist())) > 4                                        # stale: uniform draws
+    with pytest.raises(ValueError, match="mistake_capacity"):
+        ReplayBuffer(8, 3, mistake_capacity=-1)
+
+
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_an_agent_stores_as_mistakes_the_labels_its_greedy_action_misses(backend):
+    """With ``mistake_share`` an agent marks the labelled transitions whose greedy action (its network
+    as it is when they are stored) is not the label; unlabelled ones never; without it, no ring."""
+    cfg = DQNConfig(learning_starts=8, batch_size=8, buffer_size=64, mistake_share=0.5, expert_weight=1.0)
+    agent = DQNAgent(cfg, 3, 11, seed=0, backend=backend)
+    obs = np.random.default_rng(0).normal(size=(16, 3)).astype(np.float32)
+    g = agent.greedy(obs)
+    expert = np.where(np.arange(16) % 2 == 0, g, (g + 1) % 11)   # odd rows: the label differs
+    expert[1] = -1                                               # unlabelled: no mistake
+    agent.observe(obs, g, np.zeros(16), obs, np.zeros(16, bool), expert=expert)
+    assert sorted(agent.buffer.mistake_writes[:agent.buffer.n_mistakes].tolist()) == list(range(3, 16, 2))
+    assert agent.update() is not None
+    off = DQNAgent(DQNConfig(learning_starts=8, batch_size=8, buffer_size=64), 3, 11, seed=0, backend=backend)
+    off.observe(obs, g, np.zeros(16), obs, np.zeros(16, bool), expert=expert)
+    assert len(off.buffer.mistake_writes) == 0 and off.buffer.n_mistakes == 0
+
+
 # --------------------------------------------------------------------------------------------------
 # Config, schedule, update gating
 # --------------------------------------------------------------------------------------------------
@@ -593,6 +634,8 @@ def test_config_matches_paper_and_validates():
                     ({"expert_weight": -1.0}, "expert_weight"), ({"expert_margin": float("inf")}, "expert_margin"),
                     ({"qat": 1}, "qat"), ({"qat": "true"}, "qat"),
                     ({"decision_share": 1.5}, "decision_share"), ({"decision_share": -0.1}, "decision_share"),
+                    ({"decision_share": 0.5, "mistake_share": 0.75}, "mistake_share"),
+                    ({"mistake_share": -0.1}, "mistake_share"), ({"mistake_memory": 0}, "mistake_memory"),
                     ({"lr_end": 0.0}, "lr_end"), ({"lr_decay_episodes": -1}, "lr_decay_episodes"),
                     ({"lr_decay_episodes": 2.5}, "lr_decay_episodes")]:
         with pytest.raises(ValueError, match=key):

@@ -1,6 +1,6 @@
 """Replay buffer (a numpy ring of transitions, sampled uniformly with replacement, optionally with a
-share of each minibatch drawn from its decision states) and the n-step accumulator that turns each
-environment's one-step transitions into n-step ones."""
+share of each minibatch drawn from its decision states and one from its recent mistakes) and the
+n-step accumulator that turns each environment's one-step transitions into n-step ones."""
 
 from __future__ import annotations
 
@@ -36,11 +36,17 @@ class ReplayBuffer:
     is a *decision state*: the expert arms or resets there. The buffer keeps their slots in a second
     ring, so ``indices`` can draw a share of a minibatch from them (a slot overwritten since by a
     transition that is not a decision state is replaced by a uniform draw).
+
+    A transition stored with ``mistake`` set (the learner's greedy action was not its expert label)
+    goes into a third ring of the last ``mistake_capacity`` such transitions, kept by their running
+    write index, so ``indices`` can draw another share from the learner's recent mistakes (a
+    transition overwritten since is replaced by a uniform draw).
     """
 
-    def __init__(self, capacity: int, n_obs: int):
-        if capacity < 1 or n_obs < 1:
-            raise ValueError(f"capacity and n_obs must be >= 1, got {capacity}, {n_obs}")
+    def __init__(self, capacity: int, n_obs: int, mistake_capacity: int = 0):
+        if capacity < 1 or n_obs < 1 or mistake_capacity < 0:
+            raise ValueError(f"capacity and n_obs must be >= 1 and mistake_capacity >= 0, got {capacity}, "
+                             f"{n_obs}, {mistake_capacity}")
         self.capacity, self.n_obs = int(capacity), int(n_obs)
         self.obs = np.zeros((self.capacity, self.n_obs), dtype=np.float32)
         self.next_obs = np.zeros((self.capacity, self.n_obs), dtype=np.float32)
@@ -53,11 +59,14 @@ class ReplayBuffer:
         self.size = 0
         self.decision_slots = np.zeros(self.capacity, dtype=np.int64)  # ring of decision-state slots
         self.n_decisions = 0  # decision states written so far (the ring holds the last `capacity`)
+        self.n_written = 0  # transitions written so far (slot = write index % capacity)
+        self.mistake_writes = np.zeros(int(mistake_capacity), dtype=np.int64)  # ring of mistakes' write indices
+        self.n_mistakes = 0  # mistakes written so far (the ring holds the last `mistake_capacity`)
 
     def __len__(self) -> int:
         return self.size
 
-    def add(self, obs, act, rew, next_obs, done, steps=1, expert=-1) -> None:
+    def add(self, obs, act, rew, next_obs, done, steps=1, expert=-1, mistake=None) -> None:
         obs = np.asarray(obs, dtype=np.float32).reshape(-1, self.n_obs)
         next_obs = np.asarray(next_obs, dtype=np.float32).reshape(-1, self.n_obs)
         k = obs.shape[0]
@@ -66,11 +75,12 @@ class ReplayBuffer:
         done = np.broadcast_to(np.asarray(done, dtype=np.float32).reshape(-1), (k,))
         steps = np.broadcast_to(np.asarray(steps, dtype=np.float32).reshape(-1), (k,))
         expert = np.broadcast_to(np.asarray(expert, dtype=np.int64).reshape(-1), (k,))
+        mistake = np.zeros(k, bool) if mistake is None else np.broadcast_to(np.asarray(mistake, bool).reshape(-1), (k,))
         if next_obs.shape[0] != k:
             raise ValueError(f"obs has {k} rows but next_obs has {next_obs.shape[0]}")
         if k > self.capacity:  # only the newest `capacity` survive
-            obs, act, rew, next_obs, done, steps, expert = (a[-self.capacity:] for a in (obs, act, rew, next_obs,
-                                                                                           done, steps, expert))
+            obs, act, rew, next_obs, done, steps, expert, mistake = (
+                a[-self.capacity:] for a in (obs, act, rew, next_obs, done, steps, expert, mistake))
             k = self.capacity
         idx = (self.pos + np.arange(k)) % self.capacity
         self.obs[idx] = obs
@@ -86,12 +96,21 @@ class ReplayBuffer:
         if len(slots):
             self.decision_slots[(self.n_decisions + np.arange(len(slots))) % self.capacity] = slots
             self.n_decisions += len(slots)
+        cap_m = len(self.mistake_writes)
+        writes = self.n_written + np.flatnonzero(mistake)
+        if cap_m and len(writes):
+            writes = writes[-cap_m:]
+            self.mistake_writes[(self.n_mistakes + np.arange(len(writes))) % cap_m] = writes
+            self.n_mistakes += len(writes)
+        self.n_written += k
 
-    def indices(self, rng: np.random.Generator, batch: int, decision_share: float = 0.0) -> np.ndarray:
+    def indices(self, rng: np.random.Generator, batch: int, decision_share: float = 0.0,
+                mistake_share: float = 0.0) -> np.ndarray:
         """``batch`` slots drawn uniformly with replacement; with ``decision_share`` > 0, the first
         ``round(decision_share * batch)`` of them from the decision states instead (uniformly over
-        those the buffer holds; uniform draws where it holds none). With ``decision_share`` 0 the
-        draws are those of ``rng.integers(0, size, batch)`` alone."""
+        those the buffer holds; uniform draws where it holds none), and with ``mistake_share`` > 0 the
+        next ``round(mistake_share * batch)`` from the mistakes ring likewise. With both 0 the draws
+        are those of ``rng.integers(0, size, batch)`` alone."""
         if self.size == 0:
             raise ValueError("cannot sample from an empty replay buffer")
         idx = rng.integers(0, self.size, size=batch)
@@ -101,10 +120,19 @@ class ReplayBuffer:
             pick = self.decision_slots[rng.integers(0, n_dec, size=k)]
             live = self.experts[pick] > 0          # not overwritten since by a non-decision transition
             idx[:k] = np.where(live, pick, idx[:k])
+        n_mis = min(self.n_mistakes, len(self.mistake_writes))
+        k_m = round(mistake_share * batch)
+        if k + k_m > batch:
+            raise ValueError(f"decision_share {decision_share} and mistake_share {mistake_share} exceed the batch")
+        if k_m and n_mis:
+            write = self.mistake_writes[rng.integers(0, n_mis, size=k_m)]
+            live = write >= self.n_written - self.capacity   # not overwritten since
+            idx[k:k + k_m] = np.where(live, write % self.capacity, idx[k:k + k_m])
         return idx
 
-    def sample(self, rng: np.random.Generator, batch: int, decision_share: float = 0.0) -> ReplayBatch:
-        idx = self.indices(rng, batch, decision_share)
+    def sample(self, rng: np.random.Generator, batch: int, decision_share: float = 0.0,
+               mistake_share: float = 0.0) -> ReplayBatch:
+        idx = self.indices(rng, batch, decision_share, mistake_share)
         return ReplayBatch(
             torch.from_numpy(self.obs[idx]),
             torch.from_numpy(self.actions[idx]),

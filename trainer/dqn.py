@@ -27,6 +27,10 @@ Update (one gradient step, repeated ``gradient_steps`` times every ``train_every
 - with ``decision_share = s > 0`` (beyond the paper), a share ``s`` of each minibatch is drawn from
   the buffer's decision states, the transitions whose expert label arms or resets
   (``ReplayBuffer.indices``); the rest, and every minibatch with ``s = 0``, uniformly;
+- with ``mistake_share = m > 0`` (beyond the paper), a further share ``m`` from the learner's recent
+  mistakes: the last ``mistake_memory`` labelled transitions whose greedy action, when they were
+  stored, was not the expert's (the network acting at that step; exploration aside), so the states
+  the learner still gets wrong come back until it gets them right;
 - soft target update after every gradient step: ``theta_target <- theta_target + tau (theta - theta_target)``.
 
 Observations are normalized by the agent's ``ObsNormalizer`` before they reach the network and before
@@ -139,6 +143,14 @@ class DQNConfig:
     """Share of each minibatch drawn from the buffer's decision states, the transitions whose expert
     label arms or resets (beyond the paper; 0: uniform sampling; ``ReplayBuffer.indices``). The
     states that decide coordination are a few percent of a stage's transitions."""
+    mistake_share: float = 0.0
+    """Share of each minibatch drawn from the learner's recent mistakes (beyond the paper; 0: off;
+    see the module docstring). A rare state where the network disagrees with its teacher (a decaying
+    offset's swing under a held voltage, a fault near the pickup) is one transition among the
+    buffer's 100,000 and is drawn about once; a mistake costs the episode."""
+    mistake_memory: int = 2000
+    """Mistakes kept for ``mistake_share`` (the most recent; older ones the network has since seen
+    corrected drop out)."""
     qat: bool = False
     """Quantization-aware training (False: the paper's float training; see the module docstring)."""
 
@@ -150,7 +162,8 @@ class DQNConfig:
                 or any(isinstance(x, bool) or not isinstance(x, int) or x < 1 for x in h)):
             raise ValueError(f"[dqn] hidden must be a non-empty list of positive integers, got {h!r}")
         for key, lo in (("buffer_size", 1), ("batch_size", 1), ("eps_decay_episodes", 0), ("learning_starts", 0),
-                        ("lr_decay_episodes", 0), ("train_every", 1), ("gradient_steps", 1), ("n_step", 1)):
+                        ("lr_decay_episodes", 0), ("train_every", 1), ("gradient_steps", 1), ("n_step", 1),
+                        ("mistake_memory", 1)):
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ValueError(f"[dqn] {key} must be an integer >= {lo}, got {v!r}")
@@ -176,6 +189,8 @@ class DQNConfig:
                 raise ValueError(f"[dqn] {key} must be >= 0, got {getattr(self, key)!r}")
         if not 0 <= num("decision_share") <= 1:
             raise ValueError(f"[dqn] decision_share must be in [0, 1], got {self.decision_share!r}")
+        if not 0 <= num("mistake_share") <= 1 - self.decision_share:
+            raise ValueError(f"[dqn] mistake_share must be in [0, 1 - decision_share], got {self.mistake_share!r}")
         if not 0 <= num("action_gap_alpha") < 1:
             raise ValueError(f"[dqn] action_gap_alpha must be in [0, 1), got {self.action_gap_alpha!r}")
         for key in ("double_dqn", "qat"):
@@ -232,7 +247,7 @@ class DQNAgent:
             self.q.in_scale.fill_(float(self.normalizer.step))
         self.q_target.load_state_dict(self.q.state_dict())
         self.q_target.requires_grad_(False)
-        self.buffer = ReplayBuffer(cfg.buffer_size, self.n_obs)
+        self.buffer = ReplayBuffer(cfg.buffer_size, self.n_obs, cfg.mistake_memory if cfg.mistake_share else 0)
         self.rng = np.random.default_rng(seed)
         self.n_transitions = 0  # stored so far
         self.n_updates = 0  # gradient steps taken
@@ -302,7 +317,10 @@ class DQNAgent:
 
     def q_values(self, obs) -> np.ndarray:
         """Q values (B, n_act) float32 of raw observations (B, n_obs)."""
-        x = self.normalizer.apply(obs).reshape(-1, self.n_obs)
+        return self._q(self.normalizer.apply(obs).reshape(-1, self.n_obs))
+
+    def _q(self, x: np.ndarray) -> np.ndarray:
+        """Q values (B, n_act) float32 of normalized observations (B, n_obs)."""
         if self.backend == "numpy":
             return _mlp(self._weights(self._layers), x, self._amax, in_scale=self._in_scale)[0][-1]
         with torch.inference_mode():
@@ -335,7 +353,11 @@ class DQNAgent:
         transitions' length k, bootstrapped with gamma^k; ``expert``: an expert's action in ``obs``,
         the large-margin loss's label, -1 for none)."""
         o = self.normalizer.apply(obs).reshape(-1, self.n_obs)
-        self.buffer.add(o, act, rew, self.normalizer.apply(next_obs), done, steps, expert)
+        mistake = None
+        if self.cfg.mistake_share:
+            e = np.broadcast_to(np.asarray(expert, dtype=np.int64).reshape(-1), (o.shape[0],))
+            mistake = (e >= 0) & (self._q(o).argmax(axis=1) != e)
+        self.buffer.add(o, act, rew, self.normalizer.apply(next_obs), done, steps, expert, mistake)
         self.n_transitions += o.shape[0]
 
     def augment(self, obs: np.ndarray, next_obs: np.ndarray) -> None:
@@ -410,7 +432,7 @@ class DQNAgent:
         for _ in range(c.gradient_steps):
             if self.backend == "numpy":
                 buf = self.buffer
-                idx = buf.indices(self.rng, c.batch_size, c.decision_share)
+                idx = buf.indices(self.rng, c.batch_size, c.decision_share, c.mistake_share)
                 x = self._x
                 np.take(buf.obs, idx, axis=0, out=x[: c.batch_size])
                 np.take(buf.next_obs, idx, axis=0, out=x[c.batch_size:])
@@ -418,7 +440,8 @@ class DQNAgent:
                 loss = self._np_step(x, buf.actions[idx], buf.rewards[idx], buf.dones[idx], buf.steps[idx],
                                      buf.experts[idx])
             else:
-                batch = self.buffer.sample(self.rng, c.batch_size, c.decision_share)  # a copy, own rows
+                batch = self.buffer.sample(self.rng, c.batch_size, c.decision_share,   # a copy, own rows
+                                           c.mistake_share)
                 self.augment(batch.obs.numpy(), batch.next_obs.numpy())
                 loss = self.train_step(batch)
         return loss
