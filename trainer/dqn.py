@@ -147,7 +147,8 @@ class DQNConfig:
     """Share of each minibatch drawn from the learner's recent mistakes (beyond the paper; 0: off;
     see the module docstring). A rare state where the network disagrees with its teacher (a decaying
     offset's swing under a held voltage, a fault near the pickup) is one transition among the
-    buffer's 100,000 and is drawn about once; a mistake costs the episode."""
+    buffer's 100,000 and is drawn about once; a mistake costs the episode. Measured worse than 0 on
+    two seeds of the paper preset (docs/relay_agent.md section 9); the presets keep 0."""
     mistake_memory: int = 2000
     """Mistakes kept for ``mistake_share`` (the most recent; older ones the network has since seen
     corrected drop out)."""
