@@ -55,16 +55,37 @@ class ReplayBuffer:
         self.dones = np.zeros(self.capacity, dtype=np.float32)
         self.steps = np.ones(self.capacity, dtype=np.float32)
         self.experts = np.full(self.capacity, -1, dtype=np.int64)   # -1: no expert label
-        self.pos = 0  # next slot to write
-        self.size = 0
+        self.n_written = 0  # transitions written so far (slot = write index % capacity)
         self.decision_slots = np.zeros(self.capacity, dtype=np.int64)  # ring of decision-state slots
         self.n_decisions = 0  # decision states written so far (the ring holds the last `capacity`)
-        self.n_written = 0  # transitions written so far (slot = write index % capacity)
         self.mistake_writes = np.zeros(int(mistake_capacity), dtype=np.int64)  # ring of mistakes' write indices
         self.n_mistakes = 0  # mistakes written so far (the ring holds the last `mistake_capacity`)
 
+    @property
+    def pos(self) -> int:
+        """The next slot to write."""
+        return self.n_written % self.capacity
+
+    @property
+    def size(self) -> int:
+        """Transitions held."""
+        return min(self.n_written, self.capacity)
+
     def __len__(self) -> int:
         return self.size
+
+    @staticmethod
+    def _push(ring: np.ndarray, n_pushed: int, values: np.ndarray) -> int:
+        """Append ``values`` to ``ring`` (a ring that has taken ``n_pushed`` so far; only its last
+        ``len(ring)`` survive); returns the new count."""
+        values = values[-len(ring):]
+        ring[(n_pushed + np.arange(len(values))) % len(ring)] = values
+        return n_pushed + len(values)
+
+    @staticmethod
+    def _draw(rng: np.random.Generator, ring: np.ndarray, n_pushed: int, k: int) -> np.ndarray:
+        """``k`` entries drawn uniformly with replacement from those ``ring`` holds."""
+        return ring[rng.integers(0, min(n_pushed, len(ring)), size=k)]
 
     def add(self, obs, act, rew, next_obs, done, steps=1, expert=-1, mistake=None) -> None:
         obs = np.asarray(obs, dtype=np.float32).reshape(-1, self.n_obs)
@@ -90,18 +111,12 @@ class ReplayBuffer:
         self.dones[idx] = done
         self.steps[idx] = steps
         self.experts[idx] = expert
-        self.pos = int((self.pos + k) % self.capacity)
-        self.size = min(self.size + k, self.capacity)
         slots = idx[expert > 0]
         if len(slots):
-            self.decision_slots[(self.n_decisions + np.arange(len(slots))) % self.capacity] = slots
-            self.n_decisions += len(slots)
-        cap_m = len(self.mistake_writes)
+            self.n_decisions = self._push(self.decision_slots, self.n_decisions, slots)
         writes = self.n_written + np.flatnonzero(mistake)
-        if cap_m and len(writes):
-            writes = writes[-cap_m:]
-            self.mistake_writes[(self.n_mistakes + np.arange(len(writes))) % cap_m] = writes
-            self.n_mistakes += len(writes)
+        if len(self.mistake_writes) and len(writes):
+            self.n_mistakes = self._push(self.mistake_writes, self.n_mistakes, writes)
         self.n_written += k
 
     def indices(self, rng: np.random.Generator, batch: int, decision_share: float = 0.0,
@@ -114,18 +129,16 @@ class ReplayBuffer:
         if self.size == 0:
             raise ValueError("cannot sample from an empty replay buffer")
         idx = rng.integers(0, self.size, size=batch)
-        n_dec = min(self.n_decisions, self.capacity)
         k = round(decision_share * batch)
-        if k and n_dec:
-            pick = self.decision_slots[rng.integers(0, n_dec, size=k)]
+        if k and self.n_decisions:
+            pick = self._draw(rng, self.decision_slots, self.n_decisions, k)
             live = self.experts[pick] > 0          # not overwritten since by a non-decision transition
             idx[:k] = np.where(live, pick, idx[:k])
-        n_mis = min(self.n_mistakes, len(self.mistake_writes))
         k_m = round(mistake_share * batch)
         if k + k_m > batch:
             raise ValueError(f"decision_share {decision_share} and mistake_share {mistake_share} exceed the batch")
-        if k_m and n_mis:
-            write = self.mistake_writes[rng.integers(0, n_mis, size=k_m)]
+        if k_m and self.n_mistakes:
+            write = self._draw(rng, self.mistake_writes, self.n_mistakes, k_m)
             live = write >= self.n_written - self.capacity   # not overwritten since
             idx[k:k + k_m] = np.where(live, write % self.capacity, idx[k:k + k_m])
         return idx
