@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import tomllib
 from pathlib import Path
@@ -612,6 +613,35 @@ def test_an_agent_stores_as_mistakes_the_labels_its_greedy_action_misses(backend
     assert len(off.buffer.mistake_writes) == 0 and off.buffer.n_mistakes == 0
 
 
+def test_weight_ema_averages_the_online_weights_after_every_step():
+    """``weight_ema``: after every gradient step the average moves (1 - d_n) of the way to the online
+    weights, d_n = min(d, (1 + n) / (10 + n)); both backends keep the same average; off, none."""
+    cfg = DQNConfig(learning_starts=8, batch_size=8, buffer_size=64, gradient_steps=1, weight_ema=0.9)
+    obs = np.random.default_rng(0).normal(size=(16, 3)).astype(np.float32)
+    avgs = {}
+    for backend in ("numpy", "torch"):
+        agent = DQNAgent(cfg, 3, 11, seed=0, backend=backend)
+        agent.observe(obs, np.arange(16) % 11, np.ones(16), obs, np.zeros(16, bool))
+        expect = [p.detach().clone() for p in agent.q.parameters()]
+        for n in range(30):
+            assert agent.update() is not None
+            d = min(0.9, (1 + n) / (10 + n))
+            expect = [e + (1 - d) * (p.detach() - e) for e, p in zip(expect, agent.q.parameters(), strict=True)]
+        snap = agent.average_snapshot()
+        for (name, p), e in zip(agent.q.named_parameters(), expect, strict=True):
+            torch.testing.assert_close(snap[name], e, rtol=1e-5, atol=1e-6)
+            assert not torch.equal(snap[name], p.detach())           # the average lags the online weights
+        avgs[backend] = snap
+    for k in avgs["numpy"]:
+        torch.testing.assert_close(avgs["numpy"][k], avgs["torch"][k], rtol=1e-4, atol=1e-5)
+    qat = DQNAgent(dataclasses.replace(cfg, qat=True), 3, 11, seed=0)   # the ranges are the online network's
+    qat.observe(obs, np.arange(16) % 11, np.ones(16), obs, np.zeros(16, bool))
+    qat.update()
+    assert qat.q.act_max.max() > 0 and torch.equal(qat.average_snapshot()["act_max"], qat.q.act_max)
+    with pytest.raises(ValueError, match="weight_ema"):
+        DQNAgent(DQNConfig(), 3, 11).average_snapshot()
+
+
 # --------------------------------------------------------------------------------------------------
 # Config, schedule, update gating
 # --------------------------------------------------------------------------------------------------
@@ -636,6 +666,7 @@ def test_config_matches_paper_and_validates():
                     ({"decision_share": 1.5}, "decision_share"), ({"decision_share": -0.1}, "decision_share"),
                     ({"decision_share": 0.5, "mistake_share": 0.75}, "mistake_share"),
                     ({"mistake_share": -0.1}, "mistake_share"), ({"mistake_memory": 0}, "mistake_memory"),
+                    ({"weight_ema": 1.0}, "weight_ema"), ({"weight_ema": -0.5}, "weight_ema"),
                     ({"lr_end": 0.0}, "lr_end"), ({"lr_decay_episodes": -1}, "lr_decay_episodes"),
                     ({"lr_decay_episodes": 2.5}, "lr_decay_episodes")]:
         with pytest.raises(ValueError, match=key):

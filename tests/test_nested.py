@@ -151,6 +151,28 @@ def test_learning_rate_decays_over_the_learners_stage(quick_plant):
     assert agent.n_updates > 0 and agent.lr == pytest.approx(1e-5)
 
 
+@pytest.mark.parametrize("select_every", [0, 8])
+def test_weight_ema_keeps_the_weights_average(quick_plant, monkeypatch, select_every):
+    """[dqn] weight_ema: the network a stage keeps is its learner's moving average of weights, the
+    last one without model selection, the best one validated with it (training goes on online)."""
+    from nestrelay.config import load_config
+
+    cfg = load_config()
+    dqn = DQNConfig.from_mapping({**cfg.section("dqn"), "learning_starts": 64, "weight_ema": 0.99})
+    ncfg = NestedConfig.from_dict({**cfg.section("nested"), "episodes_per_relay": 16, "parallel_envs": 8,
+                                   "candidates": 1, "select_every": select_every, "select_episodes": 8})
+    seen = []
+    averaged = DQNAgent.average_snapshot
+    monkeypatch.setattr(DQNAgent, "average_snapshot", lambda self: seen.append(averaged(self)) or seen[-1])
+    res = train_nested(quick_plant, dqn, ncfg, seed=2, progress=False, only=["R5"])
+    agent = res.agents["R5"]
+    assert agent.n_updates > 0 and len(seen) == (1 if select_every == 0 else 2)
+    kept = agent.snapshot()
+    assert any(all(torch.equal(kept[k], s[k]) for k in kept) for s in seen)
+    if select_every:   # two checks, two different averages: training went on between them
+        assert any(not torch.equal(seen[0][k], seen[1][k]) for k in kept)
+
+
 def test_remote_episodes_fail_the_owners_breaker(quick_plant):
     """mix_remote_fail: in a remote episode the breaker of the relay owning the faulted zone is stuck,
     so the learner meets that relay's backup clearing the fault; faults beyond the section have none."""

@@ -31,7 +31,13 @@ Update (one gradient step, repeated ``gradient_steps`` times every ``train_every
   mistakes: the last ``mistake_memory`` labelled transitions whose greedy action, when they were
   stored, was not the expert's (the network acting at that step; exploration aside), so the states
   the learner still gets wrong come back until it gets them right;
-- soft target update after every gradient step: ``theta_target <- theta_target + tau (theta - theta_target)``.
+- soft target update after every gradient step: ``theta_target <- theta_target + tau (theta - theta_target)``;
+- with ``weight_ema = d > 0`` (beyond the paper: weight averaging, as Polyak-Ruppert averaging or the EMA
+  of SWA's relatives), an average of the online weights after every gradient step,
+  ``theta_avg <- theta_avg + (1 - d_n) (theta - theta_avg)``, ``d_n = min(d, (1 + n) / (10 + n))`` at
+  the n-th step (the short start forgets the initial weights); ``average_snapshot`` gives it as a
+  ``snapshot``. It never acts or bootstraps while training: the trainer validates and keeps it
+  (``trainer.nested``). The activation ranges are the online network's.
 
 Observations are normalized by the agent's ``ObsNormalizer`` before they reach the network and before
 they are stored (the buffer holds normalized observations).
@@ -152,6 +158,10 @@ class DQNConfig:
     mistake_memory: int = 2000
     """Mistakes kept for ``mistake_share`` (the most recent; older ones the network has since seen
     corrected drop out)."""
+    weight_ema: float = 0.0
+    """Decay per gradient step of the online weights' moving average (beyond the paper; 0: off; see the
+    module docstring). A constant-rate learner's greedy decisions flip from one validation check to the
+    next; the average of its recent weights is a steadier network than any one of them."""
     qat: bool = False
     """Quantization-aware training (False: the paper's float training; see the module docstring)."""
 
@@ -192,6 +202,8 @@ class DQNConfig:
             raise ValueError(f"[dqn] decision_share must be in [0, 1], got {self.decision_share!r}")
         if not 0 <= num("mistake_share") <= 1 - self.decision_share:
             raise ValueError(f"[dqn] mistake_share must be in [0, 1 - decision_share], got {self.mistake_share!r}")
+        if not 0 <= num("weight_ema") < 1:
+            raise ValueError(f"[dqn] weight_ema must be in [0, 1), got {self.weight_ema!r}")
         if not 0 <= num("action_gap_alpha") < 1:
             raise ValueError(f"[dqn] action_gap_alpha must be in [0, 1), got {self.action_gap_alpha!r}")
         for key in ("double_dqn", "qat"):
@@ -271,6 +283,8 @@ class DQNAgent:
             self._x = np.empty((2 * cfg.batch_size, self.n_obs), dtype=np.float32)
             self._rows = np.arange(cfg.batch_size)
             self._link_ranges()
+        # the online weights' moving average (weight_ema), laid out like the online parameters
+        self._avg = [p.detach().clone() for p in self.q.parameters()] if cfg.weight_ema else None
 
     def __setstate__(self, state):
         # copy.deepcopy / pickle copy the torch parameters and the flat arrays separately: relink the
@@ -330,6 +344,22 @@ class DQNAgent:
     def snapshot(self) -> dict:
         """A copy of the online network's parameters (``restore`` puts them back)."""
         return {k: v.detach().clone() for k, v in self.q.state_dict().items()}
+
+    def average_snapshot(self) -> dict:
+        """A ``snapshot`` with the weights' moving average (``weight_ema``) in place of the online weights."""
+        if self._avg is None:
+            raise ValueError("average_snapshot needs [dqn] weight_ema > 0")
+        snap = self.snapshot()
+        for (name, _), avg in zip(self.q.named_parameters(), self._avg, strict=True):
+            snap[name] = avg.clone()
+        return snap
+
+    def _average(self) -> None:
+        """One step of the weights' moving average (after a gradient step; module docstring)."""
+        if self._avg is not None:
+            d = min(self.cfg.weight_ema, (1 + self.n_updates) / (10 + self.n_updates))
+            with torch.no_grad():
+                torch._foreach_lerp_(self._avg, list(self.q.parameters()), 1.0 - d)
 
     def restore(self, snap: dict) -> None:
         """Load a ``snapshot`` into the online network in place (the numpy backend's views stay)."""
@@ -419,6 +449,7 @@ class DQNAgent:
             torch._foreach_lerp_(self._target_params, self._online_params, self.cfg.tau)
             if self.cfg.qat:
                 self.q_target.act_max.copy_(self.q.act_max)
+        self._average()
         self.last_target = y
         self.n_updates += 1
         return loss.item()
@@ -501,6 +532,7 @@ class DQNAgent:
         self._adam()
         if self._amax is not None:
             self._amax_t[...] = self._amax   # the target network takes the online ranges
+        self._average()
         self.last_target = torch.from_numpy(y)
         self.n_updates += 1
         return loss

@@ -18,7 +18,8 @@ independent learners; every ``select_every`` episodes (and at the end) the learn
 the evaluation's classes), and the network with the lowest
 failure rate of those episodes (any relay failing; the later network on a tie) is kept
 (``NestedResult.validation``). DQN's greedy policy swings from one check to the next; the kept network
-is the best one seen, not the last.
+is the best one seen, not the last. With ``[dqn] weight_ema`` the network validated and kept at each
+check is the learner's moving average of its weights, not its online network.
 
 Episodes run ``parallel_envs`` at a time on the batched plant (trainer/sim.py). Every vector step
 adds each live learner's transitions to its replay buffer and calls its ``update()`` once per
@@ -537,10 +538,18 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
         nonlocal best_score, best_snap
         if val_scen is None:
             return
+        online = None
+        if dqn.weight_ema:   # the weights' moving average is validated and kept; training goes on online
+            online = {r: agents[names[r]].snapshot() for r in learners}
+            for r in learners:
+                agents[names[r]].restore(agents[names[r]].average_snapshot())
         score = validation_failure(plant, agents, val_scen, np.random.default_rng(val_seed), stand_ins)
         checks.append((done_eps, score))
         if score <= best_score:   # on a tie the later, longer-trained network
             best_score, best_snap = score, {r: agents[names[r]].snapshot() for r in learners}
+        if online is not None:
+            for r in learners:
+                agents[names[r]].restore(online[r])
 
     sim = FeederSim(plant, T, rng)
     bar = tqdm(total=cfg.episodes_per_relay, desc=f"train {label}", unit="ep", disable=not progress, leave=True)
@@ -619,4 +628,7 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
             agents[names[r]].restore(best_snap[r])
     else:
         best_score = float("nan")
+        if dqn.weight_ema:
+            for r in learners:
+                agents[names[r]].restore(agents[names[r]].average_snapshot())
     return {names[r]: agents[names[r]] for r in learners}, curves, best_score, checks
