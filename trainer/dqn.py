@@ -32,8 +32,8 @@ Update (one gradient step, repeated ``gradient_steps`` times every ``train_every
   stored, was not the expert's (the network acting at that step; exploration aside), so the states
   the learner still gets wrong come back until it gets them right;
 - soft target update after every gradient step: ``theta_target <- theta_target + tau (theta - theta_target)``;
-- with ``weight_ema = d > 0`` (beyond the paper: weight averaging, as Polyak-Ruppert averaging or the EMA
-  of SWA's relatives), an average of the online weights after every gradient step,
+- with ``weight_ema = d > 0`` (beyond the paper: an exponential moving average of the weights, after
+  Polyak-Ruppert averaging), an average of the online weights updated after every gradient step,
   ``theta_avg <- theta_avg + (1 - d_n) (theta - theta_avg)``, ``d_n = min(d, (1 + n) / (10 + n))`` at
   the n-th step (the short start forgets the initial weights); ``average_snapshot`` gives it as a
   ``snapshot``. It never acts or bootstraps while training: the trainer validates and keeps it
