@@ -161,9 +161,9 @@ class DQNConfig:
     weight_ema: float = 0.0
     """Decay per gradient step of the online weights' moving average (beyond the paper; 0: off; see the
     module docstring). A constant-rate learner's greedy decisions flip from one validation check to the
-    next; the average of its recent weights is a steadier network than any one of them, but it
-    measured worse than the best validated online network on two seeds of the paper preset
-    (docs/relay_agent.md section 9); the presets keep 0."""
+    next; the average of its recent weights is a steadier network than any one of them, but on the
+    paper preset 0.9998 measured worse than the best validated online network on two seeds and 0.999
+    level on one (docs/relay_agent.md section 9); the presets keep 0."""
     qat: bool = False
     """Quantization-aware training (False: the paper's float training; see the module docstring)."""
 
