@@ -162,8 +162,8 @@ class DQNConfig:
     """Decay per gradient step of the online weights' moving average (beyond the paper; 0: off; see the
     module docstring). A constant-rate learner's greedy decisions flip from one validation check to the
     next; the average of its recent weights is a steadier network than any one of them, but on the
-    paper preset 0.9998 measured worse than the best validated online network on two seeds and 0.999
-    level on one (docs/relay_agent.md section 9); the presets keep 0."""
+    paper preset it measured worse than the best validated online network, or level, on two seeds at
+    0.9998 and 0.999 (docs/relay_agent.md section 9); the presets keep 0."""
     qat: bool = False
     """Quantization-aware training (False: the paper's float training; see the module docstring)."""
 
