@@ -944,6 +944,31 @@ def test_learns_optimal_policy_on_delayed_reward_chain():
     assert list(agent.greedy(probe)) == list(CHAIN)
 
 
+def test_numpy_steps_do_not_depend_on_the_blas_thread_count():
+    """emulator.blas: a batch-128 step (256-row products, which OpenBLAS would split over threads) gives
+    the same bits whatever numpy's thread count, and leaves that count as it was."""
+    from emulator.blas import openblas
+
+    blas = openblas()
+    if blas is None:
+        pytest.skip("numpy's BLAS is not its bundled OpenBLAS: no thread-count controls")
+    before = blas[0]()
+    cfg = DQNConfig(batch_size=128, qat=True)
+    params = []
+    try:
+        for threads in (1, 2):
+            blas[1](threads)
+            agent = DQNAgent(cfg, seed=5)
+            rng = np.random.default_rng(2)
+            for _ in range(5):
+                agent.train_step(ReplayBatch(*(torch.cat([t] * 32) for t in _batch(rng, 4))))
+            assert blas[0]() == threads
+            params.append([p.detach().clone() for p in agent.q.parameters()])
+    finally:
+        blas[1](before)
+    assert all(torch.equal(a, b) for a, b in zip(*params, strict=True))
+
+
 def test_deepcopy_keeps_parameters_linked():
     cfg = DQNConfig(learning_starts=0, batch_size=8, buffer_size=64)
     agent = DQNAgent(cfg, 4, 11, seed=0)

@@ -187,9 +187,9 @@ def test_solver_code_paths_agree(plant):
         for a, b in ((got.i_a, want.i_a), (got.v_v, want.v_v), (got.v_nodes, want.v_nodes)):
             assert np.max(np.abs(a - b) / np.maximum(np.abs(b), 1.0)) < 2e-5
     # numpy's BLAS thread count is back to what it was
-    from emulator.plant.solver import _openblas
+    from emulator.blas import openblas
 
-    blas = _openblas()
+    blas = openblas()
     if blas is not None:
         before = blas[0]()
         ref.solve(mult[:3], scale[:3])

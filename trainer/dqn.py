@@ -79,6 +79,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from emulator.blas import one_blas_thread
 from trainer.buffers import ReplayBatch, ReplayBuffer
 from trainer.networks import (
     ACT_QMAX,
@@ -236,7 +237,8 @@ class DQNAgent:
       the networks' own parameter memory (the parameters of ``q`` and ``q_target`` are views of flat
       arrays), about 5x less overhead per call than autograd at batch 32. Every 64 steps Adam moments
       below 1e-30 in magnitude are flushed to 0, which keeps the arrays free of slow subnormals and
-      changes no update by more than 1e-22.
+      changes no update by more than 1e-22. Its products run on one OpenBLAS thread
+      (``emulator.blas``, `nestrelay bench blas`): a step's bits do not depend on the core count.
     - ``"torch"``: the same step with autograd and ``torch.optim.Adam`` (the reference; the tests
       check that both agree).
     """
@@ -339,7 +341,8 @@ class DQNAgent:
     def _q(self, x: np.ndarray) -> np.ndarray:
         """Q values (B, n_act) float32 of normalized observations (B, n_obs)."""
         if self.backend == "numpy":
-            return _mlp(self._weights(self._layers), x, self._amax, in_scale=self._in_scale)[0][-1]
+            with one_blas_thread():
+                return _mlp(self._weights(self._layers), x, self._amax, in_scale=self._in_scale)[0][-1]
         with torch.inference_mode():
             return self.q(torch.from_numpy(x)).numpy()
 
@@ -432,8 +435,9 @@ class DQNAgent:
             x = self._x if b == self.cfg.batch_size else np.empty((2 * b, self.n_obs), np.float32)
             x[:b] = batch.obs.numpy()
             x[b:] = batch.next_obs.numpy()
-            return self._np_step(x, batch.actions.numpy(), batch.rewards.numpy(), batch.dones.numpy(),
-                                 batch.steps.numpy(), batch.experts.numpy())
+            with one_blas_thread():
+                return self._np_step(x, batch.actions.numpy(), batch.rewards.numpy(), batch.dones.numpy(),
+                                     batch.steps.numpy(), batch.experts.numpy())
         q_all = self.q(batch.obs, observe=True)   # first: it updates the QAT ranges (module docstring)
         y = self.td_target(batch)
         loss = F.mse_loss(q_all.gather(1, batch.actions.unsqueeze(1)).squeeze(1), y)

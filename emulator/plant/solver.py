@@ -43,11 +43,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from emulator.blas import one_blas_thread
 from emulator.plant.feeder import GROUND, Feeder
 from emulator.plant.types import FaultBatch, FaultPoint, FaultType, PlantError
 
 KMAX = 6  # nodes touched by one fault's admittance change (a 3-phase line's two ends)
-_BLAS: list = []   # [(get_num_threads, set_num_threads)] of numpy's OpenBLAS, or [None]
 _KERNEL: list = []  # [(ffi, lib)] of the compiled kernel, or [None]
 KERNEL_ERROR: list = []  # [why the kernel could not be built or loaded] after a failed _kernel()
 
@@ -82,23 +82,6 @@ def _kernel():
     return _KERNEL[0]
 
 
-def _openblas():
-    """numpy's bundled OpenBLAS thread-count controls (ctypes), or None when not found."""
-    if not _BLAS:
-        try:
-            import ctypes
-            import glob
-
-            libdir = os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs")
-            lib = ctypes.CDLL(sorted(glob.glob(os.path.join(libdir, "libscipy_openblas*")))[0])
-            get, put = lib.scipy_openblas_get_num_threads64_, lib.scipy_openblas_set_num_threads64_
-            get.restype, get.argtypes = ctypes.c_int, []
-            put.restype, put.argtypes = None, [ctypes.c_int]
-            get()
-            _BLAS.append((get, put))
-        except (OSError, IndexError, AttributeError):
-            _BLAS.append(None)
-    return _BLAS[0]
 _NT = len(FaultType)
 
 
@@ -687,15 +670,8 @@ class PlantSolver:
         faults: FaultBatch or None (no faults). open_mask: (B, R) bool, relay breakers open.
         warm: a previous RelayPhasors (or its ``j_load``) of the same episodes to start from.
         """
-        blas = _openblas()
-        prev = blas[0]() if blas else 1
-        if prev > 1:
-            blas[1](1)
-        try:
+        with one_blas_thread():
             return self._solve(load_mult, load_scale, faults, open_mask, warm, keep_nodes)
-        finally:
-            if prev > 1:
-                blas[1](prev)
 
     def _solve(self, load_mult, load_scale, faults, open_mask, warm, keep_nodes) -> RelayPhasors:
         f = self.feeder

@@ -1,4 +1,4 @@
-"""`nestrelay bench [plant|firmware|emulator|training] --json`: run benchmarks, print JSON."""
+"""`nestrelay bench [plant|firmware|emulator|training|blas] --json`: run benchmarks, print JSON."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import json
 
 from nestrelay.errors import UserError
 
-BENCHES = ("plant", "training", "firmware", "emulator")
+BENCHES = ("plant", "training", "firmware", "emulator", "blas")
 
 
 def add_arguments(parser):
