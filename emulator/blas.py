@@ -7,6 +7,8 @@ against 2.2 ms alone, and 1.9 ms either way on one thread (`nestrelay bench blas
 is not split and runs alike). A threaded product also splits its work by the
 thread count, so its last bits, and with them a training run, would depend on the machine's cores.
 The previous count is restored on exit; without OpenBLAS (another BLAS, no controls) it does nothing.
+The plant solver and the DQN agent hold it around their own products; the CLI around every command,
+so no BLAS worker thread spins beside a run (the products between theirs would wake it).
 """
 
 from __future__ import annotations

@@ -10,6 +10,7 @@ import argparse
 import importlib
 import sys
 
+from emulator.blas import one_blas_thread
 from nestrelay.errors import UserError
 
 # subcommand -> module in nestrelay.commands with `add_arguments(parser)` and `run(args) -> int`
@@ -53,7 +54,8 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:  # argparse already printed its one line; usage errors are status 2
         return int(exc.code or 0)
     try:
-        return int(_module(args.command).run(args) or 0)
+        with one_blas_thread():  # every command: its products are small (emulator/blas.py)
+            return int(_module(args.command).run(args) or 0)
     except UserError as exc:
         print(f"nestrelay {args.command}: error: {exc}", file=sys.stderr)
         return 2
