@@ -17,7 +17,7 @@ MODES = ("pinned", "threaded")
 
 
 def _step_ms(mode: str, batch: int, steps: int) -> float:
-    """Mean wall ms of ``steps`` train steps of a fresh agent on random minibatches."""
+    """Mean wall ms of ``steps`` train steps of a fresh agent, all on one random minibatch."""
     import numpy as np
     import torch
 

@@ -4,8 +4,8 @@ The plant solver's and the trainer's matrix products are small (tens to a few hu
 BLAS thread gains little on them alone, and two processes on this machine's two cores, each with two
 spinning BLAS threads, run far slower: a batch-128 DQN step (256-row products) took 55 ms side by side
 against 2.2 ms alone, and 1.9 ms either way on one thread (`nestrelay bench blas`, 2 cores; batch 32
-is not split and runs alike). A threaded product also splits its work by the
-thread count, so its last bits, and with them a training run, would depend on the machine's cores.
+is not split and runs alike). A threaded product also splits its work by the thread count, so its
+last bits, and with them a training run, would depend on the machine's cores.
 The previous count is restored on exit; without OpenBLAS (another BLAS, no controls) it does nothing.
 The plant solver and the DQN agent hold it around their own products; the CLI around every command,
 so no BLAS worker thread spins beside a run (the products between theirs would wake it).
