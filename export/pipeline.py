@@ -165,11 +165,13 @@ def export_policy(
     parity_obs_raw: np.ndarray | None = None,
     *,
     sup_pu: float,
+    reset_interlock: float,
 ) -> dict[str, bytes]:
     """All of one relay's artifacts as bytes; ``sup_pu`` the relay's overcurrent supervision level
-    (docs/relay_agent.md section 4a; 0: off). Parity is measured on `parity_obs_raw` (default: the
-    calibration observations). The summary JSON carries parity, calibration summary, normalization
-    and quantization figures, for the report and the manifest."""
+    (docs/relay_agent.md section 4a; 0: off), ``reset_interlock`` its reset interlock ratio (0: off).
+    Parity is measured on `parity_obs_raw` (default: the calibration observations). The summary JSON
+    carries parity, calibration summary, normalization and quantization figures, for the report and
+    the manifest."""
     raw = np.asarray(calibration_obs_raw, dtype=np.float32)
     if raw.ndim != 2 or raw.shape[1] != N_OBS or len(raw) == 0:
         raise ExportError(f"calibration observations must be (n, {N_OBS}), got {raw.shape}")
@@ -188,9 +190,11 @@ def export_policy(
     versions = tool_versions()
     prov = f"{provenance}; " + ", ".join(f"{k} {v}" for k, v in sorted(versions.items()))
     header, source = generate_tables_c(
-        relay, params, mean, inv_std, k_ch, samples_per_cycle, tick, prov, obs_clip=clip, sup_pu=sup_pu
+        relay, params, mean, inv_std, k_ch, samples_per_cycle, tick, prov, obs_clip=clip, sup_pu=sup_pu,
+        reset_interlock=reset_interlock,
     )
-    fields = tables_fields(params, mean, inv_std, k_ch, samples_per_cycle, tick, obs_clip=clip, sup_pu=sup_pu)
+    fields = tables_fields(params, mean, inv_std, k_ch, samples_per_cycle, tick, obs_clip=clip, sup_pu=sup_pu,
+                           reset_interlock=reset_interlock)
     p_raw = raw if parity_obs_raw is None else np.asarray(parity_obs_raw, dtype=np.float32)
     px = xn if parity_obs_raw is None else normalize_obs(p_raw, mean, inv_std, clip, step)
     summary = {
@@ -219,6 +223,7 @@ def export_policy(
         },
         "k_ch": [float(v) for v in np.asarray(k_ch, np.float64)],
         "sup_pu": float(fields["sup_pu"]),   # the float32 level the tables hold
+        "reset_interlock": float(fields["reset_interlock"]),   # float32 too
         "tables_version": int(fields["version"]),
         "samples_per_cycle": int(samples_per_cycle),
         "tick": int(tick),

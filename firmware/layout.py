@@ -12,8 +12,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
-TABLES_VERSION = 4  # 2: obs_clip (docs/relay_agent.md section 3a); 3: float output layer (section 3b);
-#                    4: sup_pu, the overcurrent supervision (section 4a)
+TABLES_VERSION = 5  # 2: obs_clip (docs/relay_agent.md section 3a); 3: float output layer (section 3b);
+#                    4: sup_pu, the overcurrent supervision (section 4a); 5: reset_interlock (section 4a)
 N_CH, HISTORY, N_OBS, H1, H2, N_ACT, MAX_SPC = 6, 4, 26, 128, 64, 11, 64
 
 # (field, little-endian dtype, shape) in rfw_tables_t order; the checksum covers all but the last.
@@ -27,6 +27,7 @@ FIELDS: tuple[tuple[str, str, tuple[int, ...]], ...] = (
     ("tick", "<u4", ()),
     ("k_ch", "<f8", (N_CH,)),
     ("sup_pu", "<f4", ()),    # overcurrent supervision level (pu; 0: off): below it the action is reset
+    ("reset_interlock", "<f4", ()),  # reset interlock ratio (0: off): above sup_pu a reset needs a decline
     ("obs_mean", "<f4", (N_OBS,)),
     ("obs_inv_std", "<f4", (N_OBS,)),
     ("obs_clip", "<f4", ()),

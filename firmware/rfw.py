@@ -203,8 +203,9 @@ def _codes_sample(codes):
 
 @dataclass(frozen=True)
 class StepOutput:
-    action: int  # the action the counter machine got (reset where supervised)
+    action: int  # the action the counter machine got (reset where supervised, countdown where interlocked)
     supervised: bool  # the overcurrent supervision held the relay (doc section 4a)
+    interlocked: bool  # the reset interlock made the policy's reset a countdown (section 4a)
     counter: int
     trip: bool
     tripped: bool
@@ -241,8 +242,8 @@ class Firmware:
         _check(lib.rfw_step(self._st, self._t, ffi.cast("int16_t *", ffi.from_buffer(c)),
                             1 if breaker_closed else 0, o), "rfw_step")
         self.last = StepOutput(
-            action=int(o.action), supervised=bool(o.supervised), counter=int(o.counter), trip=bool(o.trip),
-            tripped=bool(o.tripped),
+            action=int(o.action), supervised=bool(o.supervised), interlocked=bool(o.interlocked),
+            counter=int(o.counter), trip=bool(o.trip), tripped=bool(o.tripped),
             q=np.frombuffer(ffi.buffer(o.q), dtype=np.float32).copy(),
             obs=np.frombuffer(ffi.buffer(o.obs), dtype=np.float32).copy(),
         )

@@ -71,7 +71,8 @@ def _tables_from_qdq(qdq: bytes, summary: dict):
     norm = summary["normalization"]
     fields = tables_fields(params, np.array(norm["mean"], np.float32), np.array(norm["inv_std"], np.float32),
                            np.array(summary["k_ch"], np.float64), summary["samples_per_cycle"], summary["tick"],
-                           obs_clip=float(norm["clip"]), sup_pu=summary["sup_pu"])
+                           obs_clip=float(norm["clip"]), sup_pu=summary["sup_pu"],
+                           reset_interlock=summary["reset_interlock"])
     return Tables.from_arrays(fields), params
 
 
@@ -124,7 +125,8 @@ def run_export(config, policies_dir: Path, out: Path, progress: bool = True, par
         prov = f"nestrelay export of policy_{relay}.pt sha256 {pt_hash[:16]}, feeder {plant.feeder_hash[:16]}"
         try:
             arts = export_policy(relay, net, norm, calib, np.array(cal["k_ch"]), plant.samples_per_cycle,
-                                 plant.agent.tick, prov, parity_obs_raw=par, sup_pu=cal["sup_pu"])
+                                 plant.agent.tick, prov, parity_obs_raw=par, sup_pu=cal["sup_pu"],
+                                 reset_interlock=plant.agent.reset_interlock)
         except UserError:  # ExportError is one: already one clear line
             raise
         except Exception as exc:  # onnx/onnxruntime failures: one line naming the relay
@@ -158,8 +160,8 @@ def run_export(config, policies_dir: Path, out: Path, progress: bool = True, par
 @dataclass(frozen=True)
 class FirmwarePolicy:
     """One relay's exported table set run by the C firmware's policy: obs (n, 26) float32 -> actions
-    (n,). ``sup_pu``: the supervision level the tables hold (docs/relay_agent.md section 4a), which the
-    simulator applies from the plant's calibration (``check_supervision``)."""
+    (n,). ``sup_pu`` and ``reset_interlock``: the supervision the tables hold (docs/relay_agent.md
+    section 4a), which the simulator applies from the plant (``check_supervision``)."""
 
     tables: object   # firmware.rfw.Tables
 
@@ -172,15 +174,23 @@ class FirmwarePolicy:
     def sup_pu(self) -> np.float32:
         return np.float32(self.tables["sup_pu"])
 
+    @property
+    def reset_interlock(self) -> np.float32:
+        return np.float32(self.tables["reset_interlock"])
+
 
 def check_supervision(plant, policies: Mapping[str, FirmwarePolicy]) -> None:
-    """UserError unless every firmware policy's tables hold the plant's supervision level: the
-    evaluation applies the plant's (``FeederSim.step``), a relay the one in its tables."""
+    """UserError unless every firmware policy's tables hold the plant's supervision level and reset
+    interlock: the evaluation applies the plant's (``FeederSim.step``), a relay the ones in its tables."""
     for relay, p in policies.items():
         want = plant.calibration.sup_pu[plant.section.names.index(relay)]
         if p.sup_pu != want:
             raise UserError(f"export: {relay}'s tables hold the supervision level {float(p.sup_pu):.6g} pu, the "
                             f"config's is {float(want):.6g} pu ([agent] supervision_mult): export again with it")
+        if p.reset_interlock != np.float32(plant.agent.reset_interlock):
+            raise UserError(f"export: {relay}'s tables hold the reset interlock {float(p.reset_interlock):.6g}, "
+                            f"the config's is {plant.agent.reset_interlock:.6g} ([agent] reset_interlock): "
+                            "export again with it")
 
 
 def firmware_bank(plant, policies: Mapping[str, FirmwarePolicy]):
@@ -216,7 +226,7 @@ def load_firmware_policies(folder: Path) -> dict[str, FirmwarePolicy]:
         version = summary.get("tables_version")
         if version != TABLES_VERSION:
             raise UserError(f"{folder}: {relay}'s export has table version {version or '3 or older'}, the "
-                            f"firmware's is {TABLES_VERSION} (the supervision level, docs/relay_agent.md "
-                            "section 4a): run nestrelay export again")
+                            f"firmware's is {TABLES_VERSION} (the supervision level and its reset interlock, "
+                            "docs/relay_agent.md section 4a): run nestrelay export again")
         out[relay] = FirmwarePolicy(_tables_from_qdq(qdq, summary)[0])
     return out

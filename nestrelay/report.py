@@ -223,6 +223,9 @@ def markdown(report: dict) -> str:
             levels = ", ".join(f"{r} {a} A" for r, a in sup["supervision_a"].items())
             lines += ["", f"RL overcurrent supervision ({sup['supervision_mult']} times the normal-operation "
                           f"peak; below it the counter is held reset, `docs/relay_agent.md` section 4a): {levels}."]
+            if sup.get("reset_interlock"):
+                lines.append(f"Reset interlock: above that level a reset is honoured only once the current has "
+                             f"fallen below {sup['reset_interlock']} times its value three samples back.")
         lines.append("")
     plots = report.get("plots")
     if plots:

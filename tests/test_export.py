@@ -104,6 +104,8 @@ def make_normalizer(raw: np.ndarray):
 K_CH = np.array([1.1e-9, 1.2e-9, 1.3e-9, 2.5e-10, 2.5e-10, 0.0], np.float64)
 CLIP = np.float32(6.0)  # synth_obs fault currents reach ~15 pu: many normalized features beyond 6
 SUP = np.float32(1.3)  # an overcurrent supervision level (pu), docs/relay_agent.md section 4a
+IL = 0.9  # its reset interlock ratio (section 4a)
+SUPERVISION = {"sup_pu": SUP, "reset_interlock": IL}
 
 
 @pytest.fixture(scope="module")
@@ -326,7 +328,8 @@ def test_layout_matches_firmware_header():
 
 
 def _fields(setup, spc=16, tick=1):
-    return tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, spc, tick, obs_clip=CLIP, sup_pu=SUP)
+    return tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, spc, tick, obs_clip=CLIP,
+                         **SUPERVISION)
 
 
 def test_checksum_covers_every_field(setup):
@@ -342,16 +345,24 @@ def test_checksum_covers_every_field(setup):
         g[name] = a
         assert tables_checksum(g) != crc, name
     with pytest.raises(ExportError):
-        tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 65, 1, obs_clip=CLIP, sup_pu=SUP)
+        tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 65, 1, obs_clip=CLIP, **SUPERVISION)
     with pytest.raises(ExportError):
-        tables_fields(setup["params"], setup["mean"][:25], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP, sup_pu=SUP)
+        tables_fields(setup["params"], setup["mean"][:25], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP, **SUPERVISION)
     with pytest.raises(TypeError):  # the clip is required: a table set never silently loses it
-        tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, sup_pu=SUP)
+        tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, **SUPERVISION)
     with pytest.raises(TypeError):  # so is the supervision level (0: off, said explicitly)
-        tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP)
+        tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP, reset_interlock=IL)
+    with pytest.raises(TypeError):  # and its reset interlock
+        tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP, sup_pu=SUP)
     for bad in (-0.1, float("nan"), float("inf")):
         with pytest.raises(ExportError, match="sup_pu"):
-            tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP, sup_pu=bad)
+            tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP, sup_pu=bad,
+                          reset_interlock=IL)
+    for bad in (-0.1, 1.5, float("nan"), True):
+        with pytest.raises(ExportError, match="reset_interlock"):
+            tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP, sup_pu=SUP,
+                          reset_interlock=bad)
+    assert _fields(setup)["reset_interlock"] == np.float32(0.9)
 
 
 def test_table_clip():
@@ -413,7 +424,7 @@ def test_generated_tables_compile_and_match_python(setup, tmp_path):
     relay = "R5"
     h, c = generate_tables_c(
         relay, setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 2, "ckpt sha256 abc", obs_clip=CLIP,
-        sup_pu=SUP,
+        **SUPERVISION,
     )
     assert (
         h.startswith("/* nestrelay export: relay R5; ckpt sha256 abc */\n")
@@ -426,7 +437,7 @@ def test_generated_tables_compile_and_match_python(setup, tmp_path):
     assert not re.search(r"20\d\d-\d\d-\d\d", h + c)  # no timestamp
     assert (h, c) == generate_tables_c(
         relay, setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 2, "ckpt sha256 abc", obs_clip=CLIP,
-        sup_pu=SUP,
+        **SUPERVISION,
     )
     (tmp_path / f"rfw_tables_{relay}.h").write_text(h)
     (tmp_path / f"rfw_tables_{relay}.c").write_text(c)
@@ -453,10 +464,10 @@ def test_generated_tables_compile_and_match_python(setup, tmp_path):
     assert int(got["crc_c"][0]) == int(f["checksum"]) == tables_checksum(f)
     with pytest.raises(ExportError):
         generate_tables_c("R-5", setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 2, "x", obs_clip=CLIP,
-                          sup_pu=SUP)
+                          **SUPERVISION)
     with pytest.raises(ExportError):
         generate_tables_c("R5", setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 2, "a */ b", obs_clip=CLIP,
-                          sup_pu=SUP)
+                          **SUPERVISION)
 
 
 # ------------------------------------------------------------------------------------- manifest, pipeline
@@ -485,7 +496,7 @@ def test_export_policy_pipeline(setup):
     raw = setup["raw"]
     norm = (setup["mean"], setup["inv_std"], CLIP)
     out = export_policy(
-        "R5", WrappedQNet(setup["net"]), norm, raw[:6000], K_CH, 16, 1, "test", parity_obs_raw=raw, sup_pu=SUP
+        "R5", WrappedQNet(setup["net"]), norm, raw[:6000], K_CH, 16, 1, "test", parity_obs_raw=raw, **SUPERVISION
     )
     assert sorted(out) == sorted(
         ["policy_R5.onnx", "policy_R5.int8.onnx", "rfw_tables_R5.h", "rfw_tables_R5.c", "summary_R5.json"]
@@ -506,7 +517,7 @@ def test_export_policy_pipeline(setup):
     for name, data in out.items():
         verify_artifact(manifest, name, data)
     with pytest.raises(ExportError):
-        export_policy("R5", setup["net"], norm, raw[:, :25], K_CH, 16, 1, "test", sup_pu=SUP)
+        export_policy("R5", setup["net"], norm, raw[:, :25], K_CH, 16, 1, "test", **SUPERVISION)
 
 
 def test_normalizer_params_carry_the_clip(setup):
@@ -544,7 +555,7 @@ def test_input_grid_fixes_the_input_quantization(setup):
     assert step == np.float32(6.0 / 127)
     norm = ObsNormalizer(setup["mean"], setup["inv_std"], CLIP, step)
     raw = setup["raw"]
-    arts = export_policy("R5", setup["net"], norm, raw[:6000], K_CH, 16, 1, "test", parity_obs_raw=raw, sup_pu=SUP)
+    arts = export_policy("R5", setup["net"], norm, raw[:6000], K_CH, 16, 1, "test", parity_obs_raw=raw, **SUPERVISION)
     qdq = arts["policy_R5.int8.onnx"]
     params = qdq_to_params(qdq)
     assert params.in_scale == step and params.in_zp == 0
@@ -559,7 +570,7 @@ def test_input_grid_fixes_the_input_quantization(setup):
     q_ref = reference_q(xn_grid, params)
     np.testing.assert_array_equal(q_ref.view(np.uint32), run_onnx(qdq, xn_grid).view(np.uint32))
     rfw = pytest.importorskip("firmware.rfw")
-    f = tables_fields(params, setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP, sup_pu=SUP)
+    f = tables_fields(params, setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP, **SUPERVISION)
     q_c, _ = rfw.policy(rfw.Tables.from_arrays({k: v for k, v in f.items() if k != "checksum"}), raw)
     np.testing.assert_array_equal(q_c.view(np.uint32), q_ref.view(np.uint32))
 
@@ -573,7 +584,7 @@ def test_c_tables_equal_reference_on_raw_observations(setup, clip):
     raw[:20] = np.float32(np.inf)
     raw[20:40] = np.float32(1e30)
     raw[40:60, :24] = np.float32(250.0)  # bolted-fault-sized magnitudes
-    f = tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=clip, sup_pu=SUP)
+    f = tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=clip, **SUPERVISION)
     assert f["obs_clip"] == table_clip(clip)
     T = rfw.Tables.from_arrays({k: v for k, v in f.items() if k != "checksum"})
     assert int(T["checksum"]) == int(f["checksum"]) == T.c_checksum()
@@ -669,7 +680,7 @@ def test_exports_the_trainers_qnetwork():
         norm = networks.ObsNormalizer.fit(raw, clip=4.0)
     except (AttributeError, TypeError) as e:  # the trainer's API moved: not this module's test
         pytest.skip(f"trainer.networks API differs: {e}")
-    out = export_policy("R7", net, norm, raw, K_CH, 16, 1, "qnetwork", sup_pu=SUP)
+    out = export_policy("R7", net, norm, raw, K_CH, 16, 1, "qnetwork", **SUPERVISION)
     summary = json.loads(out["summary_R7.json"])
     par = summary["parity"]
     assert par["reference_eq_ort_outputs"] == par["outputs"] == 3000 * 11
@@ -713,7 +724,8 @@ def qat_policy():
             loss.backward()
             opt.step()
         net.eval()
-        arts = export_policy("R5", net, norm, raw[:12_000], K_CH, 16, 1, "qat", parity_obs_raw=raw[12_000:], sup_pu=SUP)
+        arts = export_policy("R5", net, norm, raw[:12_000], K_CH, 16, 1, "qat", parity_obs_raw=raw[12_000:],
+                             **SUPERVISION)
     finally:
         torch.set_num_threads(n_threads)
     return dict(net=net, norm=norm, raw=raw, xn=xn, arts=arts)
@@ -772,11 +784,11 @@ def test_folded_input_shift_exports_the_shifted_network(qat_policy):
     k[:24] = np.tile([127, 127, 127, 0, 0, 0], 4)
     shifted = ObsNormalizer(norm.mean, norm.inv_std, norm.clip, norm.step, k * norm.step)
     with pytest.raises(ExportError, match="shift"):
-        export_policy("R5", net, shifted, raw[:2000], K_CH, 16, 1, "shifted", sup_pu=SUP)
+        export_policy("R5", net, shifted, raw[:2000], K_CH, 16, 1, "shifted", **SUPERVISION)
     folded, plain = fold_input_shift(net, shifted)
     assert not plain.shift.any() and np.array_equal(plain.mean, norm.mean) and folded is not net
     arts = export_policy("R5", folded, plain, raw[:12_000], K_CH, 16, 1, "folded", parity_obs_raw=raw[12_000:],
-                         sup_pu=SUP)
+                         **SUPERVISION)
     params = qdq_to_params(arts["policy_R5.int8.onnx"])
     w = net.net[0].weight.detach().numpy()
     s_w = weight_scales(w)
@@ -807,7 +819,7 @@ def test_qat_float_onnx_is_the_float_shadow(qat_policy):
     assert manifest["qat"] == {"R5": True}
     assert json.loads(build_export_manifest({"R5": export_policy(
         "R5", make_net(0), (np.zeros(26), np.ones(26), CLIP), synth_obs(500), K_CH, 16, 1, "t",
-        sup_pu=SUP)}))["qat"] == {"R5": False}
+        **SUPERVISION)}))["qat"] == {"R5": False}
 
 
 def test_qat_export_refuses_other_hidden_scales(qat_policy, monkeypatch):
@@ -819,7 +831,7 @@ def test_qat_export_refuses_other_hidden_scales(qat_policy, monkeypatch):
     monkeypatch.setattr(pipeline, "quantize_int8", lambda f, xn, in_scale=None, act_scales=None: real(f, xn, in_scale))
     with pytest.raises(ExportError, match="not the trained") as ei:
         export_policy("R5", qat_policy["net"], qat_policy["norm"], qat_policy["raw"][:3000], K_CH, 16, 1, "t",
-                      sup_pu=SUP)
+                      **SUPERVISION)
     assert "\n" not in str(ei.value)
     f = export_float_onnx(qat_policy["net"])
     xn = qat_policy["xn"][:2000]

@@ -22,9 +22,9 @@ FW = os.path.join(ROOT, "firmware")
 
 
 def random_tables(rng: np.random.Generator, *, spc: int = 16, tick: int = 1, ties: bool = False,
-                  relu: bool = True, sup_pu: float = 0.0) -> rfw.Tables:
+                  relu: bool = True, sup_pu: float = 0.0, reset_interlock: float = 0.0) -> rfw.Tables:
     """A random but realistic table set (hidden outputs spread over the int8 range, Q-values over
-    about +-40); supervision level ``sup_pu`` (0: off)."""
+    about +-40); supervision level ``sup_pu`` (0: off) and its ``reset_interlock`` ratio (0: off)."""
     k_ch = rng.uniform(0.3, 1.5, rfw.N_CH) * 2.0 / (spc * 16384 * 20000)  # ~1 pu at 20000 codes peak
     k_ch[rng.random(rfw.N_CH) < 0.2] = 0.0  # some absent channels
     f = {
@@ -32,6 +32,7 @@ def random_tables(rng: np.random.Generator, *, spc: int = 16, tick: int = 1, tie
         "tick": tick,
         "k_ch": k_ch,
         "sup_pu": np.float32(sup_pu),
+        "reset_interlock": np.float32(reset_interlock),
         "obs_mean": rng.normal(0.5, 0.3, rfw.N_OBS).astype(np.float32),
         "obs_inv_std": rng.uniform(0.5, 4.0, rfw.N_OBS).astype(np.float32),
         "obs_clip": np.float32(2.5),  # random_obs reaches |xn| > 2.5 on ~10% of the features
@@ -219,7 +220,7 @@ def test_objects_no_heap_no_printf_no_mutable_globals(static_lib):
 def test_field_list_matches_header():
     names = [name for name, _ in rfw.ffi.typeof("rfw_tables_t").fields]
     assert names == [f[0] for f in rfw.FIELDS]
-    assert rfw.version() == 0x030000
+    assert rfw.version() == 0x040000
 
 
 def test_coefficient_table_is_current():
@@ -245,7 +246,8 @@ def test_checksum_matches_zlib():
         (dict(version=1), "RFW_E_VERSION"),  # the layout before obs_clip
         (dict(version=2), "RFW_E_VERSION"),  # the layout with int8 Q-values (zp3, out_scale)
         (dict(version=3), "RFW_E_VERSION"),  # the layout before sup_pu
-        (dict(version=5), "RFW_E_VERSION"),
+        (dict(version=4), "RFW_E_VERSION"),  # the layout before reset_interlock
+        (dict(version=6), "RFW_E_VERSION"),
         (dict(n_obs=25), "RFW_E_SHAPE"),
         (dict(h1=127), "RFW_E_SHAPE"),
         (dict(samples_per_cycle=17), "RFW_E_SHAPE"),
@@ -264,6 +266,9 @@ def test_checksum_matches_zlib():
         (dict(sup_pu=np.float32(-0.5)), "RFW_E_PARAM"),
         (dict(sup_pu=np.float32(np.nan)), "RFW_E_PARAM"),
         (dict(sup_pu=np.float32(np.inf)), "RFW_E_PARAM"),
+        (dict(reset_interlock=np.float32(1.5)), "RFW_E_PARAM"),
+        (dict(reset_interlock=np.float32(-0.5)), "RFW_E_PARAM"),
+        (dict(reset_interlock=np.float32(np.nan)), "RFW_E_PARAM"),
     ],
 )
 def test_init_refuses_bad_tables(change, status):
@@ -345,6 +350,7 @@ def probe_tables(mean, inv_std, clip, in_scale, feats) -> rfw.Tables:
         w1[j, i] = w2[j, j] = w3[j, j] = 1
     return rfw.Tables.from_arrays({
         "samples_per_cycle": 16, "tick": 1, "k_ch": z(rfw.N_CH), "sup_pu": np.float32(0),
+        "reset_interlock": np.float32(0),
         "obs_mean": mean, "obs_inv_std": inv_std, "obs_clip": np.float32(clip),
         "in_scale": np.float32(in_scale), "in_zp": 0,
         "w1": w1, "b1": z(rfw.H1, int), "m1": np.ones(rfw.H1, np.float32), "zp1": 0,
@@ -482,7 +488,7 @@ def test_float_output_and_first_maximum():
     tied = T.replace(b3=b3c, m3=np.full(rfw.N_ACT, 0.5, np.float32))
     q, a = rfw.policy(tied, obs)
     assert np.all(a == 7) and np.all(q[:, 7] == q[:, 8]) and np.all(q[:, 7] == np.float32(4.5))
-    assert run_composed(tied, rfw.Firmware(tied), waveform_codes(rng, 16, 8), open_at=8) == ([7] * 8, 0)
+    assert run_composed(tied, rfw.Firmware(tied), waveform_codes(rng, 16, 8), open_at=8) == ([7] * 8, 0, 0)
 
 
 @pytest.mark.parametrize("tick", [1, 2, 5])
@@ -531,15 +537,15 @@ def waveform_codes(rng, spc: int, t_len: int, step_at: int = 100) -> np.ndarray:
     return np.clip(noisy, -32768, 32767).astype(np.int16)
 
 
-def run_composed(T: rfw.Tables, fw: rfw.Firmware, codes: np.ndarray, open_at: int) -> tuple[list[int], int]:
+def run_composed(T: rfw.Tables, fw: rfw.Firmware, codes: np.ndarray, open_at: int) -> tuple[list[int], int, int]:
     """Run fw over codes and check every step against numpy front end + observation (section 3) +
-    numpy policy + supervision (section 4a, written out) + doc counter machine. Returns the actions
-    and the number of supervised steps."""
+    numpy policy + supervision and reset interlock (section 4a, written out) + doc counter machine.
+    Returns the actions and the numbers of supervised and of interlocked steps."""
     spc, tick = int(T["samples_per_cycle"]), int(T["tick"])
     fw.prefill(codes[:spc])
     fe, cm = RefFrontEnd(T["k_ch"], spc), RefCounter(tick)
     hist = [fe.prefill(codes[:spc], 0)] * 4
-    actions, trips, held = [], 0, 0
+    actions, trips, held, sealed = [], 0, 0, 0
     for n in range(len(codes) - spc):
         breaker = n < open_at
         pu = fe.step(n, codes[spc + n])
@@ -548,28 +554,34 @@ def run_composed(T: rfw.Tables, fw: rfw.Firmware, codes: np.ndarray, open_at: in
         obs = np.concatenate(hist + [np.float32([1.0 if breaker else 0.0, remaining])])
         q_ref, a_ref = ref_policy(T, obs[None])
         supervised = bool(max(pu[0], pu[1], pu[2]) < T["sup_pu"])
-        a_exec = 10 if supervised else int(a_ref[0])
+        i_now, i_old = max(pu[0], pu[1], pu[2]), max(hist[0][0], hist[0][1], hist[0][2])   # float32
+        interlocked = bool(not supervised and T["reset_interlock"] > 0 and T["sup_pu"] > 0 and a_ref[0] == 10
+                           and not i_now < T["reset_interlock"] * i_old)
+        a_exec = 10 if supervised else 0 if interlocked else int(a_ref[0])
         trip_ref = cm.step(a_exec)
         action, counter, trip = fw.step(codes[spc + n], breaker)
         np.testing.assert_array_equal(fw.last.obs, obs.astype(np.float32))
         assert fw.last.q.dtype == np.float32
         np.testing.assert_array_equal(fw.last.q.view(np.uint32), q_ref[0].view(np.uint32))
         assert (action, counter, trip, fw.last.tripped) == (a_exec, cm.counter, trip_ref, cm.tripped)
-        assert fw.last.supervised == supervised
+        assert (fw.last.supervised, fw.last.interlocked) == (supervised, interlocked)
         actions.append(action)
         trips += trip
         held += supervised
+        sealed += interlocked
     assert trips <= 1
-    return actions, held
+    return actions, held, sealed
 
 
 def test_step_equals_composed_reference():
-    """rfw_step == numpy front end + observation + numpy policy + supervision + doc counter machine,
-    random tables, the supervision off and at a level the waveforms cross."""
+    """rfw_step == numpy front end + observation + numpy policy + supervision + reset interlock + doc
+    counter machine, random tables, the supervision off and at a level the waveforms cross, each with
+    the interlock off and on (``test_step_interlock_path`` drives the interlock itself)."""
     rng = np.random.default_rng(30)
     seen, held, steps = set(), 0, 0
-    for tick, spc, sup_pu in ((1, 16, 0.0), (3, 12, 0.0), (1, 16, 2.5), (3, 12, 2.5)):
-        T = random_tables(rng, spc=spc, tick=tick, sup_pu=sup_pu)
+    for tick, spc, sup_pu, interlock in ((1, 16, 0.0, 0.0), (3, 12, 0.0, 0.9), (1, 16, 2.5, 0.0),
+                                         (3, 12, 2.5, 0.0), (1, 16, 2.5, 0.9), (3, 12, 2.5, 0.9)):
+        T = random_tables(rng, spc=spc, tick=tick, sup_pu=sup_pu, reset_interlock=interlock)
         # centre the output layer so that several actions compete
         acc = _ref_acc(T, random_obs(rng, T, 2000), "3")
         bonus = np.zeros(rfw.N_ACT)
@@ -578,7 +590,7 @@ def test_step_equals_composed_reference():
         T = T.replace(b3=np.rint(b3).astype(np.int64))
         fw = rfw.Firmware(T)
         for _episode in range(3):
-            actions, h = run_composed(T, fw, waveform_codes(rng, spc, 400), open_at=300)
+            actions, h, _ = run_composed(T, fw, waveform_codes(rng, spc, 400), open_at=300)
             seen.update(actions)
             held, steps = held + h, steps + len(actions)
     assert len(seen) >= 3 and 0 < held < steps / 2
@@ -605,12 +617,50 @@ def test_step_trip_path(tick, sup_pu):
     )
     fw = rfw.Firmware(T)
     for _episode in range(2):  # prefill starts a new episode (counter machine reset)
-        actions, held = run_composed(T, fw, waveform_codes(rng, 16, 20), open_at=20)
+        actions, held, _ = run_composed(T, fw, waveform_codes(rng, 16, 20), open_at=20)
         if sup_pu:
             assert actions == [10] * 20 and held == 20 and not fw.tripped
             continue
         assert actions[:2] == [1, 0] and fw.tripped
         assert actions[1 + tick:] == [1] * (len(actions) - 1 - tick)  # latched: counter stays 0
+
+
+def arm_reset_tables(rng: np.random.Generator, **kw) -> rfw.Tables:
+    """``random_tables(rng, **kw)`` with a hand-built network: 'set 3' while the counter is 0, reset
+    once armed."""
+    T = random_tables(rng, **kw)
+    z = np.zeros
+    w1, w2, w3 = z((rfw.H1, rfw.N_OBS), int), z((rfw.H2, rfw.H1), int), z((rfw.N_ACT, rfw.H2), int)
+    w1[0, 25] = w2[0, 0] = w3[10, 0] = 1  # q[10] = 16 * counter
+    b3 = np.full(rfw.N_ACT, -100)
+    b3[3], b3[10] = 2, 0  # counter 0 -> action 3 (set 3), counter 0.25..3 -> action 10 (reset)
+    return T.replace(
+        obs_mean=z(26, np.float32), obs_inv_std=np.ones(26, np.float32), obs_clip=np.float32(24),
+        in_scale=np.float32(1 / 16), in_zp=0,
+        w1=w1, b1=z(rfw.H1, int), m1=np.ones(rfw.H1, np.float32), zp1=-128,
+        w2=w2, b2=z(rfw.H2, int), m2=np.ones(rfw.H2, np.float32), zp2=-128,
+        w3=w3, b3=b3, m3=np.ones(rfw.N_ACT, np.float32),
+    )
+
+
+@pytest.mark.parametrize("tick", [1, 4])
+@pytest.mark.parametrize("sup_pu,interlock", [(1e-6, 0.9), (1e-6, 0.0), (1e6, 0.9), (0.0, 0.9)])
+def test_step_interlock_path(tick, sup_pu, interlock):
+    """``arm_reset_tables``: with the reset interlock, every current above the level and none falling
+    (the waveform is steady before its step), each reset is a countdown: the relay trips 3 counter
+    units after arming. Without it, or with no level (sup_pu 0), it arms and resets for ever; under a
+    level above every current the supervision resets it at every step."""
+    rng = np.random.default_rng(41)
+    T = arm_reset_tables(rng, tick=tick, sup_pu=sup_pu, reset_interlock=interlock)
+    fw = rfw.Firmware(T)
+    steps = 3 * tick + 6
+    actions, held, sealed = run_composed(T, fw, waveform_codes(rng, 16, steps), open_at=steps)
+    if sup_pu == 1e6:
+        assert actions == [10] * steps and held == steps and sealed == 0 and not fw.tripped
+    elif interlock and sup_pu > 0:
+        assert actions[:1 + 3 * tick] == [3] + [0] * 3 * tick and sealed == 3 * tick and fw.tripped
+    else:
+        assert actions == ([3, 10] * steps)[:steps] and held == sealed == 0 and not fw.tripped
 
 
 # ------------------------------------------------------------------ parity with trainer/relay.py
@@ -660,33 +710,42 @@ def test_counter_machine_equals_trainer(tick):
     assert n_trips >= b // 2
 
 
-def test_step_equals_trainer_pipeline():
+@pytest.mark.parametrize("net,interlock", [("random", 0.0), ("random", 0.9), ("arm_reset", 0.9)])
+def test_step_equals_trainer_pipeline(net, interlock):
     """Firmware.step == trainer FrontEnd + History + build_observation + C policy + trainer supervise
-    + trainer counter."""
+    (with and without the reset interlock) + trainer counter; random tables, and ``arm_reset_tables``
+    (whose resets the interlock refuses)."""
     relay = pytest.importorskip("trainer.relay")
     rng = np.random.default_rng(300)
     spc, tick = 16, 2
-    T = random_tables(rng, spc=spc, tick=tick, sup_pu=1.0)
-    acc = _ref_acc(T, random_obs(rng, T, 2000), "3")
-    b3 = T["b3"] - acc.mean(axis=0) + np.where(np.arange(11) < 3, 0.8, 0.0) * acc.std(axis=0)
-    T = T.replace(b3=np.rint(b3).astype(np.int64))
+    if net == "random":
+        T = random_tables(rng, spc=spc, tick=tick, sup_pu=1.0, reset_interlock=interlock)
+        acc = _ref_acc(T, random_obs(rng, T, 2000), "3")
+        b3 = T["b3"] - acc.mean(axis=0) + np.where(np.arange(11) < 3, 0.8, 0.0) * acc.std(axis=0)
+        T = T.replace(b3=np.rint(b3).astype(np.int64))
+    else:
+        T = arm_reset_tables(rng, spc=spc, tick=tick, sup_pu=1.0, reset_interlock=interlock)
     codes = waveform_codes(rng, spc, 300)
     fw = rfw.Firmware(T)
     fw.prefill(codes[:spc], 0)
     front, hist, cm = relay.FrontEnd(T["k_ch"], spc), relay.History(1), relay.CounterMachine(1, tick)
     hist.prefill(front.prefill(codes[None, :spc], 0))
-    held = 0
+    held = sealed = fw_sealed = 0
     for n in range(300):
         closed = np.array([n < 250])
         mag = front.step(n, codes[None, spc + n])
         hist.push(mag)
         obs = relay.build_observation(hist, closed, cm.remaining())
         q, a = rfw.policy(T, obs)
-        a = relay.supervise(a, mag, T["sup_pu"])
+        chosen = a
+        a = relay.supervise(a, mag, T["sup_pu"], reset_interlock=T["reset_interlock"], mag_old_pu=hist.values[:, 0])
+        sealed += int(chosen[0] == 10 and a[0] == 0)
         trip = cm.step(a)
         action, counter, fw_trip = fw.step(codes[spc + n], bool(closed[0]))
         np.testing.assert_array_equal(fw.last.obs, obs[0])
         np.testing.assert_array_equal(fw.last.q.view(np.uint32), q[0].view(np.uint32))
         assert (action, counter, fw_trip) == (int(a[0]), int(cm.counter[0]), bool(trip[0]))
         held += fw.last.supervised
-    assert 0 < held < 300
+        fw_sealed += fw.last.interlocked
+    assert fw_sealed == sealed and (sealed > 0) == (net == "arm_reset")
+    assert 0 < held < 300 if net == "random" else fw.tripped   # the random waveforms cross the level

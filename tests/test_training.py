@@ -85,7 +85,7 @@ def test_export_parity_on_recorded_observations(quick_plant, preset_r5):
     cal = quick_plant.relay_calibration("R5")
     arts = export_policy("R5", agent.q, agent.normalizer, calib, np.array(cal["k_ch"]),
                          quick_plant.samples_per_cycle, quick_plant.agent.tick, "test", parity_obs_raw=par,
-                         sup_pu=cal["sup_pu"])
+                         sup_pu=cal["sup_pu"], reset_interlock=quick_plant.agent.reset_interlock)
     summary = json.loads(arts["summary_R5.json"])
     # the plant's supervision level travels into the C tables (float32, inside the checksum)
     assert cal["sup_pu"] > 0 and summary["sup_pu"] == cal["sup_pu"]
@@ -98,6 +98,9 @@ def test_export_parity_on_recorded_observations(quick_plant, preset_r5):
     check_supervision(quick_plant, {"R5": FirmwarePolicy(tables)})
     with pytest.raises(UserError, match="R5's tables hold the supervision level 0 pu"):
         check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(sup_pu=np.float32(0)))})
+    assert quick_plant.agent.reset_interlock > 0 and summary["reset_interlock"] == np.float32(0.9)
+    with pytest.raises(UserError, match="R5's tables hold the reset interlock 0, the config's is 0.9"):
+        check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(reset_interlock=np.float32(0)))})
 
 
 def test_model_selection_keeps_the_best_validated_network(quick_plant):
@@ -106,6 +109,7 @@ def test_model_selection_keeps_the_best_validated_network(quick_plant):
     from nestrelay.config import load_config
     from trainer.graded import graded_policies
     from trainer.nested import Untrained, training_scenarios, validation_failure
+    from trainer.plant import without_supervision
 
     cfg = load_config()
     ncfg = NestedConfig.from_dict({**cfg.section("nested"), "episodes_per_relay": 96, "select_every": 32,
@@ -124,5 +128,8 @@ def test_model_selection_keeps_the_best_validated_network(quick_plant):
     assert ncfg.untrained is Untrained.GRADED   # as the preset trains: the other relays act graded
     graded = graded_policies(quick_plant, **ncfg.guide_settings(labels=False))
     stand_ins = {i: graded[n] for i, n in enumerate(names) if n != "R5"}
-    again = validation_failure(quick_plant, result.agents, val, np.random.default_rng(val_seed), stand_ins)
+    # on the learners' plant: the preset trains and validates without the supervision (supervised_training)
+    assert not ncfg.supervised_training
+    again = validation_failure(without_supervision(quick_plant), result.agents, val, np.random.default_rng(val_seed),
+                               stand_ins)
     assert again == result.validation["R5"]

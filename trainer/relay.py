@@ -18,7 +18,9 @@ document and parity-tested bit for bit against these functions). Summary:
 - **Counter machine** (section 4): actions 0 countdown, 1..9 set, 10 reset; a trip is issued when an
   active counter counts down to 0; the trip latches and later actions are ignored.
 - **Overcurrent supervision** (section 4a, beyond the paper): while the largest phase-current magnitude
-  ``pu(n)`` is below the relay's ``sup_pu`` (float32 compare; 0: off) the action becomes reset; see
+  ``pu(n)`` is below the relay's ``sup_pu`` (float32 compare; 0: off) the action becomes reset; with
+  the reset interlock (``reset_interlock`` > 0), at or above it a reset becomes countdown (0) unless
+  that current has fallen below ``reset_interlock`` times its value ``m - 1`` samples back; see
   ``supervise``.
 - **Breaker** (section 5): a trip at step ``n`` to a closed, non-stuck breaker opens it at step
   ``n + op_steps`` (the plant sees it open from sample ``n + op_steps + 1``; so does the observation).
@@ -30,7 +32,7 @@ Calling order per step ``n`` (one relay; the caller stacks relays)::
     mag = front.step(n, codes_n)              # (B, 6) float32
     hist.push(mag)
     obs = build_observation(hist, brk.closed, cm.remaining())
-    trip = cm.step(supervise(actions, mag, sup_pu))   # actions chosen from obs
+    trip = cm.step(supervise(actions, mag, sup_pu, reset_interlock=rel, mag_old_pu=hist.values[:, 0]))
     brk.command(trip, n, stuck)               # call every step, with trip all False if none
     opened = brk.opens_now(n)                 # plant: these breakers are open from sample n+1 on
     r = reward(cfg, zone, fault_present, primary_failed, trip)
@@ -304,13 +306,24 @@ class CounterMachine:
         return trip
 
 
-def supervise(actions, mag_pu, sup_pu, reset_action: int = N_ACTIONS - 1) -> np.ndarray:
+def supervise(actions, mag_pu, sup_pu, reset_action: int = N_ACTIONS - 1, reset_interlock: float = 0.0,
+              mag_old_pu=None) -> np.ndarray:
     """Section 4a: ``actions`` (...) int with ``reset_action`` (10; ``CounterMachine.reset_action``)
     wherever the largest phase-current magnitude of ``mag_pu`` (..., 6) float32 (the step's ``pu(n)``)
-    is below ``sup_pu`` (broadcast against ``actions``, float32; 0: off, as magnitudes are >= 0). A new
-    array; ``actions`` is not changed."""
+    is below ``sup_pu`` (broadcast against ``actions``, float32; 0: off, as magnitudes are >= 0).
+    With ``reset_interlock`` > 0 (the ratio, float32; 0: off), ``reset_action`` becomes 0 (countdown)
+    wherever ``sup_pu > 0``, that current is at or above it and not below ``reset_interlock`` times the
+    largest phase-current magnitude of ``mag_old_pu`` (..., 6) float32 (the history's oldest step,
+    ``pu(n - m + 1)``). A new array; ``actions`` is not changed."""
     i_max = np.asarray(mag_pu, dtype=np.float32)[..., :3].max(axis=-1)
-    return np.where(i_max < np.asarray(sup_pu, dtype=np.float32), reset_action, np.asarray(actions))
+    sup = np.asarray(sup_pu, dtype=np.float32)
+    a = np.asarray(actions)
+    rel = np.float32(reset_interlock)
+    if rel > 0:
+        i_old = np.asarray(mag_old_pu, dtype=np.float32)[..., :3].max(axis=-1)
+        falling = i_max < rel * i_old                     # float32 product, then the compare
+        a = np.where((sup > 0) & (i_max >= sup) & ~falling & (a == reset_action), 0, a)
+    return np.where(i_max < sup, reset_action, a)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -460,7 +473,9 @@ class AgentConfig:
     ``primary_deadline_cycles``, the time after inception by which a primary relay that has not
     tripped counts as failed (its backup is then due); and ``supervision_mult`` (beyond the paper; 0:
     off), the overcurrent supervision's level in multiples of the relay's normal-operation peak current
-    (section 4a; ``Calibration.sup_pu``)."""
+    (section 4a; ``Calibration.sup_pu``), and ``reset_interlock`` (beyond the paper; 0: off; needs the
+    supervision), the ratio below which the largest phase current must have fallen over the
+    observation's history for a reset above that level to be honoured (a clearing seen)."""
 
     history: int = 4
     counter_max: int = 9
@@ -475,6 +490,7 @@ class AgentConfig:
     current_zero_input: bool = False
     primary_deadline_cycles: float = 2.0
     supervision_mult: float = 0.0
+    reset_interlock: float = 0.0
 
     def __post_init__(self):
         for key in ("history", "counter_max", "tick"):
@@ -501,6 +517,11 @@ class AgentConfig:
         v = self.supervision_mult
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
             raise ValueError(f"[agent] supervision_mult must be a finite number >= 0 (0: off), got {v!r}")
+        v = self.reset_interlock
+        if isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v <= 1:
+            raise ValueError(f"[agent] reset_interlock must be a number in 0..1 (0: off), got {v!r}")
+        if v and not self.supervision_mult > 0:
+            raise ValueError("[agent] reset_interlock > 0 needs the supervision (supervision_mult > 0)")
         if self.current_zero_input and not self.current_from_zero:
             raise ValueError("[agent] current_zero_input = true needs current_from_zero = true")
 

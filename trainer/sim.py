@@ -178,7 +178,9 @@ class FeederSim:
         if actions is None:
             actions = np.zeros((B, R), dtype=np.int64)
         else:
-            actions = supervise(actions, self.mag, self.sup_pu[None, :], self.counter.reset_action)
+            old = self.hist.values[:, 0].reshape(B, R, 6)      # pu(n - m + 1), the reset interlock's
+            actions = supervise(actions, self.mag, self.sup_pu[None, :], self.counter.reset_action,
+                                self.plant.agent.reset_interlock, old)
         trip = self.counter.step(actions.reshape(B * R)).reshape(B, R)
         if trips is not None:
             direct = np.asarray(trips, bool) & live

@@ -22,7 +22,8 @@
 extern "C" {
 #endif
 
-#define RFW_VERSION_MAJOR 3 /* 2: float Q-values (tables version 3); 3: overcurrent supervision (tables 4) */
+#define RFW_VERSION_MAJOR 4 /* 2: float Q-values (tables version 3); 3: overcurrent supervision (tables 4);
+                               4: reset interlock (tables 5) */
 #define RFW_VERSION_MINOR 0
 #define RFW_VERSION_PATCH 0
 /* (major << 16) | (minor << 8) | patch */
@@ -77,8 +78,10 @@ typedef struct {
 
 typedef struct {
     int32_t action;           /* the action the counter machine got: argmax of q (first max wins),
-                                 0..10, or reset (10) where supervised */
+                                 0..10, or reset (10) where supervised, or countdown (0) where
+                                 interlocked */
     int32_t supervised;       /* 1 if the supervision held the relay (largest phase current < sup_pu) */
+    int32_t interlocked;      /* 1 if the reset interlock made the policy's reset a countdown */
     int32_t counter;          /* counter after this step's update (shown in the next observation) */
     int32_t trip;             /* 1 if the trip command is issued at this step */
     int32_t tripped;          /* latched trip state after this step */
@@ -100,6 +103,7 @@ uint32_t rfw_checksum(const rfw_tables_t *t);
 
 /* Validate t (version, shapes, samples_per_cycle supported and <= RFW_MAX_SPC, checksum, tick >= 1,
  * zero points in int8, finite positive in_scale and obs_clip, finite k_ch >= 0 and sup_pu >= 0,
+ * reset_interlock in 0..1,
  * finite normalisation, multipliers and output scales m3) and reset *st. On failure *st is left
  * with magic 0. */
 rfw_status_t rfw_init(rfw_state_t *st, const rfw_tables_t *t);
@@ -112,7 +116,10 @@ rfw_status_t rfw_prefill(rfw_state_t *st, const rfw_tables_t *t, const int16_t c
                          uint32_t n_samples, int64_t n0);
 
 /* One sample: front end, observation, policy, overcurrent supervision (docs/relay_agent.md section
- * 4a: the action is reset while every phase-current magnitude is below t->sup_pu), counter machine.
+ * 4a: the action is reset while every phase-current magnitude is below t->sup_pu; with
+ * t->reset_interlock > 0 and t->sup_pu > 0, a reset is a countdown while the largest is at or above
+ * it and not below t->reset_interlock times its largest RFW_HISTORY - 1 samples back), counter
+ * machine.
  * out may not be NULL. */
 rfw_status_t rfw_step(rfw_state_t *st, const rfw_tables_t *t, const int16_t codes[RFW_N_CH],
                       int breaker_closed, rfw_output_t *out);

@@ -13,9 +13,8 @@ static rfw_status_t rfw_state_check(const rfw_state_t *st, const rfw_tables_t *t
     return RFW_OK;
 }
 
-/* Section 4a: 1 while the largest phase-current magnitude is below the supervision level (float32
- * compares; sup_pu 0: never, magnitudes are >= 0). */
-static int rfw_supervised(const rfw_tables_t *t, const float pu[RFW_N_CH])
+/* The largest phase-current magnitude of pu (an absent phase is 0). */
+static float rfw_i_max(const float pu[RFW_N_CH])
 {
     float i_max = pu[0];
     if (pu[1] > i_max) {
@@ -24,7 +23,29 @@ static int rfw_supervised(const rfw_tables_t *t, const float pu[RFW_N_CH])
     if (pu[2] > i_max) {
         i_max = pu[2];
     }
-    return i_max < t->sup_pu;
+    return i_max;
+}
+
+/* Section 4a: 1 while the largest phase-current magnitude is below the supervision level (float32
+ * compares; sup_pu 0: never, magnitudes are >= 0). */
+static int rfw_supervised(const rfw_tables_t *t, const float pu[RFW_N_CH])
+{
+    return rfw_i_max(pu) < t->sup_pu;
+}
+
+/* Section 4a, the reset interlock: 1 if the policy's reset is refused (it becomes a countdown): the
+ * interlock on (reset_interlock > 0) and the supervision too, the largest phase-current magnitude at
+ * or above sup_pu and not below reset_interlock times the largest of pu_old (float32 product, then
+ * the compare). */
+static int rfw_interlocked(const rfw_tables_t *t, const float pu[RFW_N_CH], const float pu_old[RFW_N_CH],
+                           int32_t action)
+{
+    float i_max;
+    if (action != RFW_ACT_RESET || !(t->reset_interlock > 0.0f) || !(t->sup_pu > 0.0f)) {
+        return 0;
+    }
+    i_max = rfw_i_max(pu);
+    return i_max >= t->sup_pu && !(i_max < t->reset_interlock * rfw_i_max(pu_old));
 }
 
 rfw_status_t rfw_prefill(rfw_state_t *st, const rfw_tables_t *t, const int16_t codes[][RFW_N_CH],
@@ -88,8 +109,12 @@ rfw_status_t rfw_step(rfw_state_t *st, const rfw_tables_t *t, const int16_t code
 
     rfw_policy_core(t, out->obs, out->q, &action);
     out->supervised = rfw_supervised(t, pu);
+    out->interlocked = rfw_interlocked(t, pu, st->hist[0], action);
     if (out->supervised) {
         action = RFW_ACT_RESET;
+    }
+    if (out->interlocked) {
+        action = RFW_ACT_COUNTDOWN;
     }
     s = rfw_counter_step(&st->cm, t->tick, (int)action, &trip);
     if (s != RFW_OK) {
