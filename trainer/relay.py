@@ -32,7 +32,8 @@ Calling order per step ``n`` (one relay; the caller stacks relays)::
     mag = front.step(n, codes_n)              # (B, 6) float32
     hist.push(mag)
     obs = build_observation(hist, brk.closed, cm.remaining())
-    trip = cm.step(supervise(actions, mag, sup_pu, reset_interlock=rel, mag_old_pu=hist.values[:, 0]))
+    a = supervise(actions, mag, sup_pu, reset_interlock=ratio, mag_old_pu=hist.values[:, 0])  # actions from obs
+    trip = cm.step(a)                         # ratio: [agent] reset_interlock
     brk.command(trip, n, stuck)               # call every step, with trip all False if none
     opened = brk.opens_now(n)                 # plant: these breakers are open from sample n+1 on
     r = reward(cfg, zone, fault_present, primary_failed, trip)
