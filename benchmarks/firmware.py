@@ -416,13 +416,14 @@ def run(quick: bool = False, config=None, seed=None) -> dict:
         fs = np.where(cal["present"], cal["full_scale"] / nom, 0.0)
         k_ch, i_max_pu = cal["k_ch"], cal["i_max_a"] / cal["i_nom_a"]
         sup_pu = cal.get("sup_pu", 0.0)   # policies saved before the supervision (section 4a): off
+        il_pu = cal.get("il_pu", 0.0)     # and before the reset interlock
         source = f"trained ({DEMO_POLICY.relative_to(ROOT)}.pt)"
     spc = int(samp.get("samples_per_cycle", 16))
     steps = int(samp.get("episode_cycles", 12)) * spc
     if trained is None:
         fs = full_scales_pu(I_MAX_PU, float(wave.get("adc_headroom", 1.25)), float(wave.get("v_fs_pu", 1.5)))
         k_ch, i_max_pu = k_channel(fs, np.ones(6), spc), I_MAX_PU
-        sup_pu = 0.0   # no plant, no normal-operation peak: the supervision off
+        sup_pu = il_pu = 0.0   # no plant, no normal-operation peak: the supervision and interlock off
         source = f"random init (seed {seed})"
     episodes = 4 if quick else 12
     lo, hi = scen.get("fault_step_range", (16, 96))
@@ -438,14 +439,15 @@ def run(quick: bool = False, config=None, seed=None) -> dict:
     logging.disable(logging.WARNING)  # onnxruntime's quantizer suggests pre-processing on the root logger
     try:
         arts = export_policy(RELAY, net, normalizer, raw, k_ch, spc, agent.tick, f"benchmarks/firmware.py, {source}",
-                             sup_pu=sup_pu, reset_interlock=agent.reset_interlock)
+                             sup_pu=sup_pu, il_pu=il_pu,
+                             il_rel=agent.reset_interlock_rel)
     finally:
         logging.disable(previous)
     export_s = time.perf_counter() - t0
     qdq = arts[f"policy_{RELAY}.int8.onnx"]
     mean, inv_std, clip, _step = normalizer_params(normalizer)
     fields = tables_fields(qdq_to_params(qdq), mean, inv_std, k_ch, spc, agent.tick, obs_clip=clip, sup_pu=sup_pu,
-                           reset_interlock=agent.reset_interlock)
+                           il_pu=il_pu, il_rel=agent.reset_interlock_rel)
     tables = rfw.Tables.from_arrays({k: v for k, v in fields.items() if k != "checksum"})
     if int(tables["checksum"]) != int(fields["checksum"]):
         raise RuntimeError("table checksum differs between export and firmware binding")

@@ -75,12 +75,13 @@ def tables_fields(
     *,
     obs_clip,
     sup_pu: float,
-    reset_interlock: float,
+    il_pu: float,
+    il_rel: float,
 ) -> OrderedDict[str, np.ndarray]:
     """Every rfw_tables_t field in struct order (numpy arrays of the C types), checksum last.
     ``obs_clip``: the normalizer's clip (``table_clip``: inf is stored as FLT_MAX); ``sup_pu``: the
     relay's overcurrent supervision level (docs/relay_agent.md section 4a; 0: off), stored as float32;
-    ``reset_interlock``: the supervision's reset interlock ratio (section 4a; 0: off), stored as float32."""
+    ``il_pu``, ``il_rel``: the reset interlock's level (0: off) and ratio (section 4a), stored as float32."""
     if params.shapes != (N_OBS, H1, H2, N_ACT):
         raise ExportError(
             f"network shapes {params.shapes} do not match the firmware's {(N_OBS, H1, H2, N_ACT)}"
@@ -93,8 +94,10 @@ def tables_fields(
         raise ExportError(f"k_ch must be {N_CH} non-negative float64 values")
     if not (np.isfinite(np.float32(sup_pu)) and np.float32(sup_pu) >= 0):
         raise ExportError(f"sup_pu {sup_pu} must be a finite number >= 0 (0: off)")
-    if isinstance(reset_interlock, bool | np.bool_) or not 0 <= np.float32(reset_interlock) <= 1:
-        raise ExportError(f"reset_interlock {reset_interlock!r} must be a number in 0..1 (0: off)")
+    if not (np.isfinite(np.float32(il_pu)) and np.float32(il_pu) >= 0):
+        raise ExportError(f"il_pu {il_pu} must be a finite number >= 0 (0: off)")
+    if isinstance(il_rel, bool | np.bool_) or not 0 < np.float32(il_rel) <= 1:
+        raise ExportError(f"il_rel {il_rel!r} must be a number in (0, 1]")
     l1, l2, l3 = params.layers
     if l1.float_output or l2.float_output or not l3.float_output:
         raise ExportError("the hidden layers must have int8 outputs and the last layer float output")
@@ -110,7 +113,8 @@ def tables_fields(
         "tick": int(tick),
         "k_ch": np.asarray(k_ch, np.float64),
         "sup_pu": np.float32(sup_pu),
-        "reset_interlock": np.float32(reset_interlock),
+        "il_pu": np.float32(il_pu),
+        "il_rel": np.float32(il_rel),
         "obs_mean": np.asarray(normalizer_mean, np.float32).reshape(-1),
         "obs_inv_std": np.asarray(normalizer_inv_std, np.float32).reshape(-1),
         "obs_clip": table_clip(obs_clip),
@@ -184,14 +188,15 @@ def generate_tables_c(
     *,
     obs_clip,
     sup_pu: float,
-    reset_interlock: float,
+    il_pu: float,
+    il_rel: float,
 ) -> tuple[str, str]:
     """(header text of rfw_tables_<relay>.h, source text of rfw_tables_<relay>.c)."""
     if not _C_RELAY.match(relay):
         raise ExportError(f"relay name {relay!r} is not a C identifier")
     fields = tables_fields(
         params, normalizer_mean, normalizer_inv_std, k_ch, samples_per_cycle, tick, obs_clip=obs_clip,
-        sup_pu=sup_pu, reset_interlock=reset_interlock,
+        sup_pu=sup_pu, il_pu=il_pu, il_rel=il_rel,
     )
     prov = _provenance_line(relay, provenance)
     guard = f"RFW_TABLES_{relay.upper()}_H"

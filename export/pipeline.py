@@ -165,10 +165,12 @@ def export_policy(
     parity_obs_raw: np.ndarray | None = None,
     *,
     sup_pu: float,
-    reset_interlock: float,
+    il_pu: float,
+    il_rel: float,
 ) -> dict[str, bytes]:
     """All of one relay's artifacts as bytes; ``sup_pu`` the relay's overcurrent supervision level
-    (docs/relay_agent.md section 4a; 0: off), ``reset_interlock`` its reset interlock ratio (0: off).
+    (docs/relay_agent.md section 4a; 0: off), ``il_pu`` and ``il_rel`` its reset interlock's level (0: off)
+    and ratio.
     Parity is measured on `parity_obs_raw` (default: the calibration observations). The summary JSON
     carries parity, calibration summary, normalization and quantization figures, for the report and
     the manifest."""
@@ -191,10 +193,10 @@ def export_policy(
     prov = f"{provenance}; " + ", ".join(f"{k} {v}" for k, v in sorted(versions.items()))
     header, source = generate_tables_c(
         relay, params, mean, inv_std, k_ch, samples_per_cycle, tick, prov, obs_clip=clip, sup_pu=sup_pu,
-        reset_interlock=reset_interlock,
+        il_pu=il_pu, il_rel=il_rel,
     )
     fields = tables_fields(params, mean, inv_std, k_ch, samples_per_cycle, tick, obs_clip=clip, sup_pu=sup_pu,
-                           reset_interlock=reset_interlock)
+                           il_pu=il_pu, il_rel=il_rel)
     p_raw = raw if parity_obs_raw is None else np.asarray(parity_obs_raw, dtype=np.float32)
     px = xn if parity_obs_raw is None else normalize_obs(p_raw, mean, inv_std, clip, step)
     summary = {
@@ -223,7 +225,8 @@ def export_policy(
         },
         "k_ch": [float(v) for v in np.asarray(k_ch, np.float64)],
         "sup_pu": float(fields["sup_pu"]),   # the float32 level the tables hold
-        "reset_interlock": float(fields["reset_interlock"]),   # float32 too
+        "il_pu": float(fields["il_pu"]),     # the reset interlock's float32 level and ratio
+        "il_rel": float(fields["il_rel"]),
         "tables_version": int(fields["version"]),
         "samples_per_cycle": int(samples_per_cycle),
         "tick": int(tick),

@@ -13,7 +13,7 @@ from collections.abc import Mapping
 import numpy as np
 
 TABLES_VERSION = 5  # 2: obs_clip (docs/relay_agent.md section 3a); 3: float output layer (section 3b);
-#                    4: sup_pu, the overcurrent supervision (section 4a); 5: reset_interlock (section 4a)
+#                    4: sup_pu, the overcurrent supervision (section 4a); 5: il_pu, il_rel (the reset interlock, 4a)
 N_CH, HISTORY, N_OBS, H1, H2, N_ACT, MAX_SPC = 6, 4, 26, 128, 64, 11, 64
 
 # (field, little-endian dtype, shape) in rfw_tables_t order; the checksum covers all but the last.
@@ -27,7 +27,8 @@ FIELDS: tuple[tuple[str, str, tuple[int, ...]], ...] = (
     ("tick", "<u4", ()),
     ("k_ch", "<f8", (N_CH,)),
     ("sup_pu", "<f4", ()),    # overcurrent supervision level (pu; 0: off): below it the action is reset
-    ("reset_interlock", "<f4", ()),  # reset interlock ratio (0: off): above sup_pu a reset needs a decline
+    ("il_pu", "<f4", ()),     # reset interlock level (pu; 0: off): at or above it a reset needs a decline
+    ("il_rel", "<f4", ()),    # the decline: below il_rel times the current HISTORY - 1 samples back
     ("obs_mean", "<f4", (N_OBS,)),
     ("obs_inv_std", "<f4", (N_OBS,)),
     ("obs_clip", "<f4", ()),

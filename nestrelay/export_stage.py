@@ -71,8 +71,8 @@ def _tables_from_qdq(qdq: bytes, summary: dict):
     norm = summary["normalization"]
     fields = tables_fields(params, np.array(norm["mean"], np.float32), np.array(norm["inv_std"], np.float32),
                            np.array(summary["k_ch"], np.float64), summary["samples_per_cycle"], summary["tick"],
-                           obs_clip=float(norm["clip"]), sup_pu=summary["sup_pu"],
-                           reset_interlock=summary["reset_interlock"])
+                           obs_clip=float(norm["clip"]), sup_pu=summary["sup_pu"], il_pu=summary["il_pu"],
+                           il_rel=summary["il_rel"])
     return Tables.from_arrays(fields), params
 
 
@@ -126,7 +126,7 @@ def run_export(config, policies_dir: Path, out: Path, progress: bool = True, par
         try:
             arts = export_policy(relay, net, norm, calib, np.array(cal["k_ch"]), plant.samples_per_cycle,
                                  plant.agent.tick, prov, parity_obs_raw=par, sup_pu=cal["sup_pu"],
-                                 reset_interlock=plant.agent.reset_interlock)
+                                 il_pu=cal["il_pu"], il_rel=plant.agent.reset_interlock_rel)
         except UserError:  # ExportError is one: already one clear line
             raise
         except Exception as exc:  # onnx/onnxruntime failures: one line naming the relay
@@ -160,8 +160,8 @@ def run_export(config, policies_dir: Path, out: Path, progress: bool = True, par
 @dataclass(frozen=True)
 class FirmwarePolicy:
     """One relay's exported table set run by the C firmware's policy: obs (n, 26) float32 -> actions
-    (n,). ``sup_pu`` and ``reset_interlock``: the supervision the tables hold (docs/relay_agent.md
-    section 4a), which the simulator applies from the plant (``check_supervision``)."""
+    (n,). ``sup_pu``, ``il_pu`` and ``il_rel``: the supervision and reset interlock the tables hold
+    (docs/relay_agent.md section 4a), which the simulator applies from the plant (``check_supervision``)."""
 
     tables: object   # firmware.rfw.Tables
 
@@ -175,22 +175,27 @@ class FirmwarePolicy:
         return np.float32(self.tables["sup_pu"])
 
     @property
-    def reset_interlock(self) -> np.float32:
-        return np.float32(self.tables["reset_interlock"])
+    def il_pu(self) -> np.float32:
+        return np.float32(self.tables["il_pu"])
+
+    @property
+    def il_rel(self) -> np.float32:
+        return np.float32(self.tables["il_rel"])
 
 
 def check_supervision(plant, policies: Mapping[str, FirmwarePolicy]) -> None:
     """UserError unless every firmware policy's tables hold the plant's supervision level and reset
     interlock: the evaluation applies the plant's (``FeederSim.step``), a relay the ones in its tables."""
     for relay, p in policies.items():
-        want = plant.calibration.sup_pu[plant.section.names.index(relay)]
-        if p.sup_pu != want:
-            raise UserError(f"export: {relay}'s tables hold the supervision level {float(p.sup_pu):.6g} pu, the "
-                            f"config's is {float(want):.6g} pu ([agent] supervision_mult): export again with it")
-        if p.reset_interlock != np.float32(plant.agent.reset_interlock):
-            raise UserError(f"export: {relay}'s tables hold the reset interlock {float(p.reset_interlock):.6g}, "
-                            f"the config's is {plant.agent.reset_interlock:.6g} ([agent] reset_interlock): "
-                            "export again with it")
+        i = plant.section.names.index(relay)
+        wants = ((p.sup_pu, plant.calibration.sup_pu[i], "supervision level", " pu", "supervision_mult"),
+                 (p.il_pu, plant.calibration.il_pu[i], "reset interlock level", " pu", "reset_interlock_mult"),
+                 (p.il_rel, np.float32(plant.agent.reset_interlock_rel), "reset interlock ratio", "",
+                  "reset_interlock_rel"))
+        for got, want, what, unit, key in wants:
+            if got != want:
+                raise UserError(f"export: {relay}'s tables hold the {what} {float(got):.6g}{unit}, the config's "
+                                f"is {float(want):.6g}{unit} ([agent] {key}): export again with it")
 
 
 def firmware_bank(plant, policies: Mapping[str, FirmwarePolicy]):

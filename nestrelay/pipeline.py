@@ -211,7 +211,8 @@ def run_evaluation(config, policies_dir: Path, out: Path, episodes: int | None =
                                  "time_dial": dict(zip(names, np.round(it_td, 4).tolist(), strict=True))},
                 # the RL relays' overcurrent supervision (docs/relay_agent.md section 4a; 0: off)
                 "rl": {"supervision_mult": plant.agent.supervision_mult,
-                       "reset_interlock": plant.agent.reset_interlock,
+                       "reset_interlock_mult": plant.agent.reset_interlock_mult,
+                       "reset_interlock_rel": plant.agent.reset_interlock_rel,
                        "supervision_a": dict(zip(names, np.round(plant.calibration.sup_pu.astype(float)
                                                                  * plant.calibration.i_nom_a, 3).tolist(),
                                                  strict=True))}}

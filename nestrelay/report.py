@@ -223,9 +223,10 @@ def markdown(report: dict) -> str:
             levels = ", ".join(f"{r} {a} A" for r, a in sup["supervision_a"].items())
             lines += ["", f"RL overcurrent supervision ({sup['supervision_mult']} times the normal-operation "
                           f"peak; below it the counter is held reset, `docs/relay_agent.md` section 4a): {levels}."]
-            if sup.get("reset_interlock"):
-                lines.append(f"Reset interlock: above that level a reset is honoured only once the current has "
-                             f"fallen below {sup['reset_interlock']} times its value three samples back.")
+            if sup.get("reset_interlock_mult"):
+                lines.append(f"Reset interlock: at or above {sup['reset_interlock_mult']} times that peak a reset is "
+                             f"honoured only once the current has fallen below {sup['reset_interlock_rel']} times "
+                             "its value three samples back.")
         lines.append("")
     plots = report.get("plots")
     if plots:

@@ -104,8 +104,7 @@ def make_normalizer(raw: np.ndarray):
 K_CH = np.array([1.1e-9, 1.2e-9, 1.3e-9, 2.5e-10, 2.5e-10, 0.0], np.float64)
 CLIP = np.float32(6.0)  # synth_obs fault currents reach ~15 pu: many normalized features beyond 6
 SUP = np.float32(1.3)  # an overcurrent supervision level (pu), docs/relay_agent.md section 4a
-IL = 0.9  # its reset interlock ratio (section 4a)
-SUPERVISION = {"sup_pu": SUP, "reset_interlock": IL}
+SUPERVISION = {"sup_pu": SUP, "il_pu": np.float32(1.7), "il_rel": 0.9}  # and the reset interlock's level, ratio
 
 
 @pytest.fixture(scope="module")
@@ -350,19 +349,18 @@ def test_checksum_covers_every_field(setup):
         tables_fields(setup["params"], setup["mean"][:25], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP, **SUPERVISION)
     with pytest.raises(TypeError):  # the clip is required: a table set never silently loses it
         tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, **SUPERVISION)
-    with pytest.raises(TypeError):  # so is the supervision level (0: off, said explicitly)
-        tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP, reset_interlock=IL)
-    with pytest.raises(TypeError):  # and its reset interlock
-        tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP, sup_pu=SUP)
-    for bad in (-0.1, float("nan"), float("inf")):
-        with pytest.raises(ExportError, match="sup_pu"):
-            tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP, sup_pu=bad,
-                          reset_interlock=IL)
-    for bad in (-0.1, 1.5, float("nan"), True):
-        with pytest.raises(ExportError, match="reset_interlock"):
-            tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP, sup_pu=SUP,
-                          reset_interlock=bad)
-    assert _fields(setup)["reset_interlock"] == np.float32(0.9)
+    for key in SUPERVISION:  # so are the supervision level and the reset interlock (0: off, said explicitly)
+        with pytest.raises(TypeError):
+            tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP,
+                          **{k: v for k, v in SUPERVISION.items() if k != key})
+    for key, bads in (("sup_pu", (-0.1, float("nan"), float("inf"))), ("il_pu", (-0.1, float("nan"), float("inf"))),
+                      ("il_rel", (0.0, -0.1, 1.5, float("nan"), True))):
+        for bad in bads:
+            with pytest.raises(ExportError, match=key):
+                tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP,
+                              **{**SUPERVISION, key: bad})
+    f = _fields(setup)
+    assert (f["il_pu"], f["il_rel"]) == (np.float32(1.7), np.float32(0.9))
 
 
 def test_table_clip():

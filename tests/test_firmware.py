@@ -22,9 +22,11 @@ FW = os.path.join(ROOT, "firmware")
 
 
 def random_tables(rng: np.random.Generator, *, spc: int = 16, tick: int = 1, ties: bool = False,
-                  relu: bool = True, sup_pu: float = 0.0, reset_interlock: float = 0.0) -> rfw.Tables:
+                  relu: bool = True, sup_pu: float = 0.0, il_pu: float = 0.0,
+                  il_rel: float = 0.9) -> rfw.Tables:
     """A random but realistic table set (hidden outputs spread over the int8 range, Q-values over
-    about +-40); supervision level ``sup_pu`` (0: off) and its ``reset_interlock`` ratio (0: off)."""
+    about +-40); supervision level ``sup_pu`` (0: off), reset interlock level ``il_pu`` (0: off) and
+    ratio ``il_rel``."""
     k_ch = rng.uniform(0.3, 1.5, rfw.N_CH) * 2.0 / (spc * 16384 * 20000)  # ~1 pu at 20000 codes peak
     k_ch[rng.random(rfw.N_CH) < 0.2] = 0.0  # some absent channels
     f = {
@@ -32,7 +34,8 @@ def random_tables(rng: np.random.Generator, *, spc: int = 16, tick: int = 1, tie
         "tick": tick,
         "k_ch": k_ch,
         "sup_pu": np.float32(sup_pu),
-        "reset_interlock": np.float32(reset_interlock),
+        "il_pu": np.float32(il_pu),
+        "il_rel": np.float32(il_rel),
         "obs_mean": rng.normal(0.5, 0.3, rfw.N_OBS).astype(np.float32),
         "obs_inv_std": rng.uniform(0.5, 4.0, rfw.N_OBS).astype(np.float32),
         "obs_clip": np.float32(2.5),  # random_obs reaches |xn| > 2.5 on ~10% of the features
@@ -246,7 +249,7 @@ def test_checksum_matches_zlib():
         (dict(version=1), "RFW_E_VERSION"),  # the layout before obs_clip
         (dict(version=2), "RFW_E_VERSION"),  # the layout with int8 Q-values (zp3, out_scale)
         (dict(version=3), "RFW_E_VERSION"),  # the layout before sup_pu
-        (dict(version=4), "RFW_E_VERSION"),  # the layout before reset_interlock
+        (dict(version=4), "RFW_E_VERSION"),  # the layout before il_pu, il_rel
         (dict(version=6), "RFW_E_VERSION"),
         (dict(n_obs=25), "RFW_E_SHAPE"),
         (dict(h1=127), "RFW_E_SHAPE"),
@@ -266,9 +269,11 @@ def test_checksum_matches_zlib():
         (dict(sup_pu=np.float32(-0.5)), "RFW_E_PARAM"),
         (dict(sup_pu=np.float32(np.nan)), "RFW_E_PARAM"),
         (dict(sup_pu=np.float32(np.inf)), "RFW_E_PARAM"),
-        (dict(reset_interlock=np.float32(1.5)), "RFW_E_PARAM"),
-        (dict(reset_interlock=np.float32(-0.5)), "RFW_E_PARAM"),
-        (dict(reset_interlock=np.float32(np.nan)), "RFW_E_PARAM"),
+        (dict(il_pu=np.float32(-0.5)), "RFW_E_PARAM"),
+        (dict(il_pu=np.float32(np.nan)), "RFW_E_PARAM"),
+        (dict(il_rel=np.float32(0)), "RFW_E_PARAM"),
+        (dict(il_rel=np.float32(1.5)), "RFW_E_PARAM"),
+        (dict(il_rel=np.float32(np.nan)), "RFW_E_PARAM"),
     ],
 )
 def test_init_refuses_bad_tables(change, status):
@@ -350,7 +355,7 @@ def probe_tables(mean, inv_std, clip, in_scale, feats) -> rfw.Tables:
         w1[j, i] = w2[j, j] = w3[j, j] = 1
     return rfw.Tables.from_arrays({
         "samples_per_cycle": 16, "tick": 1, "k_ch": z(rfw.N_CH), "sup_pu": np.float32(0),
-        "reset_interlock": np.float32(0),
+        "il_pu": np.float32(0), "il_rel": np.float32(1),
         "obs_mean": mean, "obs_inv_std": inv_std, "obs_clip": np.float32(clip),
         "in_scale": np.float32(in_scale), "in_zp": 0,
         "w1": w1, "b1": z(rfw.H1, int), "m1": np.ones(rfw.H1, np.float32), "zp1": 0,
@@ -555,8 +560,8 @@ def run_composed(T: rfw.Tables, fw: rfw.Firmware, codes: np.ndarray, open_at: in
         q_ref, a_ref = ref_policy(T, obs[None])
         supervised = bool(max(pu[0], pu[1], pu[2]) < T["sup_pu"])
         i_now, i_old = max(pu[0], pu[1], pu[2]), max(hist[0][0], hist[0][1], hist[0][2])   # float32
-        interlocked = bool(not supervised and T["reset_interlock"] > 0 and T["sup_pu"] > 0 and a_ref[0] == 10
-                           and not i_now < T["reset_interlock"] * i_old)
+        interlocked = bool(not supervised and T["il_pu"] > 0 and a_ref[0] == 10 and i_now >= T["il_pu"]
+                           and not i_now < T["il_rel"] * i_old)
         a_exec = 10 if supervised else 0 if interlocked else int(a_ref[0])
         trip_ref = cm.step(a_exec)
         action, counter, trip = fw.step(codes[spc + n], breaker)
@@ -576,12 +581,13 @@ def run_composed(T: rfw.Tables, fw: rfw.Firmware, codes: np.ndarray, open_at: in
 def test_step_equals_composed_reference():
     """rfw_step == numpy front end + observation + numpy policy + supervision + reset interlock + doc
     counter machine, random tables, the supervision off and at a level the waveforms cross, each with
-    the interlock off and on (``test_step_interlock_path`` drives the interlock itself)."""
+    the reset interlock off, on above the level, on alone and on below it (the supervision first;
+    ``test_step_interlock_path`` drives the interlock itself)."""
     rng = np.random.default_rng(30)
     seen, held, steps = set(), 0, 0
-    for tick, spc, sup_pu, interlock in ((1, 16, 0.0, 0.0), (3, 12, 0.0, 0.9), (1, 16, 2.5, 0.0),
-                                         (3, 12, 2.5, 0.0), (1, 16, 2.5, 0.9), (3, 12, 2.5, 0.9)):
-        T = random_tables(rng, spc=spc, tick=tick, sup_pu=sup_pu, reset_interlock=interlock)
+    for tick, spc, sup_pu, il_pu in ((1, 16, 0.0, 0.0), (3, 12, 0.0, 2.0), (1, 16, 2.5, 0.0),
+                                     (3, 12, 2.5, 0.0), (1, 16, 2.5, 3.0), (3, 12, 2.5, 2.0)):
+        T = random_tables(rng, spc=spc, tick=tick, sup_pu=sup_pu, il_pu=il_pu)
         # centre the output layer so that several actions compete
         acc = _ref_acc(T, random_obs(rng, T, 2000), "3")
         bonus = np.zeros(rfw.N_ACT)
@@ -644,20 +650,21 @@ def arm_reset_tables(rng: np.random.Generator, **kw) -> rfw.Tables:
 
 
 @pytest.mark.parametrize("tick", [1, 4])
-@pytest.mark.parametrize("sup_pu,interlock", [(1e-6, 0.9), (1e-6, 0.0), (1e6, 0.9), (0.0, 0.9)])
-def test_step_interlock_path(tick, sup_pu, interlock):
-    """``arm_reset_tables``: with the reset interlock, every current above the level and none falling
+@pytest.mark.parametrize("sup_pu,il_pu", [(0.0, 1e-6), (1e-6, 1e-6), (0.0, 0.0), (0.0, 1e6), (1e6, 1e-6)])
+def test_step_interlock_path(tick, sup_pu, il_pu):
+    """``arm_reset_tables``: with the reset interlock, every current above its level and none falling
     (the waveform is steady before its step), each reset is a countdown: the relay trips 3 counter
-    units after arming. Without it, or with no level (sup_pu 0), it arms and resets for ever; under a
-    level above every current the supervision resets it at every step."""
+    units after arming. Without it, or with its level above every current, it arms and resets for
+    ever; under a supervision level above every current the supervision resets it at every step (the
+    supervision first)."""
     rng = np.random.default_rng(41)
-    T = arm_reset_tables(rng, tick=tick, sup_pu=sup_pu, reset_interlock=interlock)
+    T = arm_reset_tables(rng, tick=tick, sup_pu=sup_pu, il_pu=il_pu)
     fw = rfw.Firmware(T)
     steps = 3 * tick + 6
     actions, held, sealed = run_composed(T, fw, waveform_codes(rng, 16, steps), open_at=steps)
     if sup_pu == 1e6:
         assert actions == [10] * steps and held == steps and sealed == 0 and not fw.tripped
-    elif interlock and sup_pu > 0:
+    elif il_pu == 1e-6:
         assert actions[:1 + 3 * tick] == [3] + [0] * 3 * tick and sealed == 3 * tick and fw.tripped
     else:
         assert actions == ([3, 10] * steps)[:steps] and held == sealed == 0 and not fw.tripped
@@ -710,8 +717,8 @@ def test_counter_machine_equals_trainer(tick):
     assert n_trips >= b // 2
 
 
-@pytest.mark.parametrize("net,interlock", [("random", 0.0), ("random", 0.9), ("arm_reset", 0.9)])
-def test_step_equals_trainer_pipeline(net, interlock):
+@pytest.mark.parametrize("net,il_pu", [("random", 0.0), ("random", 1.2), ("arm_reset", 1.0)])
+def test_step_equals_trainer_pipeline(net, il_pu):
     """Firmware.step == trainer FrontEnd + History + build_observation + C policy + trainer supervise
     (with and without the reset interlock) + trainer counter; random tables, and ``arm_reset_tables``
     (whose resets the interlock refuses)."""
@@ -719,12 +726,12 @@ def test_step_equals_trainer_pipeline(net, interlock):
     rng = np.random.default_rng(300)
     spc, tick = 16, 2
     if net == "random":
-        T = random_tables(rng, spc=spc, tick=tick, sup_pu=1.0, reset_interlock=interlock)
+        T = random_tables(rng, spc=spc, tick=tick, sup_pu=1.0, il_pu=il_pu)
         acc = _ref_acc(T, random_obs(rng, T, 2000), "3")
         b3 = T["b3"] - acc.mean(axis=0) + np.where(np.arange(11) < 3, 0.8, 0.0) * acc.std(axis=0)
         T = T.replace(b3=np.rint(b3).astype(np.int64))
     else:
-        T = arm_reset_tables(rng, spc=spc, tick=tick, sup_pu=1.0, reset_interlock=interlock)
+        T = arm_reset_tables(rng, spc=spc, tick=tick, sup_pu=1.0, il_pu=il_pu)
     codes = waveform_codes(rng, spc, 300)
     fw = rfw.Firmware(T)
     fw.prefill(codes[:spc], 0)
@@ -738,7 +745,7 @@ def test_step_equals_trainer_pipeline(net, interlock):
         obs = relay.build_observation(hist, closed, cm.remaining())
         q, a = rfw.policy(T, obs)
         chosen = a
-        a = relay.supervise(a, mag, T["sup_pu"], reset_interlock=T["reset_interlock"], mag_old_pu=hist.values[:, 0])
+        a = relay.supervise(a, mag, T["sup_pu"], il_pu=T["il_pu"], il_rel=T["il_rel"], mag_old_pu=hist.values[:, 0])
         sealed += int(chosen[0] == 10 and a[0] == 0)
         trip = cm.step(a)
         action, counter, fw_trip = fw.step(codes[spc + n], bool(closed[0]))

@@ -383,7 +383,7 @@ def test_configs_match_paper_toml():
     # Table I/II, plus the counter unit, input grid and through-fault floor the preset sets (the
     # defaults are the paper's)
     beyond = {k: cfg["agent"][k] for k in ("tick", "input_levels", "through_fault_clip_frac",
-                                               "supervision_mult", "reset_interlock")}
+                                               "supervision_mult", "reset_interlock_mult")}
     assert AgentConfig.from_mapping(cfg["agent"]) == AgentConfig(**beyond)
     a = AgentConfig()
     assert a.n_obs == 26 and a.n_magnitudes == 24 and a.n_actions == 11 and a.op_steps(16) == 0
@@ -415,10 +415,11 @@ def test_configs_match_paper_toml():
     ({"through_fault_clip_frac": "x"}, "through_fault_clip_frac"),
     ({"supervision_mult": -0.1}, "supervision_mult"), ({"supervision_mult": float("inf")}, "supervision_mult"),
     ({"supervision_mult": True}, "supervision_mult"),
-    ({"reset_interlock": True, "supervision_mult": 1.15}, "reset_interlock"),
-    ({"reset_interlock": 1.5, "supervision_mult": 1.15}, "reset_interlock"),
-    ({"reset_interlock": float("nan"), "supervision_mult": 1.15}, "reset_interlock"),
-    ({"reset_interlock": 0.9}, "needs the supervision"),
+    ({"reset_interlock_mult": True}, "reset_interlock_mult"), ({"reset_interlock_mult": -1.0}, "reset_interlock_mult"),
+    ({"reset_interlock_mult": float("inf")}, "reset_interlock_mult"),
+    ({"reset_interlock_rel": 0.0}, "reset_interlock_rel"), ({"reset_interlock_rel": 1.5}, "reset_interlock_rel"),
+    ({"reset_interlock_rel": float("nan")}, "reset_interlock_rel"),
+    ({"reset_interlock_rel": True}, "reset_interlock_rel"),
     ({"current_from_zero": 1}, "current_from_zero"), ({"current_from_zero": "true"}, "current_from_zero"),
     ({"current_zero_input": 1}, "current_zero_input"), ({"current_zero_input": True}, "needs current_from_zero"),
 ])

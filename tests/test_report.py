@@ -22,7 +22,8 @@ REPORT = {
                                  "int8_float_action_agreement": 0.999}}},
     "settings": {"threshold": {"pickup_a": {"R5": 3.1}, "delay_steps": {"R5": 0}},
                  "inverse_time": {"pickup_a": {"R5": 2.0}, "time_dial": {"R5": 0.5}},
-                 "rl": {"supervision_mult": 1.15, "reset_interlock": 0.9, "supervision_a": {"R5": 2.4}}},
+                 "rl": {"supervision_mult": 1.15, "reset_interlock_mult": 1.5, "reset_interlock_rel": 0.9,
+                        "supervision_a": {"R5": 2.4}}},
     "plots": ["robustness.png"],
 }
 
@@ -39,4 +40,4 @@ def test_markdown_has_every_section():
     assert "Failures at +15% by relay and kind:" in md and "- RL (float): R1 FP_NO_FAULT 1" in md
     assert "- Threshold: none" in md
     assert "RL overcurrent supervision (1.15 times the normal-operation peak" in md and "R5 2.4 A" in md
-    assert "below 0.9 times its value three samples back" in md
+    assert "at or above 1.5 times that peak a reset is honoured only once the current has fallen below 0.9" in md

@@ -149,28 +149,33 @@ def _arm_then_reset(sim: FeederSim, scen, steps: int) -> FeederSim:
     return sim
 
 
-def test_reset_interlock_refuses_resets_at_or_above_the_level(quick_plant):
-    """docs/relay_agent.md section 4a: with ``reset_interlock`` a reset at or above ``sup_pu`` is a
-    countdown unless the current has fallen below ``reset_interlock`` times its value three samples
-    back (below the level the supervision's reset stands, and ``sup_pu = 0`` leaves every action as
-    chosen), so a relay that arms and then resets in a bolted fault trips; without it, it never does.
-    In normal operation the supervision holds it reset either way."""
+def test_reset_interlock_refuses_resets_at_or_above_its_level(quick_plant):
+    """docs/relay_agent.md section 4a: at or above ``il_pu`` (reset_interlock_mult times the
+    normal-operation peak) a reset is a countdown unless the current has fallen below
+    ``reset_interlock_rel`` times its value three samples back; below ``sup_pu`` the supervision's
+    reset comes first, and ``il_pu = 0`` is off. So a relay that arms and then resets in a bolted fault
+    trips; without the interlock it never does, and in normal operation the supervision holds it
+    reset either way."""
     import dataclasses
 
     from trainer.plant import without_supervision
     from trainer.relay import supervise
 
-    assert quick_plant.agent.reset_interlock == 0.9
     cal = quick_plant.calibration
-    acts = np.array([[10, 10, 10, 10, 4]])
+    assert quick_plant.agent.reset_interlock_rel == 0.9
+    np.testing.assert_array_equal(cal.il_pu, (1.25 * cal.i_peak_pu).astype(np.float32))
+    sup, il = cal.sup_pu[None], cal.il_pu[None]
+    acts = np.full((1, 5), 10)
     mag, old = np.zeros((1, 5, 6), np.float32), np.zeros((1, 5, 6), np.float32)
-    mag[0, :, 2] = cal.sup_pu * np.float32([1.0, 2.0, 2.0, 0.5, 2.0])  # at, above, above, below the level
+    # at, above, above the interlock's level; between the supervision's (1.15) and it (1.25); below both
+    mag[0, :, 2] = il[0] * np.float32([1.0, 2.0, 2.0, 0.96, 0.5])
     old[0, :, 0] = mag[0, :, 2] / np.float32([1.0, 0.95, 0.85, 1.0, 1.0])  # steady, falling by 5%, by 15%
-    np.testing.assert_array_equal(supervise(acts, mag, cal.sup_pu[None], 10, 0.9, old), [[0, 0, 10, 10, 4]])
-    np.testing.assert_array_equal(supervise(acts, mag, cal.sup_pu[None], 10, 0.8, old), [[0, 0, 0, 10, 4]])
-    np.testing.assert_array_equal(supervise(acts, mag, cal.sup_pu[None], 10, 0.0, old), [[10, 10, 10, 10, 4]])
-    np.testing.assert_array_equal(supervise(acts, mag, np.zeros(5, np.float32), 10, 0.9, old), acts)
-    assert acts[0, 0] == 10   # the caller's array is not changed
+    np.testing.assert_array_equal(supervise(acts, mag, sup, 10, il, 0.9, old), [[0, 0, 10, 10, 10]])
+    np.testing.assert_array_equal(supervise(acts, mag, sup, 10, il, 0.8, old), [[0, 0, 0, 10, 10]])
+    np.testing.assert_array_equal(supervise(acts, mag, sup, 10, 0 * il, 0.9, old), acts)
+    np.testing.assert_array_equal(supervise(acts, mag, 4 * il, 10, il, 0.9, old), acts)   # the supervision first
+    np.testing.assert_array_equal(supervise(np.full((1, 5), 4), mag, sup, 10, il, 0.9, old), [[4, 4, 4, 4, 10]])
+    assert np.all(acts == 10)   # the caller's array is not changed
 
     fault = quick_plant.sampler.sample(np.random.default_rng(8), 8, cls=EvalClass.LOCAL_FAULT, relay="R5")
     fault.faults.rf_ohm[:] = 0.0
@@ -178,9 +183,10 @@ def test_reset_interlock_refuses_resets_at_or_above_the_level(quick_plant):
     r5 = quick_plant.section.names.index("R5")
     sealed = _arm_then_reset(FeederSim(quick_plant, 60, np.random.default_rng(0)), fault, 60)
     assert np.all(sealed.trip_step[:, r5] > 20)
-    free = dataclasses.replace(quick_plant, agent=dataclasses.replace(quick_plant.agent, reset_interlock=0.0))
+    free = dataclasses.replace(quick_plant, calibration=dataclasses.replace(cal, il_pu=np.zeros_like(cal.il_pu)))
     assert np.all(_arm_then_reset(FeederSim(free, 60, np.random.default_rng(0)), fault, 60).trip_step < 0)
-    off = without_supervision(quick_plant)   # no level: the interlock has nothing to refuse above
+    off = without_supervision(quick_plant)   # the learners' plant: neither element
+    assert not off.calibration.il_pu.any() and cal.il_pu.all()
     assert np.all(_arm_then_reset(FeederSim(off, 60, np.random.default_rng(0)), fault, 60).trip_step < 0)
     normal = quick_plant.sampler.sample(np.random.default_rng(7), 16, cls=EvalClass.NO_FAULT)
     assert np.all(_arm_then_reset(FeederSim(quick_plant, 40, np.random.default_rng(0)), normal, 40).trip_step < 0)

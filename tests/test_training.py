@@ -85,7 +85,7 @@ def test_export_parity_on_recorded_observations(quick_plant, preset_r5):
     cal = quick_plant.relay_calibration("R5")
     arts = export_policy("R5", agent.q, agent.normalizer, calib, np.array(cal["k_ch"]),
                          quick_plant.samples_per_cycle, quick_plant.agent.tick, "test", parity_obs_raw=par,
-                         sup_pu=cal["sup_pu"], reset_interlock=quick_plant.agent.reset_interlock)
+                         sup_pu=cal["sup_pu"], il_pu=cal["il_pu"], il_rel=quick_plant.agent.reset_interlock_rel)
     summary = json.loads(arts["summary_R5.json"])
     # the plant's supervision level travels into the C tables (float32, inside the checksum)
     assert cal["sup_pu"] > 0 and summary["sup_pu"] == cal["sup_pu"]
@@ -98,9 +98,11 @@ def test_export_parity_on_recorded_observations(quick_plant, preset_r5):
     check_supervision(quick_plant, {"R5": FirmwarePolicy(tables)})
     with pytest.raises(UserError, match="R5's tables hold the supervision level 0 pu"):
         check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(sup_pu=np.float32(0)))})
-    assert quick_plant.agent.reset_interlock > 0 and summary["reset_interlock"] == np.float32(0.9)
-    with pytest.raises(UserError, match="R5's tables hold the reset interlock 0, the config's is 0.9"):
-        check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(reset_interlock=np.float32(0)))})
+    assert cal["il_pu"] > cal["sup_pu"] and summary["il_pu"] == cal["il_pu"] and summary["il_rel"] == np.float32(0.9)
+    with pytest.raises(UserError, match="R5's tables hold the reset interlock level 0 pu"):
+        check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_pu=np.float32(0)))})
+    with pytest.raises(UserError, match=r"interlock ratio 1, the config's is 0.9 \(\[agent\] reset_interlock_rel"):
+        check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_rel=np.float32(1)))})
 
 
 def test_model_selection_keeps_the_best_validated_network(quick_plant):

@@ -34,6 +34,7 @@ class Calibration:
     k_ch: np.ndarray           # (R, 6) float64 DFT magnitude -> per unit (0 = absent)
     i_peak_pu: np.ndarray      # (R,) largest phase-current magnitude (pu) of normal operation
     sup_pu: np.ndarray         # (R,) float32 supervision level supervision_mult * i_peak_pu (0: off)
+    il_pu: np.ndarray          # (R,) float32 reset interlock level reset_interlock_mult * i_peak_pu (0: off)
 
     def as_dict(self) -> dict:
         return {k: np.asarray(getattr(self, k)).tolist() for k in self.__dataclass_fields__}
@@ -63,7 +64,7 @@ class Plant:
                 "i_max_a": float(c.i_max_a[r]),
                 "full_scale": c.full_scale[r].tolist(), "k_ch": c.k_ch[r].tolist(),
                 "present": c.present[r].tolist(), "i_peak_pu": float(c.i_peak_pu[r]),
-                "sup_pu": float(c.sup_pu[r])}
+                "sup_pu": float(c.sup_pu[r]), "il_pu": float(c.il_pu[r])}
 
     @property
     def observation_spec(self) -> dict:
@@ -127,29 +128,33 @@ def calibrate(feeder: Feeder, solver: PlantSolver, section: RelaySection, scenar
                                                 np.repeat(v_nom[:, None], 3, 1)], axis=1), 0.0)
     k = np.where(present, k_channel(np.where(present, fs, 1.0), np.where(present, nominal, 1.0),
                                     waveform.samples_per_cycle), 0.0)
-    return Calibration(v_nom, i_nom, i_max, present, fs, nominal, k, np.zeros(R), np.zeros(R, np.float32))
+    return Calibration(v_nom, i_nom, i_max, present, fs, nominal, k, np.zeros(R), np.zeros(R, np.float32),
+                       np.zeros(R, np.float32))
 
 
 def supervision_calibration(plant: Plant) -> Calibration:
     """``plant.calibration`` with the normal-operation peak current (``trainer.graded.normal_peak_pu``
     of ``normal_currents_pu``: 200 no-fault episodes over the scenario's load range, noise on, a fixed
-    seed) and the supervision level ``float32(supervision_mult * i_peak_pu)`` (doc section 4a). The
-    null action those episodes run is the same with or without the supervision."""
+    seed), the supervision level ``float32(supervision_mult * i_peak_pu)`` and the reset interlock's
+    ``float32(reset_interlock_mult * i_peak_pu)`` (doc section 4a). The null action those episodes run
+    is the same with or without either."""
     from dataclasses import replace
 
     from trainer.graded import normal_currents_pu, normal_peak_pu
 
     peak = normal_peak_pu(normal_currents_pu(plant), plant.samples_per_cycle).astype(np.float64)
     return replace(plant.calibration, i_peak_pu=peak,
-                   sup_pu=(plant.agent.supervision_mult * peak).astype(np.float32))
+                   sup_pu=(plant.agent.supervision_mult * peak).astype(np.float32),
+                   il_pu=(plant.agent.reset_interlock_mult * peak).astype(np.float32))
 
 
 def without_supervision(plant: Plant) -> Plant:
-    """``plant`` with its supervision levels at 0 (off; doc section 4a), everything else shared."""
+    """``plant`` with its supervision and reset interlock levels at 0 (off; doc section 4a), everything
+    else shared."""
     from dataclasses import replace
 
     cal = plant.calibration
-    return replace(plant, calibration=replace(cal, sup_pu=np.zeros_like(cal.sup_pu)))
+    return replace(plant, calibration=replace(cal, sup_pu=np.zeros_like(cal.sup_pu), il_pu=np.zeros_like(cal.il_pu)))
 
 
 def build_plant(config) -> Plant:

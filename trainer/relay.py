@@ -18,10 +18,9 @@ document and parity-tested bit for bit against these functions). Summary:
 - **Counter machine** (section 4): actions 0 countdown, 1..9 set, 10 reset; a trip is issued when an
   active counter counts down to 0; the trip latches and later actions are ignored.
 - **Overcurrent supervision** (section 4a, beyond the paper): while the largest phase-current magnitude
-  ``pu(n)`` is below the relay's ``sup_pu`` (float32 compare; 0: off) the action becomes reset; with
-  the reset interlock (``reset_interlock`` > 0), at or above it a reset becomes countdown (0) unless
-  that current has fallen below ``reset_interlock`` times its value ``m - 1`` samples back; see
-  ``supervise``.
+  ``pu(n)`` is below the relay's ``sup_pu`` (float32 compare; 0: off) the action becomes reset; the
+  reset interlock: at or above the relay's ``il_pu`` (0: off) a reset becomes countdown (0) unless
+  that current has fallen below ``il_rel`` times its value ``m - 1`` samples back; see ``supervise``.
 - **Breaker** (section 5): a trip at step ``n`` to a closed, non-stuck breaker opens it at step
   ``n + op_steps`` (the plant sees it open from sample ``n + op_steps + 1``; so does the observation).
   A stuck breaker never opens and its failure is known at step ``n + op_steps``. No reclosing.
@@ -32,8 +31,8 @@ Calling order per step ``n`` (one relay; the caller stacks relays)::
     mag = front.step(n, codes_n)              # (B, 6) float32
     hist.push(mag)
     obs = build_observation(hist, brk.closed, cm.remaining())
-    a = supervise(actions, mag, sup_pu, reset_interlock=ratio, mag_old_pu=hist.values[:, 0])  # actions from obs
-    trip = cm.step(a)                         # ratio: [agent] reset_interlock
+    a = supervise(actions, mag, sup_pu, il_pu=il_pu, il_rel=il_rel, mag_old_pu=hist.values[:, 0])
+    trip = cm.step(a)                         # a: the actions chosen from obs, supervised
     brk.command(trip, n, stuck)               # call every step, with trip all False if none
     opened = brk.opens_now(n)                 # plant: these breakers are open from sample n+1 on
     r = reward(cfg, zone, fault_present, primary_failed, trip)
@@ -307,24 +306,24 @@ class CounterMachine:
         return trip
 
 
-def supervise(actions, mag_pu, sup_pu, reset_action: int = N_ACTIONS - 1, reset_interlock: float = 0.0,
+def supervise(actions, mag_pu, sup_pu, reset_action: int = N_ACTIONS - 1, il_pu=0.0, il_rel: float = 1.0,
               mag_old_pu=None) -> np.ndarray:
     """Section 4a: ``actions`` (...) int with ``reset_action`` (10; ``CounterMachine.reset_action``)
     wherever the largest phase-current magnitude of ``mag_pu`` (..., 6) float32 (the step's ``pu(n)``)
     is below ``sup_pu`` (broadcast against ``actions``, float32; 0: off, as magnitudes are >= 0).
-    With ``reset_interlock`` > 0 (the ratio, float32; 0: off), ``reset_action`` becomes 0 (countdown)
-    wherever ``sup_pu > 0``, that current is at or above it and not below ``reset_interlock`` times the
-    largest phase-current magnitude of ``mag_old_pu`` (..., 6) float32 (the history's oldest step,
-    ``pu(n - m + 1)``). A new array; ``actions`` is not changed."""
+    The reset interlock: ``reset_action`` becomes 0 (countdown) wherever ``il_pu > 0`` (broadcast
+    likewise, float32; 0: off) and that current is at or above it and not below ``il_rel`` (float32)
+    times the largest phase-current magnitude of ``mag_old_pu`` (..., 6) float32 (the history's
+    oldest step, ``pu(n - m + 1)``; needed only where the interlock is on). A new array; ``actions``
+    is not changed."""
     i_max = np.asarray(mag_pu, dtype=np.float32)[..., :3].max(axis=-1)
-    sup = np.asarray(sup_pu, dtype=np.float32)
     a = np.asarray(actions)
-    rel = np.float32(reset_interlock)
-    if rel > 0:
+    il = np.asarray(il_pu, dtype=np.float32)
+    if np.any(il > 0):
         i_old = np.asarray(mag_old_pu, dtype=np.float32)[..., :3].max(axis=-1)
-        falling = i_max < rel * i_old                     # float32 product, then the compare
-        a = np.where((sup > 0) & (i_max >= sup) & ~falling & (a == reset_action), 0, a)
-    return np.where(i_max < sup, reset_action, a)
+        falling = i_max < np.float32(il_rel) * i_old      # float32 product, then the compare
+        a = np.where((il > 0) & (i_max >= il) & ~falling & (a == reset_action), 0, a)
+    return np.where(i_max < np.asarray(sup_pu, dtype=np.float32), reset_action, a)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -474,9 +473,10 @@ class AgentConfig:
     ``primary_deadline_cycles``, the time after inception by which a primary relay that has not
     tripped counts as failed (its backup is then due); and ``supervision_mult`` (beyond the paper; 0:
     off), the overcurrent supervision's level in multiples of the relay's normal-operation peak current
-    (section 4a; ``Calibration.sup_pu``), and ``reset_interlock`` (beyond the paper; 0: off; needs the
-    supervision), the ratio below which the largest phase current must have fallen over the
-    observation's history for a reset above that level to be honoured (a clearing seen)."""
+    (section 4a; ``Calibration.sup_pu``); and the reset interlock's (beyond the paper) level
+    ``reset_interlock_mult`` in the same multiples (0: off; ``Calibration.il_pu``) and ratio
+    ``reset_interlock_rel``, below which the largest phase current must have fallen over the
+    observation's history for a reset at or above that level to be honoured (a clearing seen)."""
 
     history: int = 4
     counter_max: int = 9
@@ -491,7 +491,8 @@ class AgentConfig:
     current_zero_input: bool = False
     primary_deadline_cycles: float = 2.0
     supervision_mult: float = 0.0
-    reset_interlock: float = 0.0
+    reset_interlock_mult: float = 0.0
+    reset_interlock_rel: float = 0.9
 
     def __post_init__(self):
         for key in ("history", "counter_max", "tick"):
@@ -518,11 +519,12 @@ class AgentConfig:
         v = self.supervision_mult
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
             raise ValueError(f"[agent] supervision_mult must be a finite number >= 0 (0: off), got {v!r}")
-        v = self.reset_interlock
-        if isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v <= 1:
-            raise ValueError(f"[agent] reset_interlock must be a number in 0..1 (0: off), got {v!r}")
-        if v and not self.supervision_mult > 0:
-            raise ValueError("[agent] reset_interlock > 0 needs the supervision (supervision_mult > 0)")
+        v = self.reset_interlock_mult
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
+            raise ValueError(f"[agent] reset_interlock_mult must be a finite number >= 0 (0: off), got {v!r}")
+        v = self.reset_interlock_rel
+        if isinstance(v, bool) or not isinstance(v, int | float) or not 0 < v <= 1:
+            raise ValueError(f"[agent] reset_interlock_rel must be a number in (0, 1], got {v!r}")
         if self.current_zero_input and not self.current_from_zero:
             raise ValueError("[agent] current_zero_input = true needs current_from_zero = true")
 

@@ -47,6 +47,7 @@ class FeederSim:
         self.fs = cal.full_scale.reshape(-1)            # (R*6,) peak full scale per channel
         self.present = cal.present                       # (R, 6) bool
         self.sup_pu = cal.sup_pu                         # (R,) float32 supervision levels (0: off)
+        self.il_pu = cal.il_pu                           # (R,) float32 reset interlock levels (0: off)
         self.op_steps = plant.agent.op_steps(self.N)
         self.deadline = plant.agent.deadline_steps(self.N)
         # zone tables: zone_of[owner + 1, r] for owner index -1..R-1
@@ -180,7 +181,7 @@ class FeederSim:
         else:
             old = self.hist.values[:, 0].reshape(B, R, 6)      # pu(n - m + 1), the reset interlock's
             actions = supervise(actions, self.mag, self.sup_pu[None, :], self.counter.reset_action,
-                                self.plant.agent.reset_interlock, old)
+                                self.il_pu[None, :], self.plant.agent.reset_interlock_rel, old)
         trip = self.counter.step(actions.reshape(B * R)).reshape(B, R)
         if trips is not None:
             direct = np.asarray(trips, bool) & live

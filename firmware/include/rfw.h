@@ -103,7 +103,7 @@ uint32_t rfw_checksum(const rfw_tables_t *t);
 
 /* Validate t (version, shapes, samples_per_cycle supported and <= RFW_MAX_SPC, checksum, tick >= 1,
  * zero points in int8, finite positive in_scale and obs_clip, finite k_ch >= 0 and sup_pu >= 0,
- * reset_interlock in 0..1,
+ * finite il_pu >= 0, il_rel in (0, 1],
  * finite normalisation, multipliers and output scales m3) and reset *st. On failure *st is left
  * with magic 0. */
 rfw_status_t rfw_init(rfw_state_t *st, const rfw_tables_t *t);
@@ -116,10 +116,9 @@ rfw_status_t rfw_prefill(rfw_state_t *st, const rfw_tables_t *t, const int16_t c
                          uint32_t n_samples, int64_t n0);
 
 /* One sample: front end, observation, policy, overcurrent supervision (docs/relay_agent.md section
- * 4a: the action is reset while every phase-current magnitude is below t->sup_pu; with
- * t->reset_interlock > 0 and t->sup_pu > 0, a reset is a countdown while the largest is at or above
- * it and not below t->reset_interlock times its largest RFW_HISTORY - 1 samples back), counter
- * machine.
+ * 4a: the action is reset while every phase-current magnitude is below t->sup_pu; the reset
+ * interlock: with t->il_pu > 0, a reset is a countdown while the largest is at or above t->il_pu and
+ * not below t->il_rel times its largest RFW_HISTORY - 1 samples back), counter machine.
  * out may not be NULL. */
 rfw_status_t rfw_step(rfw_state_t *st, const rfw_tables_t *t, const int16_t codes[RFW_N_CH],
                       int breaker_closed, rfw_output_t *out);

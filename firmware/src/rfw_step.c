@@ -34,18 +34,17 @@ static int rfw_supervised(const rfw_tables_t *t, const float pu[RFW_N_CH])
 }
 
 /* Section 4a, the reset interlock: 1 if the policy's reset is refused (it becomes a countdown): the
- * interlock on (reset_interlock > 0) and the supervision too, the largest phase-current magnitude at
- * or above sup_pu and not below reset_interlock times the largest of pu_old (float32 product, then
- * the compare). */
+ * interlock on (il_pu > 0), the largest phase-current magnitude at or above il_pu and not below
+ * il_rel times the largest of pu_old (float32 product, then the compare). */
 static int rfw_interlocked(const rfw_tables_t *t, const float pu[RFW_N_CH], const float pu_old[RFW_N_CH],
                            int32_t action)
 {
     float i_max;
-    if (action != RFW_ACT_RESET || !(t->reset_interlock > 0.0f) || !(t->sup_pu > 0.0f)) {
+    if (action != RFW_ACT_RESET || !(t->il_pu > 0.0f)) {
         return 0;
     }
     i_max = rfw_i_max(pu);
-    return i_max >= t->sup_pu && !(i_max < t->reset_interlock * rfw_i_max(pu_old));
+    return i_max >= t->il_pu && !(i_max < t->il_rel * rfw_i_max(pu_old));
 }
 
 rfw_status_t rfw_prefill(rfw_state_t *st, const rfw_tables_t *t, const int16_t codes[][RFW_N_CH],
@@ -109,7 +108,7 @@ rfw_status_t rfw_step(rfw_state_t *st, const rfw_tables_t *t, const int16_t code
 
     rfw_policy_core(t, out->obs, out->q, &action);
     out->supervised = rfw_supervised(t, pu);
-    out->interlocked = rfw_interlocked(t, pu, st->hist[0], action);
+    out->interlocked = !out->supervised && rfw_interlocked(t, pu, st->hist[0], action);   /* supervision first */
     if (out->supervised) {
         action = RFW_ACT_RESET;
     }

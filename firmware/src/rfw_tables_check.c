@@ -81,7 +81,8 @@ uint32_t rfw_checksum(const rfw_tables_t *t)
     c = rfw_crc_u32(c, t->tick);
     c = rfw_crc_f64s(c, t->k_ch, RFW_N_CH);
     c = rfw_crc_f32s(c, &t->sup_pu, 1u);
-    c = rfw_crc_f32s(c, &t->reset_interlock, 1u);
+    c = rfw_crc_f32s(c, &t->il_pu, 1u);
+    c = rfw_crc_f32s(c, &t->il_rel, 1u);
     c = rfw_crc_f32s(c, t->obs_mean, RFW_N_OBS);
     c = rfw_crc_f32s(c, t->obs_inv_std, RFW_N_OBS);
     c = rfw_crc_f32s(c, &t->obs_clip, 1u);
@@ -139,8 +140,8 @@ rfw_status_t rfw_check_tables_light(const rfw_tables_t *t)
         return RFW_E_PARAM;
     }
     if (!rfw_pos_finite(t->in_scale) || !rfw_pos_finite(t->obs_clip) || !isfinite(t->sup_pu) ||
-        t->sup_pu < 0.0f || !isfinite(t->reset_interlock) || t->reset_interlock < 0.0f ||
-        t->reset_interlock > 1.0f) {
+        t->sup_pu < 0.0f || !isfinite(t->il_pu) || t->il_pu < 0.0f || !rfw_pos_finite(t->il_rel) ||
+        t->il_rel > 1.0f) {
         return RFW_E_PARAM;
     }
     return RFW_OK;
