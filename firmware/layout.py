@@ -12,8 +12,9 @@ from collections.abc import Mapping
 
 import numpy as np
 
-TABLES_VERSION = 5  # 2: obs_clip (docs/relay_agent.md section 3a); 3: float output layer (section 3b);
-#                    4: sup_pu, the overcurrent supervision (section 4a); 5: il_pu, il_rel (the reset interlock, 4a)
+TABLES_VERSION = 6  # 2: obs_clip (docs/relay_agent.md section 3a); 3: float output layer (section 3b);
+#                    4: sup_pu, the overcurrent supervision (section 4a); 5: reset_interlock (ce86f2a only);
+#                    6: il_pu, il_rel (the reset interlock, 4a)
 N_CH, HISTORY, N_OBS, H1, H2, N_ACT, MAX_SPC = 6, 4, 26, 128, 64, 11, 64
 
 # (field, little-endian dtype, shape) in rfw_tables_t order; the checksum covers all but the last.

@@ -249,8 +249,9 @@ def test_checksum_matches_zlib():
         (dict(version=1), "RFW_E_VERSION"),  # the layout before obs_clip
         (dict(version=2), "RFW_E_VERSION"),  # the layout with int8 Q-values (zp3, out_scale)
         (dict(version=3), "RFW_E_VERSION"),  # the layout before sup_pu
-        (dict(version=4), "RFW_E_VERSION"),  # the layout before il_pu, il_rel
-        (dict(version=6), "RFW_E_VERSION"),
+        (dict(version=4), "RFW_E_VERSION"),  # the layout before the reset interlock
+        (dict(version=5), "RFW_E_VERSION"),  # the interlock's first layout (one ratio field)
+        (dict(version=7), "RFW_E_VERSION"),
         (dict(n_obs=25), "RFW_E_SHAPE"),
         (dict(h1=127), "RFW_E_SHAPE"),
         (dict(samples_per_cycle=17), "RFW_E_SHAPE"),

@@ -11,9 +11,10 @@
 
 #include <stdint.h>
 
-#define RFW_TABLES_VERSION 5u  /* 2: obs_clip added; 3: float output layer (zp3, out_scale removed);
+#define RFW_TABLES_VERSION 6u  /* 2: obs_clip added; 3: float output layer (zp3, out_scale removed);
                                   4: sup_pu (the overcurrent supervision, doc section 4a);
-                                  5: il_pu and il_rel (the reset interlock, section 4a) */
+                                  5: reset_interlock (one commit's layout, superseded);
+                                  6: il_pu and il_rel (the reset interlock, section 4a) */
 #define RFW_N_CH 6          /* i_a i_b i_c v_a v_b v_c */
 #define RFW_HISTORY 4       /* m past steps in the observation */
 #define RFW_N_OBS 26        /* RFW_HISTORY * RFW_N_CH + breaker + counter */
