@@ -92,10 +92,9 @@ def tables_fields(
         raise ExportError(f"tick {tick} must be >= 1")
     if np.asarray(k_ch).shape != (N_CH,) or np.any(np.asarray(k_ch, np.float64) < 0):
         raise ExportError(f"k_ch must be {N_CH} non-negative float64 values")
-    if not (np.isfinite(np.float32(sup_pu)) and np.float32(sup_pu) >= 0):
-        raise ExportError(f"sup_pu {sup_pu} must be a finite number >= 0 (0: off)")
-    if not (np.isfinite(np.float32(il_pu)) and np.float32(il_pu) >= 0):
-        raise ExportError(f"il_pu {il_pu} must be a finite number >= 0 (0: off)")
+    for name, level in (("sup_pu", sup_pu), ("il_pu", il_pu)):
+        if not (np.isfinite(np.float32(level)) and np.float32(level) >= 0):
+            raise ExportError(f"{name} {level} must be a finite number >= 0 (0: off)")
     if isinstance(il_rel, bool | np.bool_) or not 0 < np.float32(il_rel) <= 1:
         raise ExportError(f"il_rel {il_rel!r} must be a number in (0, 1]")
     l1, l2, l3 = params.layers

@@ -169,11 +169,10 @@ def export_policy(
     il_rel: float,
 ) -> dict[str, bytes]:
     """All of one relay's artifacts as bytes; ``sup_pu`` the relay's overcurrent supervision level
-    (docs/relay_agent.md section 4a; 0: off), ``il_pu`` and ``il_rel`` its reset interlock's level (0: off)
-    and ratio.
-    Parity is measured on `parity_obs_raw` (default: the calibration observations). The summary JSON
-    carries parity, calibration summary, normalization and quantization figures, for the report and
-    the manifest."""
+    (docs/relay_agent.md section 4a; 0: off), ``il_pu`` and ``il_rel`` its reset interlock's level (0:
+    off) and ratio. Parity is measured on `parity_obs_raw` (default: the calibration observations).
+    The summary JSON carries parity, calibration summary, normalization and quantization figures, for
+    the report and the manifest."""
     raw = np.asarray(calibration_obs_raw, dtype=np.float32)
     if raw.ndim != 2 or raw.shape[1] != N_OBS or len(raw) == 0:
         raise ExportError(f"calibration observations must be (n, {N_OBS}), got {raw.shape}")

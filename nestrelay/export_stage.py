@@ -160,8 +160,9 @@ def run_export(config, policies_dir: Path, out: Path, progress: bool = True, par
 @dataclass(frozen=True)
 class FirmwarePolicy:
     """One relay's exported table set run by the C firmware's policy: obs (n, 26) float32 -> actions
-    (n,). ``sup_pu``, ``il_pu`` and ``il_rel``: the supervision and reset interlock the tables hold
-    (docs/relay_agent.md section 4a), which the simulator applies from the plant (``check_supervision``)."""
+    (n,). Its tables hold the supervision level ``sup_pu`` and the reset interlock's ``il_pu`` and
+    ``il_rel`` (docs/relay_agent.md section 4a), which the simulator applies from the plant
+    (``check_supervision`` compares them)."""
 
     tables: object   # firmware.rfw.Tables
 
@@ -174,13 +175,6 @@ class FirmwarePolicy:
     def sup_pu(self) -> np.float32:
         return np.float32(self.tables["sup_pu"])
 
-    @property
-    def il_pu(self) -> np.float32:
-        return np.float32(self.tables["il_pu"])
-
-    @property
-    def il_rel(self) -> np.float32:
-        return np.float32(self.tables["il_rel"])
 
 
 def check_supervision(plant, policies: Mapping[str, FirmwarePolicy]) -> None:
@@ -188,11 +182,12 @@ def check_supervision(plant, policies: Mapping[str, FirmwarePolicy]) -> None:
     interlock: the evaluation applies the plant's (``FeederSim.step``), a relay the ones in its tables."""
     for relay, p in policies.items():
         i = plant.section.names.index(relay)
-        wants = ((p.sup_pu, plant.calibration.sup_pu[i], "supervision level", " pu", "supervision_mult"),
-                 (p.il_pu, plant.calibration.il_pu[i], "reset interlock level", " pu", "reset_interlock_mult"),
-                 (p.il_rel, np.float32(plant.agent.reset_interlock_rel), "reset interlock ratio", "",
+        wants = (("sup_pu", plant.calibration.sup_pu[i], "supervision level", " pu", "supervision_mult"),
+                 ("il_pu", plant.calibration.il_pu[i], "reset interlock level", " pu", "reset_interlock_mult"),
+                 ("il_rel", np.float32(plant.agent.reset_interlock_rel), "reset interlock ratio", "",
                   "reset_interlock_rel"))
-        for got, want, what, unit, key in wants:
+        for field, want, what, unit, key in wants:
+            got = np.float32(p.tables[field])
             if got != want:
                 raise UserError(f"export: {relay}'s tables hold the {what} {float(got):.6g}{unit}, the config's "
                                 f"is {float(want):.6g}{unit} ([agent] {key}): export again with it")

@@ -516,12 +516,10 @@ class AgentConfig:
             raise ValueError(f"[agent] current_from_zero must be true or false, got {self.current_from_zero!r}")
         if not isinstance(self.current_zero_input, bool):
             raise ValueError(f"[agent] current_zero_input must be true or false, got {self.current_zero_input!r}")
-        v = self.supervision_mult
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
-            raise ValueError(f"[agent] supervision_mult must be a finite number >= 0 (0: off), got {v!r}")
-        v = self.reset_interlock_mult
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
-            raise ValueError(f"[agent] reset_interlock_mult must be a finite number >= 0 (0: off), got {v!r}")
+        for key in ("supervision_mult", "reset_interlock_mult"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"[agent] {key} must be a finite number >= 0 (0: off), got {v!r}")
         v = self.reset_interlock_rel
         if isinstance(v, bool) or not isinstance(v, int | float) or not 0 < v <= 1:
             raise ValueError(f"[agent] reset_interlock_rel must be a number in (0, 1], got {v!r}")

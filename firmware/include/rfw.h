@@ -23,7 +23,7 @@ extern "C" {
 #endif
 
 #define RFW_VERSION_MAJOR 4 /* 2: float Q-values (tables version 3); 3: overcurrent supervision (tables 4);
-                               4: reset interlock (tables 5) */
+                               4: reset interlock (tables 6) */
 #define RFW_VERSION_MINOR 0
 #define RFW_VERSION_PATCH 0
 /* (major << 16) | (minor << 8) | patch */
