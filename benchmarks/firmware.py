@@ -439,15 +439,16 @@ def run(quick: bool = False, config=None, seed=None) -> dict:
     logging.disable(logging.WARNING)  # onnxruntime's quantizer suggests pre-processing on the root logger
     try:
         arts = export_policy(RELAY, net, normalizer, raw, k_ch, spc, agent.tick, f"benchmarks/firmware.py, {source}",
-                             sup_pu=sup_pu, il_pu=il_pu,
-                             il_rel=agent.reset_interlock_rel)
+                             sup_pu=sup_pu, il_pu=il_pu, il_rel=agent.reset_interlock_rel,
+                             il_rise=agent.reset_interlock_rise, il_k=agent.il_k(spc))
     finally:
         logging.disable(previous)
     export_s = time.perf_counter() - t0
     qdq = arts[f"policy_{RELAY}.int8.onnx"]
     mean, inv_std, clip, _step = normalizer_params(normalizer)
     fields = tables_fields(qdq_to_params(qdq), mean, inv_std, k_ch, spc, agent.tick, obs_clip=clip, sup_pu=sup_pu,
-                           il_pu=il_pu, il_rel=agent.reset_interlock_rel)
+                           il_pu=il_pu, il_rel=agent.reset_interlock_rel, il_rise=agent.reset_interlock_rise,
+                           il_k=agent.il_k(spc))
     tables = rfw.Tables.from_arrays({k: v for k, v in fields.items() if k != "checksum"})
     if int(tables["checksum"]) != int(fields["checksum"]):
         raise RuntimeError("table checksum differs between export and firmware binding")

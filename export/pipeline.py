@@ -167,12 +167,15 @@ def export_policy(
     sup_pu: float,
     il_pu: float,
     il_rel: float,
+    il_rise: float,
+    il_k: float,
 ) -> dict[str, bytes]:
     """All of one relay's artifacts as bytes; ``sup_pu`` the relay's overcurrent supervision level
-    (docs/relay_agent.md section 4a; 0: off), ``il_pu`` and ``il_rel`` its reset interlock's level (0:
-    off) and ratio. Parity is measured on `parity_obs_raw` (default: the calibration observations).
-    The summary JSON carries parity, calibration summary, normalization and quantization figures, for
-    the report and the manifest."""
+    (docs/relay_agent.md section 4a; 0: off), ``il_pu``, ``il_rel``, ``il_rise`` and ``il_k`` its reset
+    interlock's level (0: off), decline ratio, rise (0: none needed) and reference step per sample.
+    Parity is measured on `parity_obs_raw` (default: the calibration observations). The summary JSON
+    carries parity, calibration summary, normalization and quantization figures, for the report and
+    the manifest."""
     raw = np.asarray(calibration_obs_raw, dtype=np.float32)
     if raw.ndim != 2 or raw.shape[1] != N_OBS or len(raw) == 0:
         raise ExportError(f"calibration observations must be (n, {N_OBS}), got {raw.shape}")
@@ -192,10 +195,10 @@ def export_policy(
     prov = f"{provenance}; " + ", ".join(f"{k} {v}" for k, v in sorted(versions.items()))
     header, source = generate_tables_c(
         relay, params, mean, inv_std, k_ch, samples_per_cycle, tick, prov, obs_clip=clip, sup_pu=sup_pu,
-        il_pu=il_pu, il_rel=il_rel,
+        il_pu=il_pu, il_rel=il_rel, il_rise=il_rise, il_k=il_k,
     )
     fields = tables_fields(params, mean, inv_std, k_ch, samples_per_cycle, tick, obs_clip=clip, sup_pu=sup_pu,
-                           il_pu=il_pu, il_rel=il_rel)
+                           il_pu=il_pu, il_rel=il_rel, il_rise=il_rise, il_k=il_k)
     p_raw = raw if parity_obs_raw is None else np.asarray(parity_obs_raw, dtype=np.float32)
     px = xn if parity_obs_raw is None else normalize_obs(p_raw, mean, inv_std, clip, step)
     summary = {
@@ -224,8 +227,10 @@ def export_policy(
         },
         "k_ch": [float(v) for v in np.asarray(k_ch, np.float64)],
         "sup_pu": float(fields["sup_pu"]),   # the float32 level the tables hold
-        "il_pu": float(fields["il_pu"]),     # the reset interlock's float32 level and ratio
+        "il_pu": float(fields["il_pu"]),     # the reset interlock's float32 level, ratio, rise and step
         "il_rel": float(fields["il_rel"]),
+        "il_rise": float(fields["il_rise"]),
+        "il_k": float(fields["il_k"]),
         "tables_version": int(fields["version"]),
         "samples_per_cycle": int(samples_per_cycle),
         "tick": int(tick),

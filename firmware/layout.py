@@ -12,9 +12,9 @@ from collections.abc import Mapping
 
 import numpy as np
 
-TABLES_VERSION = 6  # 2: obs_clip (docs/relay_agent.md section 3a); 3: float output layer (section 3b);
+TABLES_VERSION = 7  # 2: obs_clip (docs/relay_agent.md section 3a); 3: float output layer (section 3b);
 #                    4: sup_pu, the overcurrent supervision (section 4a); 5: reset_interlock (ce86f2a only);
-#                    6: il_pu, il_rel (the reset interlock, 4a)
+#                    6: il_pu, il_rel (the reset interlock, 4a); 7: il_rise, il_k (its pick-up on a rise)
 N_CH, HISTORY, N_OBS, H1, H2, N_ACT, MAX_SPC = 6, 4, 26, 128, 64, 11, 64
 
 # (field, little-endian dtype, shape) in rfw_tables_t order; the checksum covers all but the last.
@@ -30,6 +30,8 @@ FIELDS: tuple[tuple[str, str, tuple[int, ...]], ...] = (
     ("sup_pu", "<f4", ()),    # overcurrent supervision level (pu; 0: off): below it the action is reset
     ("il_pu", "<f4", ()),     # reset interlock level (pu; 0: off): at or above it a reset needs a decline
     ("il_rel", "<f4", ()),    # the decline: below il_rel times the current HISTORY - 1 samples back
+    ("il_rise", "<f4", ()),   # the rise it picks up on: il_rise times the slow reference (0: none needed)
+    ("il_k", "<f4", ()),      # the reference's step per sample, in [0, 1]
     ("obs_mean", "<f4", (N_OBS,)),
     ("obs_inv_std", "<f4", (N_OBS,)),
     ("obs_clip", "<f4", ()),

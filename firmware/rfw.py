@@ -206,6 +206,7 @@ class StepOutput:
     action: int  # the action the counter machine got (reset where supervised, countdown where interlocked)
     supervised: bool  # the overcurrent supervision held the relay (doc section 4a)
     interlocked: bool  # the reset interlock made the policy's reset a countdown (section 4a)
+    held: bool  # the reset interlock holds (its pick-up after this sample, whatever the action)
     counter: int
     trip: bool
     tripped: bool
@@ -243,6 +244,7 @@ class Firmware:
                             1 if breaker_closed else 0, o), "rfw_step")
         self.last = StepOutput(
             action=int(o.action), supervised=bool(o.supervised), interlocked=bool(o.interlocked),
+            held=bool(o.held),
             counter=int(o.counter), trip=bool(o.trip), tripped=bool(o.tripped),
             q=np.frombuffer(ffi.buffer(o.q), dtype=np.float32).copy(),
             obs=np.frombuffer(ffi.buffer(o.obs), dtype=np.float32).copy(),
@@ -256,6 +258,11 @@ class Firmware:
     @property
     def tripped(self) -> bool:
         return bool(self._st.cm.tripped)
+
+    @property
+    def il_ref(self) -> np.float32:
+        """The reset interlock's reference current (pu, section 4a)."""
+        return np.float32(self._st.il_ref)
 
     def policy(self, obs) -> tuple[np.ndarray, np.ndarray]:
         """The policy alone on observations (n, 26) float32 (or (26,)) -> (q float32 (n, 11), action (n,))."""

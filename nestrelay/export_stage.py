@@ -72,7 +72,7 @@ def _tables_from_qdq(qdq: bytes, summary: dict):
     fields = tables_fields(params, np.array(norm["mean"], np.float32), np.array(norm["inv_std"], np.float32),
                            np.array(summary["k_ch"], np.float64), summary["samples_per_cycle"], summary["tick"],
                            obs_clip=float(norm["clip"]), sup_pu=summary["sup_pu"], il_pu=summary["il_pu"],
-                           il_rel=summary["il_rel"])
+                           il_rel=summary["il_rel"], il_rise=summary["il_rise"], il_k=summary["il_k"])
     return Tables.from_arrays(fields), params
 
 
@@ -126,7 +126,9 @@ def run_export(config, policies_dir: Path, out: Path, progress: bool = True, par
         try:
             arts = export_policy(relay, net, norm, calib, np.array(cal["k_ch"]), plant.samples_per_cycle,
                                  plant.agent.tick, prov, parity_obs_raw=par, sup_pu=cal["sup_pu"],
-                                 il_pu=cal["il_pu"], il_rel=plant.agent.reset_interlock_rel)
+                                 il_pu=cal["il_pu"], il_rel=plant.agent.reset_interlock_rel,
+                                 il_rise=plant.agent.reset_interlock_rise,
+                                 il_k=plant.agent.il_k(plant.samples_per_cycle))
         except UserError:  # ExportError is one: already one clear line
             raise
         except Exception as exc:  # onnx/onnxruntime failures: one line naming the relay
@@ -160,9 +162,9 @@ def run_export(config, policies_dir: Path, out: Path, progress: bool = True, par
 @dataclass(frozen=True)
 class FirmwarePolicy:
     """One relay's exported table set run by the C firmware's policy: obs (n, 26) float32 -> actions
-    (n,). Its tables hold the supervision level ``sup_pu`` and the reset interlock's ``il_pu`` and
-    ``il_rel`` (docs/relay_agent.md section 4a), which the simulator applies from the plant
-    (``check_supervision`` compares them)."""
+    (n,). Its tables hold the supervision level ``sup_pu`` and the reset interlock's ``il_pu``,
+    ``il_rel``, ``il_rise`` and ``il_k`` (docs/relay_agent.md section 4a), which the simulator applies
+    from the plant (``check_supervision`` compares them)."""
 
     tables: object   # firmware.rfw.Tables
 
@@ -185,7 +187,11 @@ def check_supervision(plant, policies: Mapping[str, FirmwarePolicy]) -> None:
         wants = (("sup_pu", plant.calibration.sup_pu[i], "supervision level", " pu", "supervision_mult"),
                  ("il_pu", plant.calibration.il_pu[i], "reset interlock level", " pu", "reset_interlock_mult"),
                  ("il_rel", np.float32(plant.agent.reset_interlock_rel), "reset interlock ratio", "",
-                  "reset_interlock_rel"))
+                  "reset_interlock_rel"),
+                 ("il_rise", np.float32(plant.agent.reset_interlock_rise), "reset interlock rise", "",
+                  "reset_interlock_rise"),
+                 ("il_k", plant.agent.il_k(plant.samples_per_cycle), "reset interlock reference step", "",
+                  "reset_interlock_memory_cycles"))
         for field, want, what, unit, key in wants:
             got = np.float32(p.tables[field])
             if got != want:

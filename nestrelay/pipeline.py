@@ -213,6 +213,8 @@ def run_evaluation(config, policies_dir: Path, out: Path, episodes: int | None =
                 "rl": {"supervision_mult": plant.agent.supervision_mult,
                        "reset_interlock_mult": plant.agent.reset_interlock_mult,
                        "reset_interlock_rel": plant.agent.reset_interlock_rel,
+                       "reset_interlock_rise": plant.agent.reset_interlock_rise,
+                       "reset_interlock_memory_cycles": plant.agent.reset_interlock_memory_cycles,
                        "supervision_a": dict(zip(names, np.round(plant.calibration.sup_pu.astype(float)
                                                                  * plant.calibration.i_nom_a, 3).tolist(),
                                                  strict=True))}}

@@ -226,7 +226,10 @@ def markdown(report: dict) -> str:
             if sup.get("reset_interlock_mult"):
                 lines.append(f"Reset interlock: at or above {sup['reset_interlock_mult']} times that peak a reset is "
                              f"honoured only once the current has fallen below {sup['reset_interlock_rel']} times "
-                             "its value three samples back.")
+                             "its value three samples back" + (
+                                 f", once it has risen to {sup['reset_interlock_rise']} times its average over "
+                                 f"{sup['reset_interlock_memory_cycles']} cycles (a step, not a load's drift)."
+                                 if sup.get("reset_interlock_rise") else "."))
         lines.append("")
     plots = report.get("plots")
     if plots:

@@ -23,10 +23,10 @@ FW = os.path.join(ROOT, "firmware")
 
 def random_tables(rng: np.random.Generator, *, spc: int = 16, tick: int = 1, ties: bool = False,
                   relu: bool = True, sup_pu: float = 0.0, il_pu: float = 0.0,
-                  il_rel: float = 0.9) -> rfw.Tables:
+                  il_rel: float = 0.9, il_rise: float = 0.0, il_k: float = 0.0) -> rfw.Tables:
     """A random but realistic table set (hidden outputs spread over the int8 range, Q-values over
-    about +-40); supervision level ``sup_pu`` (0: off), reset interlock level ``il_pu`` (0: off) and
-    ratio ``il_rel``."""
+    about +-40); supervision level ``sup_pu`` (0: off), reset interlock level ``il_pu`` (0: off),
+    ratio ``il_rel``, rise ``il_rise`` (0: none needed) and reference step ``il_k``."""
     k_ch = rng.uniform(0.3, 1.5, rfw.N_CH) * 2.0 / (spc * 16384 * 20000)  # ~1 pu at 20000 codes peak
     k_ch[rng.random(rfw.N_CH) < 0.2] = 0.0  # some absent channels
     f = {
@@ -36,6 +36,8 @@ def random_tables(rng: np.random.Generator, *, spc: int = 16, tick: int = 1, tie
         "sup_pu": np.float32(sup_pu),
         "il_pu": np.float32(il_pu),
         "il_rel": np.float32(il_rel),
+        "il_rise": np.float32(il_rise),
+        "il_k": np.float32(il_k),
         "obs_mean": rng.normal(0.5, 0.3, rfw.N_OBS).astype(np.float32),
         "obs_inv_std": rng.uniform(0.5, 4.0, rfw.N_OBS).astype(np.float32),
         "obs_clip": np.float32(2.5),  # random_obs reaches |xn| > 2.5 on ~10% of the features
@@ -223,7 +225,7 @@ def test_objects_no_heap_no_printf_no_mutable_globals(static_lib):
 def test_field_list_matches_header():
     names = [name for name, _ in rfw.ffi.typeof("rfw_tables_t").fields]
     assert names == [f[0] for f in rfw.FIELDS]
-    assert rfw.version() == 0x040000
+    assert rfw.version() == 0x050000
 
 
 def test_coefficient_table_is_current():
@@ -251,7 +253,8 @@ def test_checksum_matches_zlib():
         (dict(version=3), "RFW_E_VERSION"),  # the layout before sup_pu
         (dict(version=4), "RFW_E_VERSION"),  # the layout before the reset interlock
         (dict(version=5), "RFW_E_VERSION"),  # the interlock's first layout (one ratio field)
-        (dict(version=7), "RFW_E_VERSION"),
+        (dict(version=6), "RFW_E_VERSION"),  # the interlock without its rise (il_rise, il_k)
+        (dict(version=8), "RFW_E_VERSION"),
         (dict(n_obs=25), "RFW_E_SHAPE"),
         (dict(h1=127), "RFW_E_SHAPE"),
         (dict(samples_per_cycle=17), "RFW_E_SHAPE"),
@@ -275,6 +278,12 @@ def test_checksum_matches_zlib():
         (dict(il_rel=np.float32(0)), "RFW_E_PARAM"),
         (dict(il_rel=np.float32(1.5)), "RFW_E_PARAM"),
         (dict(il_rel=np.float32(np.nan)), "RFW_E_PARAM"),
+        (dict(il_rise=np.float32(-0.5)), "RFW_E_PARAM"),
+        (dict(il_rise=np.float32(np.nan)), "RFW_E_PARAM"),
+        (dict(il_rise=np.float32(np.inf)), "RFW_E_PARAM"),
+        (dict(il_k=np.float32(-0.01)), "RFW_E_PARAM"),
+        (dict(il_k=np.float32(1.01)), "RFW_E_PARAM"),
+        (dict(il_k=np.float32(np.nan)), "RFW_E_PARAM"),
     ],
 )
 def test_init_refuses_bad_tables(change, status):
@@ -356,7 +365,7 @@ def probe_tables(mean, inv_std, clip, in_scale, feats) -> rfw.Tables:
         w1[j, i] = w2[j, j] = w3[j, j] = 1
     return rfw.Tables.from_arrays({
         "samples_per_cycle": 16, "tick": 1, "k_ch": z(rfw.N_CH), "sup_pu": np.float32(0),
-        "il_pu": np.float32(0), "il_rel": np.float32(1),
+        "il_pu": np.float32(0), "il_rel": np.float32(1), "il_rise": np.float32(0), "il_k": np.float32(0),
         "obs_mean": mean, "obs_inv_std": inv_std, "obs_clip": np.float32(clip),
         "in_scale": np.float32(in_scale), "in_zp": 0,
         "w1": w1, "b1": z(rfw.H1, int), "m1": np.ones(rfw.H1, np.float32), "zp1": 0,
@@ -551,6 +560,7 @@ def run_composed(T: rfw.Tables, fw: rfw.Firmware, codes: np.ndarray, open_at: in
     fw.prefill(codes[:spc])
     fe, cm = RefFrontEnd(T["k_ch"], spc), RefCounter(tick)
     hist = [fe.prefill(codes[:spc], 0)] * 4
+    ref, picked = max(hist[0][0], hist[0][1], hist[0][2]), False   # the interlock's reference, pick-up
     actions, trips, held, sealed = [], 0, 0, 0
     for n in range(len(codes) - spc):
         breaker = n < open_at
@@ -561,8 +571,11 @@ def run_composed(T: rfw.Tables, fw: rfw.Firmware, codes: np.ndarray, open_at: in
         q_ref, a_ref = ref_policy(T, obs[None])
         supervised = bool(max(pu[0], pu[1], pu[2]) < T["sup_pu"])
         i_now, i_old = max(pu[0], pu[1], pu[2]), max(hist[0][0], hist[0][1], hist[0][2])   # float32
-        interlocked = bool(not supervised and T["il_pu"] > 0 and a_ref[0] == 10 and i_now >= T["il_pu"]
-                           and not i_now < T["il_rel"] * i_old)
+        picked = bool(T["il_pu"] > 0 and i_now >= T["il_pu"] and not i_now < T["il_rel"] * i_old
+                      and (picked or i_now >= T["il_rise"] * ref))
+        if not picked:
+            ref = np.float32(ref + np.float32(T["il_k"] * np.float32(i_now - ref)))
+        interlocked = bool(not supervised and picked and a_ref[0] == 10)
         a_exec = 10 if supervised else 0 if interlocked else int(a_ref[0])
         trip_ref = cm.step(a_exec)
         action, counter, trip = fw.step(codes[spc + n], breaker)
@@ -570,7 +583,7 @@ def run_composed(T: rfw.Tables, fw: rfw.Firmware, codes: np.ndarray, open_at: in
         assert fw.last.q.dtype == np.float32
         np.testing.assert_array_equal(fw.last.q.view(np.uint32), q_ref[0].view(np.uint32))
         assert (action, counter, trip, fw.last.tripped) == (a_exec, cm.counter, trip_ref, cm.tripped)
-        assert (fw.last.supervised, fw.last.interlocked) == (supervised, interlocked)
+        assert (fw.last.supervised, fw.last.interlocked, fw.last.held) == (supervised, interlocked, picked)
         actions.append(action)
         trips += trip
         held += supervised
@@ -582,13 +595,14 @@ def run_composed(T: rfw.Tables, fw: rfw.Firmware, codes: np.ndarray, open_at: in
 def test_step_equals_composed_reference():
     """rfw_step == numpy front end + observation + numpy policy + supervision + reset interlock + doc
     counter machine, random tables, the supervision off and at a level the waveforms cross, each with
-    the reset interlock off, on above the level, on alone and on below it (the supervision first;
-    ``test_step_interlock_path`` drives the interlock itself)."""
+    the reset interlock off, on above the level, on alone and on below it (the supervision first),
+    with and without its rise (``test_step_interlock_path`` drives the interlock itself)."""
     rng = np.random.default_rng(30)
     seen, held, steps = set(), 0, 0
-    for tick, spc, sup_pu, il_pu in ((1, 16, 0.0, 0.0), (3, 12, 0.0, 2.0), (1, 16, 2.5, 0.0),
-                                     (3, 12, 2.5, 0.0), (1, 16, 2.5, 3.0), (3, 12, 2.5, 2.0)):
-        T = random_tables(rng, spc=spc, tick=tick, sup_pu=sup_pu, il_pu=il_pu)
+    for tick, spc, sup_pu, il_pu, il_rise in (
+            (1, 16, 0.0, 0.0, 0.0), (3, 12, 0.0, 2.0, 0.0), (1, 16, 2.5, 0.0, 0.0), (3, 12, 2.5, 0.0, 0.0),
+            (1, 16, 2.5, 3.0, 0.0), (3, 12, 2.5, 2.0, 0.0), (1, 16, 0.0, 2.0, 1.3), (3, 12, 2.5, 3.0, 1.5)):
+        T = random_tables(rng, spc=spc, tick=tick, sup_pu=sup_pu, il_pu=il_pu, il_rise=il_rise, il_k=1 / (4 * spc))
         # centre the output layer so that several actions compete
         acc = _ref_acc(T, random_obs(rng, T, 2000), "3")
         bonus = np.zeros(rfw.N_ACT)
@@ -657,7 +671,7 @@ def test_step_interlock_path(tick, sup_pu, il_pu):
     (the waveform is steady before its step), each reset is a countdown: the relay trips 3 counter
     units after arming. Without it, or with its level above every current, it arms and resets for
     ever; under a supervision level above every current the supervision resets it at every step (the
-    supervision first)."""
+    supervision first). (``test_step_interlock_rise`` adds the rise.)"""
     rng = np.random.default_rng(41)
     T = arm_reset_tables(rng, tick=tick, sup_pu=sup_pu, il_pu=il_pu)
     fw = rfw.Firmware(T)
@@ -669,6 +683,21 @@ def test_step_interlock_path(tick, sup_pu, il_pu):
         assert actions[:1 + 3 * tick] == [3] + [0] * 3 * tick and sealed == 3 * tick and fw.tripped
     else:
         assert actions == ([3, 10] * steps)[:steps] and held == sealed == 0 and not fw.tripped
+
+
+@pytest.mark.parametrize("tick", [1, 4])
+def test_step_interlock_rise(tick):
+    """``arm_reset_tables`` with the reset interlock's rise (1.5 times the reference): on the steady
+    waveform before its step no rise is seen, so the relay arms and resets; within a cycle of the step
+    (amplitude x3) the interlock picks up and the relay trips 3 counter units after its last arming."""
+    rng = np.random.default_rng(42)
+    T = arm_reset_tables(rng, tick=tick, il_pu=1e-6, il_rise=1.5, il_k=1 / 64)
+    fw = rfw.Firmware(T)
+    steps, step_at = 100 + 3 * tick + 20, 100
+    actions, _, sealed = run_composed(T, fw, waveform_codes(rng, 16, steps, step_at), open_at=steps)
+    i0 = actions.index(0)   # the first reset the interlock refused
+    assert step_at < i0 < step_at + 16 and actions[:i0] == ([3, 10] * steps)[:i0] and actions[i0 - 1] == 3
+    assert actions[i0:i0 + 3 * tick] == [0] * (3 * tick) and sealed == 3 * tick and fw.tripped
 
 
 # ------------------------------------------------------------------ parity with trainer/relay.py
@@ -718,27 +747,30 @@ def test_counter_machine_equals_trainer(tick):
     assert n_trips >= b // 2
 
 
-@pytest.mark.parametrize("net,il_pu", [("random", 0.0), ("random", 1.2), ("arm_reset", 1.0)])
-def test_step_equals_trainer_pipeline(net, il_pu):
-    """Firmware.step == trainer FrontEnd + History + build_observation + C policy + trainer supervise
-    (with and without the reset interlock) + trainer counter; random tables, and ``arm_reset_tables``
-    (whose resets the interlock refuses)."""
+@pytest.mark.parametrize("net,il_pu,il_rise", [("random", 0.0, 0.0), ("random", 1.2, 0.0), ("random", 1.2, 1.3),
+                                               ("arm_reset", 1.0, 0.0), ("arm_reset", 1.0, 1.3)])
+def test_step_equals_trainer_pipeline(net, il_pu, il_rise):
+    """Firmware.step == trainer FrontEnd + History + build_observation + C policy + trainer
+    ResetInterlock and supervise (with and without the reset interlock, with and without its rise) +
+    trainer counter; random tables, and ``arm_reset_tables`` (whose resets the interlock refuses)."""
     relay = pytest.importorskip("trainer.relay")
     rng = np.random.default_rng(300)
     spc, tick = 16, 2
     if net == "random":
-        T = random_tables(rng, spc=spc, tick=tick, sup_pu=1.0, il_pu=il_pu)
+        T = random_tables(rng, spc=spc, tick=tick, sup_pu=1.0, il_pu=il_pu, il_rise=il_rise, il_k=1 / 64)
         acc = _ref_acc(T, random_obs(rng, T, 2000), "3")
         b3 = T["b3"] - acc.mean(axis=0) + np.where(np.arange(11) < 3, 0.8, 0.0) * acc.std(axis=0)
         T = T.replace(b3=np.rint(b3).astype(np.int64))
     else:
-        T = arm_reset_tables(rng, spc=spc, tick=tick, sup_pu=1.0, il_pu=il_pu)
+        T = arm_reset_tables(rng, spc=spc, tick=tick, sup_pu=1.0, il_pu=il_pu, il_rise=il_rise, il_k=1 / 64)
     codes = waveform_codes(rng, spc, 300)
     fw = rfw.Firmware(T)
     fw.prefill(codes[:spc], 0)
     front, hist, cm = relay.FrontEnd(T["k_ch"], spc), relay.History(1), relay.CounterMachine(1, tick)
     hist.prefill(front.prefill(codes[None, :spc], 0))
-    held = sealed = fw_sealed = 0
+    lock = relay.ResetInterlock(1, T["il_pu"], T["il_rel"], T["il_rise"], T["il_k"])
+    lock.prefill(hist.values[:, -1])
+    held = sealed = fw_sealed = picked = 0
     for n in range(300):
         closed = np.array([n < 250])
         mag = front.step(n, codes[None, spc + n])
@@ -746,14 +778,18 @@ def test_step_equals_trainer_pipeline(net, il_pu):
         obs = relay.build_observation(hist, closed, cm.remaining())
         q, a = rfw.policy(T, obs)
         chosen = a
-        a = relay.supervise(a, mag, T["sup_pu"], il_pu=T["il_pu"], il_rel=T["il_rel"], mag_old_pu=hist.values[:, 0])
+        up = lock.step(mag, hist.values[:, 0])
+        a = relay.supervise(a, mag, T["sup_pu"], held=up)
         sealed += int(chosen[0] == 10 and a[0] == 0)
         trip = cm.step(a)
         action, counter, fw_trip = fw.step(codes[spc + n], bool(closed[0]))
         np.testing.assert_array_equal(fw.last.obs, obs[0])
         np.testing.assert_array_equal(fw.last.q.view(np.uint32), q[0].view(np.uint32))
         assert (action, counter, fw_trip) == (int(a[0]), int(cm.counter[0]), bool(trip[0]))
+        assert fw.last.held == bool(up[0])
+        np.testing.assert_array_equal(fw.il_ref, lock.ref[0])
         held += fw.last.supervised
         fw_sealed += fw.last.interlocked
-    assert fw_sealed == sealed and (sealed > 0) == (net == "arm_reset")
+        picked += bool(up[0])
+    assert fw_sealed == sealed and (picked > 0) == (il_pu > 0) and (sealed > 0) == (net == "arm_reset")
     assert 0 < held < 300 if net == "random" else fw.tripped   # the random waveforms cross the level

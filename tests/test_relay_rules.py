@@ -420,6 +420,11 @@ def test_configs_match_paper_toml():
     ({"reset_interlock_rel": 0.0}, "reset_interlock_rel"), ({"reset_interlock_rel": 1.5}, "reset_interlock_rel"),
     ({"reset_interlock_rel": float("nan")}, "reset_interlock_rel"),
     ({"reset_interlock_rel": True}, "reset_interlock_rel"),
+    ({"reset_interlock_rise": -0.5}, "reset_interlock_rise"),
+    ({"reset_interlock_rise": float("nan")}, "reset_interlock_rise"),
+    ({"reset_interlock_rise": True}, "reset_interlock_rise"),
+    ({"reset_interlock_memory_cycles": 0}, "reset_interlock_memory_cycles"),
+    ({"reset_interlock_memory_cycles": float("inf")}, "reset_interlock_memory_cycles"),
     ({"current_from_zero": 1}, "current_from_zero"), ({"current_from_zero": "true"}, "current_from_zero"),
     ({"current_zero_input": 1}, "current_zero_input"), ({"current_zero_input": True}, "needs current_from_zero"),
 ])

@@ -159,22 +159,29 @@ def test_reset_interlock_refuses_resets_at_or_above_its_level(quick_plant):
     import dataclasses
 
     from trainer.plant import without_supervision
-    from trainer.relay import supervise
+    from trainer.relay import ResetInterlock, supervise
 
     cal = quick_plant.calibration
-    assert quick_plant.agent.reset_interlock_rel == 0.9
+    assert quick_plant.agent.reset_interlock_rel == 0.9 and quick_plant.agent.reset_interlock_rise == 0
     np.testing.assert_array_equal(cal.il_pu, (1.25 * cal.i_peak_pu).astype(np.float32))
-    sup, il = cal.sup_pu[None], cal.il_pu[None]
+    sup, il = cal.sup_pu[None], cal.il_pu
     acts = np.full((1, 5), 10)
-    mag, old = np.zeros((1, 5, 6), np.float32), np.zeros((1, 5, 6), np.float32)
+    mag, old = np.zeros((5, 6), np.float32), np.zeros((5, 6), np.float32)
     # at, above, above the interlock's level; between the supervision's (1.15) and it (1.25); below both
-    mag[0, :, 2] = il[0] * np.float32([1.0, 2.0, 2.0, 0.96, 0.5])
-    old[0, :, 0] = mag[0, :, 2] / np.float32([1.0, 0.95, 0.85, 1.0, 1.0])  # steady, falling by 5%, by 15%
-    np.testing.assert_array_equal(supervise(acts, mag, sup, 10, il, 0.9, old), [[0, 0, 10, 10, 10]])
-    np.testing.assert_array_equal(supervise(acts, mag, sup, 10, il, 0.8, old), [[0, 0, 0, 10, 10]])
-    np.testing.assert_array_equal(supervise(acts, mag, sup, 10, 0 * il, 0.9, old), acts)
-    np.testing.assert_array_equal(supervise(acts, mag, 4 * il, 10, il, 0.9, old), acts)   # the supervision first
-    np.testing.assert_array_equal(supervise(np.full((1, 5), 4), mag, sup, 10, il, 0.9, old), [[4, 4, 4, 4, 10]])
+    mag[:, 2] = il * np.float32([1.0, 2.0, 2.0, 0.96, 0.5])
+    old[:, 0] = mag[:, 2] / np.float32([1.0, 0.95, 0.85, 1.0, 1.0])  # steady, falling by 5%, by 15%
+
+    def held(rel, level=il):
+        lock = ResetInterlock(5, level, rel)
+        lock.prefill(mag)
+        return lock.step(mag, old)[None]
+
+    np.testing.assert_array_equal(supervise(acts, mag[None], sup, 10, held(0.9)), [[0, 0, 10, 10, 10]])
+    np.testing.assert_array_equal(supervise(acts, mag[None], sup, 10, held(0.8)), [[0, 0, 0, 10, 10]])
+    np.testing.assert_array_equal(supervise(acts, mag[None], sup, 10, held(0.9, 0 * il)), acts)
+    # the supervision first
+    np.testing.assert_array_equal(supervise(acts, mag[None], 4 * il[None], 10, held(0.9)), acts)
+    np.testing.assert_array_equal(supervise(np.full((1, 5), 4), mag[None], sup, 10, held(0.9)), [[4, 4, 4, 4, 10]])
     assert np.all(acts == 10)   # the caller's array is not changed
 
     fault = quick_plant.sampler.sample(np.random.default_rng(8), 8, cls=EvalClass.LOCAL_FAULT, relay="R5")
@@ -190,3 +197,37 @@ def test_reset_interlock_refuses_resets_at_or_above_its_level(quick_plant):
     assert np.all(_arm_then_reset(FeederSim(off, 60, np.random.default_rng(0)), fault, 60).trip_step < 0)
     normal = quick_plant.sampler.sample(np.random.default_rng(7), 16, cls=EvalClass.NO_FAULT)
     assert np.all(_arm_then_reset(FeederSim(quick_plant, 40, np.random.default_rng(0)), normal, 40).trip_step < 0)
+
+
+def test_reset_interlock_rise_tells_a_step_from_a_drift():
+    """docs/relay_agent.md section 4a, ``reset_interlock_rise``: the interlock picks up only where the
+    current has risen to ``il_rise`` times its slow reference (an exponential average, frozen while
+    held); a current that drifts above the level with its reference never picks it up, a step does,
+    the pick-up holds past the reference's memory until a decline, and ``il_rise = 0`` is the level
+    and the decline test alone."""
+    from trainer.relay import ResetInterlock
+
+    def run(i_pu, rise):
+        lock = ResetInterlock(1, np.float32(1.2), np.float32(0.9), np.float32(rise), np.float32(1 / 64))
+        mag = np.zeros((len(i_pu), 1, 6), np.float32)
+        mag[:, 0, 1] = i_pu
+        lock.prefill(mag[0])
+        out, refs = [], []
+        for n in range(len(i_pu)):
+            out.append(bool(lock.step(mag[n], mag[max(n - 3, 0)])[0]))
+            refs.append(float(lock.ref[0]))
+        return np.array(out), np.array(refs, np.float32)
+
+    drift = np.linspace(1.0, 1.6, 400, dtype=np.float32)          # a load's slow rise past the level
+    assert not run(drift, 1.1)[0].any() and run(drift, 0.0)[0][-1]
+    step = np.r_[np.full(20, 1.0), np.full(300, 1.4), np.full(20, 1.0)].astype(np.float32)
+    held, refs = run(step, 1.1)
+    assert not held[:20].any() and held[20:320].all() and not held[323:].any()
+    assert refs[20:320].max() == refs[19] and abs(refs[-1] - 1.0) < 0.05   # frozen while held, then tracks
+    small = np.r_[np.full(20, 1.3), np.full(100, 1.35)].astype(np.float32)   # a 4% step over the level
+    assert not run(small, 1.1)[0].any() and run(small, 0.0)[0][20:].all()
+    # float32 arithmetic, one rounding per operation: the reference by hand
+    ref = np.float32(1.0)
+    for i in drift[1:40]:
+        ref = np.float32(ref + np.float32(np.float32(1 / 64) * np.float32(i - ref)))
+    assert run(drift[:40], 1.1)[1][-1] == ref

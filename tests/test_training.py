@@ -85,7 +85,9 @@ def test_export_parity_on_recorded_observations(quick_plant, preset_r5):
     cal = quick_plant.relay_calibration("R5")
     arts = export_policy("R5", agent.q, agent.normalizer, calib, np.array(cal["k_ch"]),
                          quick_plant.samples_per_cycle, quick_plant.agent.tick, "test", parity_obs_raw=par,
-                         sup_pu=cal["sup_pu"], il_pu=cal["il_pu"], il_rel=quick_plant.agent.reset_interlock_rel)
+                         sup_pu=cal["sup_pu"], il_pu=cal["il_pu"], il_rel=quick_plant.agent.reset_interlock_rel,
+                         il_rise=quick_plant.agent.reset_interlock_rise,
+                         il_k=quick_plant.agent.il_k(quick_plant.samples_per_cycle))
     summary = json.loads(arts["summary_R5.json"])
     # the plant's supervision level travels into the C tables (float32, inside the checksum)
     assert cal["sup_pu"] > 0 and summary["sup_pu"] == cal["sup_pu"]
@@ -103,6 +105,11 @@ def test_export_parity_on_recorded_observations(quick_plant, preset_r5):
         check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_pu=np.float32(0)))})
     with pytest.raises(UserError, match=r"interlock ratio 1, the config's is 0.9 \(\[agent\] reset_interlock_rel"):
         check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_rel=np.float32(1)))})
+    assert summary["il_rise"] == 0 and summary["il_k"] == np.float32(1 / 64)
+    with pytest.raises(UserError, match=r"interlock rise 1.3, the config's is 0 \(\[agent\] reset_interlock_rise"):
+        check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_rise=np.float32(1.3)))})
+    with pytest.raises(UserError, match=r"reference step 0.03125, .* \(\[agent\] reset_interlock_memory_cycles"):
+        check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_k=np.float32(1 / 32)))})
 
 
 def test_model_selection_keeps_the_best_validated_network(quick_plant):

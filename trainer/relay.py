@@ -20,7 +20,9 @@ document and parity-tested bit for bit against these functions). Summary:
 - **Overcurrent supervision** (section 4a, beyond the paper): while the largest phase-current magnitude
   ``pu(n)`` is below the relay's ``sup_pu`` (float32 compare; 0: off) the action becomes reset; the
   reset interlock: at or above the relay's ``il_pu`` (0: off) a reset becomes countdown (0) unless
-  that current has fallen below ``il_rel`` times its value ``m - 1`` samples back; see ``supervise``.
+  that current has fallen below ``il_rel`` times its value ``m - 1`` samples back, and (with
+  ``il_rise > 0``) only once it has risen to ``il_rise`` times a slow reference of the pre-disturbance
+  current (a step seen, not a load's drift); see ``supervise`` and ``ResetInterlock``.
 - **Breaker** (section 5): a trip at step ``n`` to a closed, non-stuck breaker opens it at step
   ``n + op_steps`` (the plant sees it open from sample ``n + op_steps + 1``; so does the observation).
   A stuck breaker never opens and its failure is known at step ``n + op_steps``. No reclosing.
@@ -31,7 +33,8 @@ Calling order per step ``n`` (one relay; the caller stacks relays)::
     mag = front.step(n, codes_n)              # (B, 6) float32
     hist.push(mag)
     obs = build_observation(hist, brk.closed, cm.remaining())
-    a = supervise(actions, mag, sup_pu, il_pu=il_pu, il_rel=il_rel, mag_old_pu=hist.values[:, 0])
+    held = lock.step(mag, hist.values[:, 0])  # the reset interlock (a ResetInterlock, prefilled)
+    a = supervise(actions, mag, sup_pu, held=held)
     trip = cm.step(a)                         # a: the actions chosen from obs, supervised
     brk.command(trip, n, stuck)               # call every step, with trip all False if none
     opened = brk.opens_now(n)                 # plant: these breakers are open from sample n+1 on
@@ -306,24 +309,68 @@ class CounterMachine:
         return trip
 
 
-def supervise(actions, mag_pu, sup_pu, reset_action: int = N_ACTIONS - 1, il_pu=0.0, il_rel: float = 1.0,
-              mag_old_pu=None) -> np.ndarray:
+def i_max_pu(mag_pu) -> np.ndarray:
+    """The largest phase-current magnitude (...) float32 of ``mag_pu`` (..., 6) float32 (an absent
+    phase is 0)."""
+    return np.asarray(mag_pu, dtype=np.float32)[..., :3].max(axis=-1)
+
+
+def supervise(actions, mag_pu, sup_pu, reset_action: int = N_ACTIONS - 1, held=None) -> np.ndarray:
     """Section 4a: ``actions`` (...) int with ``reset_action`` (10; ``CounterMachine.reset_action``)
     wherever the largest phase-current magnitude of ``mag_pu`` (..., 6) float32 (the step's ``pu(n)``)
-    is below ``sup_pu`` (broadcast against ``actions``, float32; 0: off, as magnitudes are >= 0).
-    The reset interlock: ``reset_action`` becomes 0 (countdown) wherever ``il_pu > 0`` (broadcast
-    likewise, float32; 0: off) and that current is at or above it and not below ``il_rel`` (float32)
-    times the largest phase-current magnitude of ``mag_old_pu`` (..., 6) float32 (the history's
-    oldest step, ``pu(n - m + 1)``; needed only where the interlock is on). A new array; ``actions``
-    is not changed."""
-    i_max = np.asarray(mag_pu, dtype=np.float32)[..., :3].max(axis=-1)
+    is below ``sup_pu`` (broadcast against ``actions``, float32; 0: off, as magnitudes are >= 0);
+    elsewhere ``reset_action`` becomes 0 (countdown) where ``held`` (broadcast likewise, bool; None:
+    nowhere), the reset interlock's pick-up (``ResetInterlock.step``). A new array; ``actions`` is not
+    changed."""
     a = np.asarray(actions)
-    il = np.asarray(il_pu, dtype=np.float32)
-    if np.any(il > 0):
-        i_old = np.asarray(mag_old_pu, dtype=np.float32)[..., :3].max(axis=-1)
-        falling = i_max < np.float32(il_rel) * i_old      # float32 product, then the compare
-        a = np.where((il > 0) & (i_max >= il) & ~falling & (a == reset_action), 0, a)
-    return np.where(i_max < np.asarray(sup_pu, dtype=np.float32), reset_action, a)
+    if held is not None:
+        a = np.where(np.asarray(held, dtype=bool) & (a == reset_action), 0, a)
+    return np.where(i_max_pu(mag_pu) < np.asarray(sup_pu, dtype=np.float32), reset_action, a)
+
+
+class ResetInterlock:
+    """Section 4a's reset interlock for ``B`` relays: its pick-up ``held`` (B,) bool, under which the
+    policy's resets are countdowns (``supervise``).
+
+    Per relay: level ``il_pu`` (float32; 0: off, never held), ratio ``il_rel`` (float32, in (0, 1]),
+    rise ``il_rise`` (float32 >= 0; 0: no rise needed) and the reference's step ``il_k`` (float32 in
+    [0, 1]). With ``i = i_max(n)``, ``i_old = i_max(n - m + 1)`` (the history's oldest) and the
+    reference ``ref`` (from the previous step)::
+
+        falling = i < il_rel * i_old
+        held    = il_pu > 0 and i >= il_pu and not falling and (held_prev or i >= il_rise * ref)
+        ref     = ref + il_k * (i - ref)   where not held (frozen while held)
+
+    float32 throughout (each product and sum rounded, no fused multiply-add). ``prefill`` sets
+    ``ref`` to the pre-fault cycle's ``i_max`` and ``held`` to False. With ``il_rise = 0`` the pick-up
+    is the level and the decline test alone: the reference plays no part."""
+
+    def __init__(self, batch: int, il_pu, il_rel, il_rise=0.0, il_k=0.0):
+        b = (int(batch),)
+        self.il_pu = np.broadcast_to(np.asarray(il_pu, dtype=np.float32), b)
+        self.il_rel = np.broadcast_to(np.asarray(il_rel, dtype=np.float32), b)
+        self.il_rise = np.broadcast_to(np.asarray(il_rise, dtype=np.float32), b)
+        self.il_k = np.broadcast_to(np.asarray(il_k, dtype=np.float32), b)
+        self.ref = np.zeros(b, dtype=np.float32)
+        self.held = np.zeros(b, dtype=bool)
+
+    def prefill(self, mag_pu, mask=None) -> None:
+        """``ref`` the largest phase current of ``mag_pu`` (B, 6) (the pre-fault cycle's), not held,
+        for the rows in ``mask`` (all if None)."""
+        m = slice(None) if mask is None else np.asarray(mask, dtype=bool)
+        self.ref[m] = i_max_pu(mag_pu)[m]
+        self.held[m] = False
+
+    def step(self, mag_pu, mag_old_pu) -> np.ndarray:
+        """The pick-up after step ``n`` (a new (B,) bool array) from ``pu(n)`` and ``pu(n - m + 1)``
+        (B, 6) float32."""
+        i, i_old = i_max_pu(mag_pu), i_max_pu(mag_old_pu)
+        falling = i < self.il_rel * i_old                          # float32 product, then the compare
+        rise = i >= self.il_rise * self.ref
+        self.held = (self.il_pu > 0) & (i >= self.il_pu) & ~falling & (self.held | rise)
+        track = ~self.held
+        self.ref[track] = self.ref[track] + self.il_k[track] * (i[track] - self.ref[track])
+        return self.held.copy()
 
 
 # --------------------------------------------------------------------------------------------------
@@ -476,7 +523,10 @@ class AgentConfig:
     (section 4a; ``Calibration.sup_pu``); and the reset interlock's (beyond the paper) level
     ``reset_interlock_mult`` in the same multiples (0: off; ``Calibration.il_pu``) and ratio
     ``reset_interlock_rel``, below which the largest phase current must have fallen over the
-    observation's history for a reset at or above that level to be honoured (a clearing seen)."""
+    observation's history for a reset at or above that level to be honoured (a clearing seen), and
+    ``reset_interlock_rise`` (0: off), the rise over a slow reference of the current (an exponential
+    average over ``reset_interlock_memory_cycles``, frozen while the interlock holds) without which the
+    interlock does not pick up: a fault's step, not a load's drift (``ResetInterlock``)."""
 
     history: int = 4
     counter_max: int = 9
@@ -493,6 +543,8 @@ class AgentConfig:
     supervision_mult: float = 0.0
     reset_interlock_mult: float = 0.0
     reset_interlock_rel: float = 0.9
+    reset_interlock_rise: float = 0.0
+    reset_interlock_memory_cycles: float = 4.0
 
     def __post_init__(self):
         for key in ("history", "counter_max", "tick"):
@@ -523,6 +575,12 @@ class AgentConfig:
         v = self.reset_interlock_rel
         if isinstance(v, bool) or not isinstance(v, int | float) or not 0 < v <= 1:
             raise ValueError(f"[agent] reset_interlock_rel must be a number in (0, 1], got {v!r}")
+        v = self.reset_interlock_rise
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
+            raise ValueError(f"[agent] reset_interlock_rise must be a finite number >= 0 (0: off), got {v!r}")
+        v = self.reset_interlock_memory_cycles
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
+            raise ValueError(f"[agent] reset_interlock_memory_cycles must be a finite number > 0, got {v!r}")
         if self.current_zero_input and not self.current_from_zero:
             raise ValueError("[agent] current_zero_input = true needs current_from_zero = true")
 
@@ -573,6 +631,11 @@ class AgentConfig:
         """``primary_deadline_cycles * N`` rounded up: a primary relay that has not tripped this many
         samples after inception has failed (doc section 7), as a stuck breaker has."""
         return int(math.ceil(self.primary_deadline_cycles * samples_per_cycle - 1e-9))
+
+    def il_k(self, samples_per_cycle: int) -> np.float32:
+        """The reset interlock's reference step per sample (``ResetInterlock``): ``float32(1 /
+        (reset_interlock_memory_cycles * N))``, capped at 1."""
+        return np.float32(min(1.0, 1.0 / (self.reset_interlock_memory_cycles * samples_per_cycle)))
 
     def op_steps(self, samples_per_cycle: int) -> int:
         """Breaker operating time in samples: ``breaker_op_cycles * N`` rounded up (never early)."""

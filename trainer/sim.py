@@ -22,7 +22,16 @@ from emulator.plant.section import Zone
 from emulator.plant.waveforms import StepSynth, adc_codes
 from trainer.failures import EpisodeRecord
 from trainer.plant import Plant
-from trainer.relay import Breaker, CounterMachine, FrontEnd, History, build_observation, reward, supervise
+from trainer.relay import (
+    Breaker,
+    CounterMachine,
+    FrontEnd,
+    History,
+    ResetInterlock,
+    build_observation,
+    reward,
+    supervise,
+)
 
 
 @dataclass
@@ -110,6 +119,11 @@ class FeederSim:
         mag0 = self.front.prefill(ring, 0)
         self.hist = History(B * R, self.plant.agent.history)
         self.hist.prefill(mag0)
+        agent = self.plant.agent
+        il = np.broadcast_to(self.il_pu[None, :], (B, R)).reshape(B * R)
+        self.interlock = ResetInterlock(B * R, il, agent.reset_interlock_rel, agent.reset_interlock_rise,
+                                        agent.il_k(N))
+        self.interlock.prefill(mag0)
         self.counter = CounterMachine(B * R, self.plant.agent.tick, self.plant.agent.counter_max)
         self.breaker = Breaker(B * R, self.op_steps)
         self.stuck = scen.breaker_fail.reshape(B * R)
@@ -138,6 +152,7 @@ class FeederSim:
         codes = adc_codes(x, self.fs).reshape(self.B * self.R, 6)
         mag = self.front.step(n, codes)
         self.hist.push(mag)
+        self.held = self.interlock.step(mag, self.hist.values[:, 0]).reshape(self.B, self.R)
         self.mag = mag.reshape(self.B, self.R, 6)
         closed = self.breaker.closed if n > 0 else np.ones(self.B * self.R, bool)
         self.obs = build_observation(self.hist, closed, self.counter.remaining()).reshape(self.B, self.R, -1)
@@ -179,9 +194,7 @@ class FeederSim:
         if actions is None:
             actions = np.zeros((B, R), dtype=np.int64)
         else:
-            old = self.hist.values[:, 0].reshape(B, R, 6)      # pu(n - m + 1), the reset interlock's
-            actions = supervise(actions, self.mag, self.sup_pu[None, :], self.counter.reset_action,
-                                self.il_pu[None, :], self.plant.agent.reset_interlock_rel, old)
+            actions = supervise(actions, self.mag, self.sup_pu[None, :], self.counter.reset_action, self.held)
         trip = self.counter.step(actions.reshape(B * R)).reshape(B, R)
         if trips is not None:
             direct = np.asarray(trips, bool) & live

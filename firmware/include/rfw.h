@@ -22,8 +22,8 @@
 extern "C" {
 #endif
 
-#define RFW_VERSION_MAJOR 4 /* 2: float Q-values (tables version 3); 3: overcurrent supervision (tables 4);
-                               4: reset interlock (tables 6) */
+#define RFW_VERSION_MAJOR 5 /* 2: float Q-values (tables version 3); 3: overcurrent supervision (tables 4);
+                               4: reset interlock (tables 6); 5: its pick-up on a rise (tables 7) */
 #define RFW_VERSION_MINOR 0
 #define RFW_VERSION_PATCH 0
 /* (major << 16) | (minor << 8) | patch */
@@ -73,6 +73,8 @@ typedef struct {
     uint32_t prefilled;
     rfw_frontend_t fe;
     float hist[RFW_HISTORY][RFW_N_CH]; /* pu(n-3) .. pu(n), oldest first */
+    float il_ref;                      /* the reset interlock's reference current (pu, section 4a) */
+    int32_t il_held;                   /* 1 while the reset interlock holds */
     rfw_counter_t cm;
 } rfw_state_t;
 
@@ -82,6 +84,7 @@ typedef struct {
                                  interlocked */
     int32_t supervised;       /* 1 if the supervision held the relay (largest phase current < sup_pu) */
     int32_t interlocked;      /* 1 if the reset interlock made the policy's reset a countdown */
+    int32_t held;             /* 1 while the reset interlock holds (its pick-up, whatever the action) */
     int32_t counter;          /* counter after this step's update (shown in the next observation) */
     int32_t trip;             /* 1 if the trip command is issued at this step */
     int32_t tripped;          /* latched trip state after this step */
@@ -103,7 +106,7 @@ uint32_t rfw_checksum(const rfw_tables_t *t);
 
 /* Validate t (version, shapes, samples_per_cycle supported and <= RFW_MAX_SPC, checksum, tick >= 1,
  * zero points in int8, finite positive in_scale and obs_clip, finite k_ch >= 0 and sup_pu >= 0,
- * finite il_pu >= 0, il_rel in (0, 1],
+ * finite il_pu >= 0, il_rel in (0, 1], finite il_rise >= 0, il_k in [0, 1],
  * finite normalisation, multipliers and output scales m3) and reset *st. On failure *st is left
  * with magic 0. */
 rfw_status_t rfw_init(rfw_state_t *st, const rfw_tables_t *t);
@@ -111,14 +114,17 @@ rfw_status_t rfw_init(rfw_state_t *st, const rfw_tables_t *t);
 /* Start an episode: fill the ring with the pre-fault cycle codes[0..n_samples-1] = samples
  * n0 - N .. n0 - 1 in time order (n_samples must equal N = samples_per_cycle; n0 = 0 is the doc's
  * n = -N .. -1, the same convention as trainer/relay.py FrontEnd.prefill), fill the history with the
- * magnitudes of that ring, reset the counter machine. The next rfw_step is sample n0. */
+ * magnitudes of that ring, set the reset interlock's reference to their largest phase current (not
+ * held), reset the counter machine. The next rfw_step is sample n0. */
 rfw_status_t rfw_prefill(rfw_state_t *st, const rfw_tables_t *t, const int16_t codes[][RFW_N_CH],
                          uint32_t n_samples, int64_t n0);
 
 /* One sample: front end, observation, policy, overcurrent supervision (docs/relay_agent.md section
  * 4a: the action is reset while every phase-current magnitude is below t->sup_pu; the reset
- * interlock: with t->il_pu > 0, a reset is a countdown while the largest is at or above t->il_pu and
- * not below t->il_rel times its largest RFW_HISTORY - 1 samples back), counter machine.
+ * interlock: with t->il_pu > 0, a reset is a countdown while it holds: the largest at or above
+ * t->il_pu, not below t->il_rel times its largest RFW_HISTORY - 1 samples back, and held at the
+ * previous sample or at or above t->il_rise times the reference st->il_ref, which follows the largest
+ * by ref += il_k * (largest - ref) while not held and starts at the prefill's), counter machine.
  * out may not be NULL. */
 rfw_status_t rfw_step(rfw_state_t *st, const rfw_tables_t *t, const int16_t codes[RFW_N_CH],
                       int breaker_closed, rfw_output_t *out);

@@ -11,10 +11,11 @@
 
 #include <stdint.h>
 
-#define RFW_TABLES_VERSION 6u  /* 2: obs_clip added; 3: float output layer (zp3, out_scale removed);
+#define RFW_TABLES_VERSION 7u  /* 2: obs_clip added; 3: float output layer (zp3, out_scale removed);
                                   4: sup_pu (the overcurrent supervision, doc section 4a);
                                   5: reset_interlock (one commit's layout, superseded);
-                                  6: il_pu and il_rel (the reset interlock, section 4a) */
+                                  6: il_pu and il_rel (the reset interlock, section 4a);
+                                  7: il_rise and il_k (the interlock's pick-up on a rise) */
 #define RFW_N_CH 6          /* i_a i_b i_c v_a v_b v_c */
 #define RFW_HISTORY 4       /* m past steps in the observation */
 #define RFW_N_OBS 26        /* RFW_HISTORY * RFW_N_CH + breaker + counter */
@@ -32,11 +33,15 @@ typedef struct {
     float sup_pu;                   /* overcurrent supervision (doc section 4a): while the largest phase-
                                        current magnitude (pu) is below it, the action is reset (10);
                                        0 = off; finite, >= 0 */
-    float il_pu;                    /* the reset interlock (section 4a): while that magnitude is at or
-                                       above il_pu and not below il_rel times its largest RFW_HISTORY - 1
-                                       samples back, a reset (10) is a countdown (0); 0 = off; finite,
-                                       >= 0 */
+    float il_pu;                    /* the reset interlock (section 4a): while it holds, a reset (10) is
+                                       a countdown (0). It picks up where that magnitude is at or above
+                                       il_pu, not below il_rel times its largest RFW_HISTORY - 1 samples
+                                       back, and (held before, or at or above il_rise times the
+                                       reference); 0 = off; finite, >= 0 */
     float il_rel;                   /* finite, in (0, 1] */
+    float il_rise;                  /* finite, >= 0 (0: no rise needed) */
+    float il_k;                     /* the reference's step per sample while not held: ref += il_k *
+                                       (magnitude - ref); in [0, 1] */
     float obs_mean[RFW_N_OBS];      /* input normalization: xn = (obs - mean) * inv_std, */
     float obs_inv_std[RFW_N_OBS];
     float obs_clip;                 /* then xn = min(max(xn, -clip), clip); finite, > 0 (doc 3a) */

@@ -33,18 +33,22 @@ static int rfw_supervised(const rfw_tables_t *t, const float pu[RFW_N_CH])
     return rfw_i_max(pu) < t->sup_pu;
 }
 
-/* Section 4a, the reset interlock: 1 if the policy's reset is refused (it becomes a countdown): the
- * interlock on (il_pu > 0), the largest phase-current magnitude at or above il_pu and not below
- * il_rel times the largest of pu_old (float32 product, then the compare). */
-static int rfw_interlocked(const rfw_tables_t *t, const float pu[RFW_N_CH], const float pu_old[RFW_N_CH],
-                           int32_t action)
+/* Section 4a, the reset interlock's pick-up after this sample (st->il_held, returned), with i the
+ * largest phase-current magnitude of pu and i_old that of pu_old (RFW_HISTORY - 1 samples back):
+ *     held = il_pu > 0 and i >= il_pu and not i < il_rel * i_old and (held before or i >= il_rise * ref)
+ * then, where not held, ref = ref + il_k * (i - ref). float32: each product and sum rounded (the
+ * build has -ffp-contract=off), as trainer.relay.ResetInterlock. */
+static int rfw_interlock_step(rfw_state_t *st, const rfw_tables_t *t, const float pu[RFW_N_CH],
+                              const float pu_old[RFW_N_CH])
 {
-    float i_max;
-    if (action != RFW_ACT_RESET || !(t->il_pu > 0.0f)) {
-        return 0;
+    const float i = rfw_i_max(pu);
+    const int falling = i < t->il_rel * rfw_i_max(pu_old);
+    const int rise = i >= t->il_rise * st->il_ref;
+    st->il_held = t->il_pu > 0.0f && i >= t->il_pu && !falling && (st->il_held || rise);
+    if (!st->il_held) {
+        st->il_ref = st->il_ref + t->il_k * (i - st->il_ref);
     }
-    i_max = rfw_i_max(pu);
-    return i_max >= t->il_pu && !(i_max < t->il_rel * rfw_i_max(pu_old));
+    return st->il_held;
 }
 
 rfw_status_t rfw_prefill(rfw_state_t *st, const rfw_tables_t *t, const int16_t codes[][RFW_N_CH],
@@ -67,6 +71,8 @@ rfw_status_t rfw_prefill(rfw_state_t *st, const rfw_tables_t *t, const int16_t c
     for (h = 0; h < RFW_HISTORY; ++h) {
         memcpy(st->hist[h], pu, sizeof pu);
     }
+    st->il_ref = rfw_i_max(pu);
+    st->il_held = 0;
     (void)rfw_counter_reset(&st->cm);
     st->prefilled = RFW_READY;
     return RFW_OK;
@@ -107,8 +113,9 @@ rfw_status_t rfw_step(rfw_state_t *st, const rfw_tables_t *t, const int16_t code
     out->obs[RFW_HISTORY * RFW_N_CH + 1] = (float)st->cm.counter - (float)st->cm.phase / (float)t->tick;
 
     rfw_policy_core(t, out->obs, out->q, &action);
+    out->held = rfw_interlock_step(st, t, pu, st->hist[0]);
     out->supervised = rfw_supervised(t, pu);
-    out->interlocked = !out->supervised && rfw_interlocked(t, pu, st->hist[0], action);   /* supervision first */
+    out->interlocked = !out->supervised && out->held && action == RFW_ACT_RESET;   /* supervision first */
     if (out->supervised) {
         action = RFW_ACT_RESET;
     }
