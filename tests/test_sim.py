@@ -154,17 +154,17 @@ def test_reset_interlock_refuses_resets_at_or_above_its_level(quick_plant):
     normal-operation peak) a reset is a countdown unless the current has fallen below
     ``reset_interlock_rel`` times its value three samples back; below ``sup_pu`` the supervision's
     reset comes first, and ``il_pu = 0`` is off. So a relay that arms and then resets in a bolted fault
-    trips; without the interlock it never does, and in normal operation the supervision holds it
-    reset either way."""
+    trips (the preset's interlock, its rise seen at inception); without the interlock it never does,
+    and in normal operation the supervision holds it reset either way."""
     import dataclasses
 
     from trainer.plant import without_supervision
     from trainer.relay import ResetInterlock, supervise
 
     cal = quick_plant.calibration
-    assert quick_plant.agent.reset_interlock_rel == 0.9 and quick_plant.agent.reset_interlock_rise == 0
-    np.testing.assert_array_equal(cal.il_pu, (1.25 * cal.i_peak_pu).astype(np.float32))
-    sup, il = cal.sup_pu[None], cal.il_pu
+    assert quick_plant.agent.reset_interlock_rel == 0.9 and quick_plant.agent.reset_interlock_rise == 1.4
+    np.testing.assert_array_equal(cal.il_pu, (1.15 * cal.i_peak_pu).astype(np.float32))   # the preset's
+    sup, il = cal.sup_pu[None], (1.25 * cal.i_peak_pu).astype(np.float32)                 # a level above it
     acts = np.full((1, 5), 10)
     mag, old = np.zeros((5, 6), np.float32), np.zeros((5, 6), np.float32)
     # at, above, above the interlock's level; between the supervision's (1.15) and it (1.25); below both

@@ -100,14 +100,15 @@ def test_export_parity_on_recorded_observations(quick_plant, preset_r5):
     check_supervision(quick_plant, {"R5": FirmwarePolicy(tables)})
     with pytest.raises(UserError, match="R5's tables hold the supervision level 0 pu"):
         check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(sup_pu=np.float32(0)))})
-    assert cal["il_pu"] > cal["sup_pu"] and summary["il_pu"] == cal["il_pu"] and summary["il_rel"] == np.float32(0.9)
+    assert cal["il_pu"] == cal["sup_pu"] > 0 and summary["il_pu"] == cal["il_pu"]   # the preset: at the supervision's
+    assert summary["il_rel"] == np.float32(0.9)
     with pytest.raises(UserError, match="R5's tables hold the reset interlock level 0 pu"):
         check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_pu=np.float32(0)))})
     with pytest.raises(UserError, match=r"interlock ratio 1, the config's is 0.9 \(\[agent\] reset_interlock_rel"):
         check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_rel=np.float32(1)))})
-    assert summary["il_rise"] == 0 and summary["il_k"] == np.float32(1 / 64)
-    with pytest.raises(UserError, match=r"interlock rise 1.3, the config's is 0 \(\[agent\] reset_interlock_rise"):
-        check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_rise=np.float32(1.3)))})
+    assert summary["il_rise"] == np.float32(1.4) and summary["il_k"] == np.float32(1 / 64)
+    with pytest.raises(UserError, match=r"interlock rise 0, the config's is 1.4 \(\[agent\] reset_interlock_rise"):
+        check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_rise=np.float32(0)))})
     with pytest.raises(UserError, match=r"reference step 0.03125, .* \(\[agent\] reset_interlock_memory_cycles"):
         check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_k=np.float32(1 / 32)))})
 
