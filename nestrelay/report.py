@@ -224,12 +224,12 @@ def markdown(report: dict) -> str:
             lines += ["", f"RL overcurrent supervision ({sup['supervision_mult']} times the normal-operation "
                           f"peak; below it the counter is held reset, `docs/relay_agent.md` section 4a): {levels}."]
             if sup.get("reset_interlock_mult"):
-                lines.append(f"Reset interlock: at or above {sup['reset_interlock_mult']} times that peak a reset is "
-                             f"honoured only once the current has fallen below {sup['reset_interlock_rel']} times "
-                             "its value three samples back" + (
-                                 f", once it has risen to {sup['reset_interlock_rise']} times its average over "
-                                 f"{sup['reset_interlock_memory_cycles']} cycles (a step, not a load's drift)."
-                                 if sup.get("reset_interlock_rise") else "."))
+                rise = (f"once the current has risen to {sup['reset_interlock_rise']} times its average over "
+                        f"{sup['reset_interlock_memory_cycles']} cycles (a step, not a load's drift), "
+                        if sup.get("reset_interlock_rise") else "")
+                lines.append(f"Reset interlock: {rise}at or above {sup['reset_interlock_mult']} "
+                             f"times that peak a reset is honoured only once the current has fallen below "
+                             f"{sup['reset_interlock_rel']} times its value three samples back.")
         lines.append("")
     plots = report.get("plots")
     if plots:

@@ -41,7 +41,8 @@ def test_markdown_has_every_section():
     assert "- Threshold: none" in md
     assert "RL overcurrent supervision (1.15 times the normal-operation peak" in md and "R5 2.4 A" in md
     assert "at or above 1.5 times that peak a reset is honoured only once the current has fallen below 0.9" in md
-    assert "three samples back." in md and "risen" not in md
-    rise = {**REPORT["settings"]["rl"], "reset_interlock_rise": 1.3, "reset_interlock_memory_cycles": 4.0}
+    assert "Reset interlock: at or above" in md and "risen" not in md
+    rise = {**REPORT["settings"]["rl"], "reset_interlock_rise": 1.4, "reset_interlock_memory_cycles": 4.0}
     md = markdown({**REPORT, "settings": {**REPORT["settings"], "rl": rise}})
-    assert "three samples back, once it has risen to 1.3 times its average over 4.0 cycles" in md
+    assert ("Reset interlock: once the current has risen to 1.4 times its average over 4.0 cycles (a step, not "
+            "a load's drift), at or above 1.5 times that peak a reset is honoured only once") in md
