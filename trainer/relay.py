@@ -368,8 +368,7 @@ class ResetInterlock:
         falling = i < self.il_rel * i_old                          # float32 product, then the compare
         rise = i >= self.il_rise * self.ref
         self.held = (self.il_pu > 0) & (i >= self.il_pu) & ~falling & (self.held | rise)
-        track = ~self.held
-        self.ref[track] = self.ref[track] + self.il_k[track] * (i[track] - self.ref[track])
+        self.ref = np.where(self.held, self.ref, self.ref + self.il_k * (i - self.ref))   # float32
         return self.held.copy()
 
 
