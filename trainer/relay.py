@@ -354,12 +354,10 @@ class ResetInterlock:
         self.ref = np.zeros(b, dtype=np.float32)
         self.held = np.zeros(b, dtype=bool)
 
-    def prefill(self, mag_pu, mask=None) -> None:
-        """``ref`` the largest phase current of ``mag_pu`` (B, 6) (the pre-fault cycle's), not held,
-        for the rows in ``mask`` (all if None)."""
-        m = slice(None) if mask is None else np.asarray(mask, dtype=bool)
-        self.ref[m] = i_max_pu(mag_pu)[m]
-        self.held[m] = False
+    def prefill(self, mag_pu) -> None:
+        """``ref`` the largest phase current of ``mag_pu`` (B, 6) (the pre-fault cycle's), not held."""
+        self.ref = i_max_pu(mag_pu)
+        self.held = np.zeros_like(self.held)
 
     def step(self, mag_pu, mag_old_pu) -> np.ndarray:
         """The pick-up after step ``n`` (a new (B,) bool array) from ``pu(n)`` and ``pu(n - m + 1)``

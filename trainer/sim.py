@@ -120,9 +120,8 @@ class FeederSim:
         self.hist = History(B * R, self.plant.agent.history)
         self.hist.prefill(mag0)
         agent = self.plant.agent
-        il = np.broadcast_to(self.il_pu[None, :], (B, R)).reshape(B * R)
-        self.interlock = ResetInterlock(B * R, il, agent.reset_interlock_rel, agent.reset_interlock_rise,
-                                        agent.il_k(N))
+        self.interlock = ResetInterlock(B * R, np.tile(self.il_pu, B), agent.reset_interlock_rel,
+                                        agent.reset_interlock_rise, agent.il_k(N))
         self.interlock.prefill(mag0)
         self.counter = CounterMachine(B * R, self.plant.agent.tick, self.plant.agent.counter_max)
         self.breaker = Breaker(B * R, self.op_steps)
