@@ -440,7 +440,8 @@ def run(quick: bool = False, config=None, seed=None) -> dict:
     try:
         arts = export_policy(RELAY, net, normalizer, raw, k_ch, spc, agent.tick, f"benchmarks/firmware.py, {source}",
                              sup_pu=sup_pu, il_pu=il_pu, il_rel=agent.reset_interlock_rel,
-                             il_rise=agent.reset_interlock_rise, il_k=agent.il_k(spc))
+                             il_rise=agent.reset_interlock_rise, il_k=agent.il_k(spc),
+                             il_v_hold=agent.reset_interlock_v_hold_pu, il_v_rise=agent.reset_interlock_v_rise_pu)
     finally:
         logging.disable(previous)
     export_s = time.perf_counter() - t0
@@ -448,7 +449,8 @@ def run(quick: bool = False, config=None, seed=None) -> dict:
     mean, inv_std, clip, _step = normalizer_params(normalizer)
     fields = tables_fields(qdq_to_params(qdq), mean, inv_std, k_ch, spc, agent.tick, obs_clip=clip, sup_pu=sup_pu,
                            il_pu=il_pu, il_rel=agent.reset_interlock_rel, il_rise=agent.reset_interlock_rise,
-                           il_k=agent.il_k(spc))
+                           il_k=agent.il_k(spc), il_v_hold=agent.reset_interlock_v_hold_pu,
+                           il_v_rise=agent.reset_interlock_v_rise_pu)
     tables = rfw.Tables.from_arrays({k: v for k, v in fields.items() if k != "checksum"})
     if int(tables["checksum"]) != int(fields["checksum"]):
         raise RuntimeError("table checksum differs between export and firmware binding")

@@ -79,12 +79,15 @@ def tables_fields(
     il_rel: float,
     il_rise: float,
     il_k: float,
+    il_v_hold: float,
+    il_v_rise: float,
 ) -> OrderedDict[str, np.ndarray]:
     """Every rfw_tables_t field in struct order (numpy arrays of the C types), checksum last.
     ``obs_clip``: the normalizer's clip (``table_clip``: inf is stored as FLT_MAX); ``sup_pu``: the
     relay's overcurrent supervision level (docs/relay_agent.md section 4a; 0: off), stored as float32;
-    ``il_pu``, ``il_rel``, ``il_rise``, ``il_k``: the reset interlock's level (0: off), decline ratio, rise
-    (0: none needed) and reference step per sample (section 4a), stored as float32."""
+    ``il_pu``, ``il_rel``, ``il_rise``, ``il_k``, ``il_v_hold``, ``il_v_rise``: the reset interlock's level
+    (0: off), decline ratio, rise (0: none needed), reference step per sample, voltage hold (pu; 0: off)
+    and the voltage recovery that releases it (pu) (section 4a), stored as float32."""
     if params.shapes != (N_OBS, H1, H2, N_ACT):
         raise ExportError(
             f"network shapes {params.shapes} do not match the firmware's {(N_OBS, H1, H2, N_ACT)}"
@@ -95,9 +98,11 @@ def tables_fields(
         raise ExportError(f"tick {tick} must be >= 1")
     if np.asarray(k_ch).shape != (N_CH,) or np.any(np.asarray(k_ch, np.float64) < 0):
         raise ExportError(f"k_ch must be {N_CH} non-negative float64 values")
-    for name, level in (("sup_pu", sup_pu), ("il_pu", il_pu), ("il_rise", il_rise)):
+    for name, level in (("sup_pu", sup_pu), ("il_pu", il_pu), ("il_rise", il_rise), ("il_v_hold", il_v_hold)):
         if not (np.isfinite(np.float32(level)) and np.float32(level) >= 0):
             raise ExportError(f"{name} {level} must be a finite number >= 0 (0: off)")
+    if not (np.isfinite(np.float32(il_v_rise)) and np.float32(il_v_rise) >= 0):
+        raise ExportError(f"il_v_rise {il_v_rise} must be a finite number >= 0")
     if isinstance(il_rel, bool | np.bool_) or not 0 < np.float32(il_rel) <= 1:
         raise ExportError(f"il_rel {il_rel!r} must be a number in (0, 1]")
     if isinstance(il_k, bool | np.bool_) or not 0 <= np.float32(il_k) <= 1:
@@ -121,6 +126,8 @@ def tables_fields(
         "il_rel": np.float32(il_rel),
         "il_rise": np.float32(il_rise),
         "il_k": np.float32(il_k),
+        "il_v_hold": np.float32(il_v_hold),
+        "il_v_rise": np.float32(il_v_rise),
         "obs_mean": np.asarray(normalizer_mean, np.float32).reshape(-1),
         "obs_inv_std": np.asarray(normalizer_inv_std, np.float32).reshape(-1),
         "obs_clip": table_clip(obs_clip),
@@ -198,13 +205,16 @@ def generate_tables_c(
     il_rel: float,
     il_rise: float,
     il_k: float,
+    il_v_hold: float,
+    il_v_rise: float,
 ) -> tuple[str, str]:
     """(header text of rfw_tables_<relay>.h, source text of rfw_tables_<relay>.c)."""
     if not _C_RELAY.match(relay):
         raise ExportError(f"relay name {relay!r} is not a C identifier")
     fields = tables_fields(
         params, normalizer_mean, normalizer_inv_std, k_ch, samples_per_cycle, tick, obs_clip=obs_clip,
-        sup_pu=sup_pu, il_pu=il_pu, il_rel=il_rel, il_rise=il_rise, il_k=il_k,
+        sup_pu=sup_pu, il_pu=il_pu, il_rel=il_rel, il_rise=il_rise, il_k=il_k, il_v_hold=il_v_hold,
+        il_v_rise=il_v_rise,
     )
     prov = _provenance_line(relay, provenance)
     guard = f"RFW_TABLES_{relay.upper()}_H"

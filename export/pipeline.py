@@ -169,10 +169,13 @@ def export_policy(
     il_rel: float,
     il_rise: float,
     il_k: float,
+    il_v_hold: float,
+    il_v_rise: float,
 ) -> dict[str, bytes]:
     """All of one relay's artifacts as bytes; ``sup_pu`` the relay's overcurrent supervision level
-    (docs/relay_agent.md section 4a; 0: off), ``il_pu``, ``il_rel``, ``il_rise`` and ``il_k`` its reset
-    interlock's level (0: off), decline ratio, rise (0: none needed) and reference step per sample.
+    (docs/relay_agent.md section 4a; 0: off), ``il_pu``, ``il_rel``, ``il_rise``, ``il_k``, ``il_v_hold``
+    and ``il_v_rise`` its reset interlock's level (0: off), decline ratio, rise (0: none needed),
+    reference step per sample, voltage hold (0: off) and the voltage recovery that releases it.
     Parity is measured on `parity_obs_raw` (default: the calibration observations). The summary JSON
     carries parity, calibration summary, normalization and quantization figures, for the report and
     the manifest."""
@@ -195,10 +198,11 @@ def export_policy(
     prov = f"{provenance}; " + ", ".join(f"{k} {v}" for k, v in sorted(versions.items()))
     header, source = generate_tables_c(
         relay, params, mean, inv_std, k_ch, samples_per_cycle, tick, prov, obs_clip=clip, sup_pu=sup_pu,
-        il_pu=il_pu, il_rel=il_rel, il_rise=il_rise, il_k=il_k,
+        il_pu=il_pu, il_rel=il_rel, il_rise=il_rise, il_k=il_k, il_v_hold=il_v_hold, il_v_rise=il_v_rise,
     )
     fields = tables_fields(params, mean, inv_std, k_ch, samples_per_cycle, tick, obs_clip=clip, sup_pu=sup_pu,
-                           il_pu=il_pu, il_rel=il_rel, il_rise=il_rise, il_k=il_k)
+                           il_pu=il_pu, il_rel=il_rel, il_rise=il_rise, il_k=il_k, il_v_hold=il_v_hold,
+                           il_v_rise=il_v_rise)
     p_raw = raw if parity_obs_raw is None else np.asarray(parity_obs_raw, dtype=np.float32)
     px = xn if parity_obs_raw is None else normalize_obs(p_raw, mean, inv_std, clip, step)
     summary = {
@@ -231,6 +235,8 @@ def export_policy(
         "il_rel": float(fields["il_rel"]),
         "il_rise": float(fields["il_rise"]),
         "il_k": float(fields["il_k"]),
+        "il_v_hold": float(fields["il_v_hold"]),
+        "il_v_rise": float(fields["il_v_rise"]),
         "tables_version": int(fields["version"]),
         "samples_per_cycle": int(samples_per_cycle),
         "tick": int(tick),

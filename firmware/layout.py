@@ -12,9 +12,10 @@ from collections.abc import Mapping
 
 import numpy as np
 
-TABLES_VERSION = 7  # 2: obs_clip (docs/relay_agent.md section 3a); 3: float output layer (section 3b);
+TABLES_VERSION = 8  # 2: obs_clip (docs/relay_agent.md section 3a); 3: float output layer (section 3b);
 #                    4: sup_pu, the overcurrent supervision (section 4a); 5: reset_interlock (ce86f2a only);
-#                    6: il_pu, il_rel (the reset interlock, 4a); 7: il_rise, il_k (its pick-up on a rise)
+#                    6: il_pu, il_rel (the reset interlock, 4a); 7: il_rise, il_k (its pick-up on a rise);
+#                    8: il_v_hold, il_v_rise (its voltage hold)
 N_CH, HISTORY, N_OBS, H1, H2, N_ACT, MAX_SPC = 6, 4, 26, 128, 64, 11, 64
 
 # (field, little-endian dtype, shape) in rfw_tables_t order; the checksum covers all but the last.
@@ -32,6 +33,8 @@ FIELDS: tuple[tuple[str, str, tuple[int, ...]], ...] = (
     ("il_rel", "<f4", ()),    # the decline: below il_rel times the current HISTORY - 1 samples back
     ("il_rise", "<f4", ()),   # the rise it picks up on: il_rise times the slow reference (0: none needed)
     ("il_k", "<f4", ()),      # the reference's step per sample, in [0, 1]
+    ("il_v_hold", "<f4", ()),  # no clearing seen under a voltage below it (pu; 0: off) ...
+    ("il_v_rise", "<f4", ()),  # ... unless a phase voltage rose by more than this (pu) over the history
     ("obs_mean", "<f4", (N_OBS,)),
     ("obs_inv_std", "<f4", (N_OBS,)),
     ("obs_clip", "<f4", ()),

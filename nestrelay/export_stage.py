@@ -72,7 +72,8 @@ def _tables_from_qdq(qdq: bytes, summary: dict):
     fields = tables_fields(params, np.array(norm["mean"], np.float32), np.array(norm["inv_std"], np.float32),
                            np.array(summary["k_ch"], np.float64), summary["samples_per_cycle"], summary["tick"],
                            obs_clip=float(norm["clip"]), sup_pu=summary["sup_pu"], il_pu=summary["il_pu"],
-                           il_rel=summary["il_rel"], il_rise=summary["il_rise"], il_k=summary["il_k"])
+                           il_rel=summary["il_rel"], il_rise=summary["il_rise"], il_k=summary["il_k"],
+                           il_v_hold=summary["il_v_hold"], il_v_rise=summary["il_v_rise"])
     return Tables.from_arrays(fields), params
 
 
@@ -128,7 +129,9 @@ def run_export(config, policies_dir: Path, out: Path, progress: bool = True, par
                                  plant.agent.tick, prov, parity_obs_raw=par, sup_pu=cal["sup_pu"],
                                  il_pu=cal["il_pu"], il_rel=plant.agent.reset_interlock_rel,
                                  il_rise=plant.agent.reset_interlock_rise,
-                                 il_k=plant.agent.il_k(plant.samples_per_cycle))
+                                 il_k=plant.agent.il_k(plant.samples_per_cycle),
+                                 il_v_hold=plant.agent.reset_interlock_v_hold_pu,
+                                 il_v_rise=plant.agent.reset_interlock_v_rise_pu)
         except UserError:  # ExportError is one: already one clear line
             raise
         except Exception as exc:  # onnx/onnxruntime failures: one line naming the relay
@@ -163,8 +166,8 @@ def run_export(config, policies_dir: Path, out: Path, progress: bool = True, par
 class FirmwarePolicy:
     """One relay's exported table set run by the C firmware's policy: obs (n, 26) float32 -> actions
     (n,). Its tables hold the supervision level ``sup_pu`` and the reset interlock's ``il_pu``,
-    ``il_rel``, ``il_rise`` and ``il_k`` (docs/relay_agent.md section 4a), which the simulator applies
-    from the plant (``check_supervision`` compares them)."""
+    ``il_rel``, ``il_rise``, ``il_k``, ``il_v_hold`` and ``il_v_rise`` (docs/relay_agent.md section 4a),
+    which the simulator applies from the plant (``check_supervision`` compares them)."""
 
     tables: object   # firmware.rfw.Tables
 
@@ -191,7 +194,11 @@ def check_supervision(plant, policies: Mapping[str, FirmwarePolicy]) -> None:
                  ("il_rise", np.float32(plant.agent.reset_interlock_rise), "reset interlock rise", "",
                   "reset_interlock_rise"),
                  ("il_k", plant.agent.il_k(plant.samples_per_cycle), "reset interlock reference step", "",
-                  "reset_interlock_memory_cycles"))
+                  "reset_interlock_memory_cycles"),
+                 ("il_v_hold", np.float32(plant.agent.reset_interlock_v_hold_pu), "reset interlock voltage hold",
+                  " pu", "reset_interlock_v_hold_pu"),
+                 ("il_v_rise", np.float32(plant.agent.reset_interlock_v_rise_pu),
+                  "reset interlock voltage recovery", " pu", "reset_interlock_v_rise_pu"))
         for field, want, what, unit, key in wants:
             got = np.float32(p.tables[field])
             if got != want:

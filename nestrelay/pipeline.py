@@ -215,6 +215,8 @@ def run_evaluation(config, policies_dir: Path, out: Path, episodes: int | None =
                        "reset_interlock_rel": plant.agent.reset_interlock_rel,
                        "reset_interlock_rise": plant.agent.reset_interlock_rise,
                        "reset_interlock_memory_cycles": plant.agent.reset_interlock_memory_cycles,
+                       "reset_interlock_v_hold_pu": plant.agent.reset_interlock_v_hold_pu,
+                       "reset_interlock_v_rise_pu": plant.agent.reset_interlock_v_rise_pu,
                        "supervision_a": dict(zip(names, np.round(plant.calibration.sup_pu.astype(float)
                                                                  * plant.calibration.i_nom_a, 3).tolist(),
                                                  strict=True))}}

@@ -227,9 +227,12 @@ def markdown(report: dict) -> str:
                 rise = (f"once the current has risen to {sup['reset_interlock_rise']} times its average over "
                         f"{sup['reset_interlock_memory_cycles']} cycles (a step, not a load's drift), "
                         if sup.get("reset_interlock_rise") else "")
+                volt = (f" under a voltage at or above {sup['reset_interlock_v_hold_pu']} pu, or rising by more "
+                        f"than {sup['reset_interlock_v_rise_pu']} pu (a clearing, not the fault's DC swing)"
+                        if sup.get("reset_interlock_v_hold_pu") else "")
                 lines.append(f"Reset interlock: {rise}at or above {sup['reset_interlock_mult']} "
                              f"times that peak a reset is honoured only once the current has fallen below "
-                             f"{sup['reset_interlock_rel']} times its value three samples back.")
+                             f"{sup['reset_interlock_rel']} times its value three samples back{volt}.")
         lines.append("")
     plots = report.get("plots")
     if plots:

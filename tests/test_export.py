@@ -105,7 +105,8 @@ K_CH = np.array([1.1e-9, 1.2e-9, 1.3e-9, 2.5e-10, 2.5e-10, 0.0], np.float64)
 CLIP = np.float32(6.0)  # synth_obs fault currents reach ~15 pu: many normalized features beyond 6
 SUP = np.float32(1.3)  # an overcurrent supervision level (pu), docs/relay_agent.md section 4a
 SUPERVISION = {"sup_pu": SUP, "il_pu": np.float32(1.7), "il_rel": 0.9,   # and the reset interlock's level, ratio,
-               "il_rise": 1.3, "il_k": np.float32(1 / 64)}                  # rise and reference step
+               "il_rise": 1.3, "il_k": np.float32(1 / 64),                  # rise, reference step,
+               "il_v_hold": 0.9, "il_v_rise": 0.02}                         # voltage hold and its recovery
 
 
 @pytest.fixture(scope="module")
@@ -356,7 +357,9 @@ def test_checksum_covers_every_field(setup):
                           **{k: v for k, v in SUPERVISION.items() if k != key})
     for key, bads in (("sup_pu", (-0.1, float("nan"), float("inf"))), ("il_pu", (-0.1, float("nan"), float("inf"))),
                       ("il_rel", (0.0, -0.1, 1.5, float("nan"), True)),
-                      ("il_rise", (-0.1, float("nan"), float("inf"))), ("il_k", (-0.1, 1.5, float("nan"), True))):
+                      ("il_rise", (-0.1, float("nan"), float("inf"))), ("il_k", (-0.1, 1.5, float("nan"), True)),
+                      ("il_v_hold", (-0.1, float("nan"), float("inf"))),
+                      ("il_v_rise", (-0.01, float("nan"), float("inf")))):
         for bad in bads:
             with pytest.raises(ExportError, match=key):
                 tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP,
@@ -364,6 +367,7 @@ def test_checksum_covers_every_field(setup):
     f = _fields(setup)
     assert (f["il_pu"], f["il_rel"], f["il_rise"], f["il_k"]) == (np.float32(1.7), np.float32(0.9), np.float32(1.3),
                                                                 np.float32(1 / 64))
+    assert (f["il_v_hold"], f["il_v_rise"]) == (np.float32(0.9), np.float32(0.02))
 
 
 def test_table_clip():

@@ -23,10 +23,12 @@ FW = os.path.join(ROOT, "firmware")
 
 def random_tables(rng: np.random.Generator, *, spc: int = 16, tick: int = 1, ties: bool = False,
                   relu: bool = True, sup_pu: float = 0.0, il_pu: float = 0.0,
-                  il_rel: float = 0.9, il_rise: float = 0.0, il_k: float = 0.0) -> rfw.Tables:
+                  il_rel: float = 0.9, il_rise: float = 0.0, il_k: float = 0.0, il_v_hold: float = 0.0,
+                  il_v_rise: float = 0.02) -> rfw.Tables:
     """A random but realistic table set (hidden outputs spread over the int8 range, Q-values over
     about +-40); supervision level ``sup_pu`` (0: off), reset interlock level ``il_pu`` (0: off),
-    ratio ``il_rel``, rise ``il_rise`` (0: none needed) and reference step ``il_k``."""
+    ratio ``il_rel``, rise ``il_rise`` (0: none needed), reference step ``il_k``, voltage hold
+    ``il_v_hold`` (0: off) and its recovery ``il_v_rise``."""
     k_ch = rng.uniform(0.3, 1.5, rfw.N_CH) * 2.0 / (spc * 16384 * 20000)  # ~1 pu at 20000 codes peak
     k_ch[rng.random(rfw.N_CH) < 0.2] = 0.0  # some absent channels
     f = {
@@ -38,6 +40,8 @@ def random_tables(rng: np.random.Generator, *, spc: int = 16, tick: int = 1, tie
         "il_rel": np.float32(il_rel),
         "il_rise": np.float32(il_rise),
         "il_k": np.float32(il_k),
+        "il_v_hold": np.float32(il_v_hold),
+        "il_v_rise": np.float32(il_v_rise),
         "obs_mean": rng.normal(0.5, 0.3, rfw.N_OBS).astype(np.float32),
         "obs_inv_std": rng.uniform(0.5, 4.0, rfw.N_OBS).astype(np.float32),
         "obs_clip": np.float32(2.5),  # random_obs reaches |xn| > 2.5 on ~10% of the features
@@ -225,7 +229,7 @@ def test_objects_no_heap_no_printf_no_mutable_globals(static_lib):
 def test_field_list_matches_header():
     names = [name for name, _ in rfw.ffi.typeof("rfw_tables_t").fields]
     assert names == [f[0] for f in rfw.FIELDS]
-    assert rfw.version() == 0x050000
+    assert rfw.version() == 0x060000
 
 
 def test_coefficient_table_is_current():
@@ -254,7 +258,8 @@ def test_checksum_matches_zlib():
         (dict(version=4), "RFW_E_VERSION"),  # the layout before the reset interlock
         (dict(version=5), "RFW_E_VERSION"),  # the interlock's first layout (one ratio field)
         (dict(version=6), "RFW_E_VERSION"),  # the interlock without its rise (il_rise, il_k)
-        (dict(version=8), "RFW_E_VERSION"),
+        (dict(version=7), "RFW_E_VERSION"),  # the interlock without its voltage hold (il_v_hold, il_v_rise)
+        (dict(version=9), "RFW_E_VERSION"),
         (dict(n_obs=25), "RFW_E_SHAPE"),
         (dict(h1=127), "RFW_E_SHAPE"),
         (dict(samples_per_cycle=17), "RFW_E_SHAPE"),
@@ -284,6 +289,11 @@ def test_checksum_matches_zlib():
         (dict(il_k=np.float32(-0.01)), "RFW_E_PARAM"),
         (dict(il_k=np.float32(1.01)), "RFW_E_PARAM"),
         (dict(il_k=np.float32(np.nan)), "RFW_E_PARAM"),
+        (dict(il_v_hold=np.float32(-0.5)), "RFW_E_PARAM"),
+        (dict(il_v_hold=np.float32(np.nan)), "RFW_E_PARAM"),
+        (dict(il_v_hold=np.float32(np.inf)), "RFW_E_PARAM"),
+        (dict(il_v_rise=np.float32(-0.01)), "RFW_E_PARAM"),
+        (dict(il_v_rise=np.float32(np.nan)), "RFW_E_PARAM"),
     ],
 )
 def test_init_refuses_bad_tables(change, status):
@@ -366,6 +376,7 @@ def probe_tables(mean, inv_std, clip, in_scale, feats) -> rfw.Tables:
     return rfw.Tables.from_arrays({
         "samples_per_cycle": 16, "tick": 1, "k_ch": z(rfw.N_CH), "sup_pu": np.float32(0),
         "il_pu": np.float32(0), "il_rel": np.float32(1), "il_rise": np.float32(0), "il_k": np.float32(0),
+        "il_v_hold": np.float32(0), "il_v_rise": np.float32(0),
         "obs_mean": mean, "obs_inv_std": inv_std, "obs_clip": np.float32(clip),
         "in_scale": np.float32(in_scale), "in_zp": 0,
         "w1": w1, "b1": z(rfw.H1, int), "m1": np.ones(rfw.H1, np.float32), "zp1": 0,
@@ -571,7 +582,11 @@ def run_composed(T: rfw.Tables, fw: rfw.Firmware, codes: np.ndarray, open_at: in
         q_ref, a_ref = ref_policy(T, obs[None])
         supervised = bool(max(pu[0], pu[1], pu[2]) < T["sup_pu"])
         i_now, i_old = max(pu[0], pu[1], pu[2]), max(hist[0][0], hist[0][1], hist[0][2])   # float32
-        picked = bool(T["il_pu"] > 0 and i_now >= T["il_pu"] and not i_now < T["il_rel"] * i_old
+        v_present = [v for v in pu[3:] if v > 0]
+        released = (T["il_v_hold"] == 0 or not v_present or min(v_present) >= T["il_v_hold"]
+                    or any(np.float32(pu[c] - hist[0][c]) > T["il_v_rise"] for c in range(3, 6)))
+        falling = i_now < T["il_rel"] * i_old and released
+        picked = bool(T["il_pu"] > 0 and i_now >= T["il_pu"] and not falling
                       and (picked or i_now >= T["il_rise"] * ref))
         if not picked:
             ref = np.float32(ref + np.float32(T["il_k"] * np.float32(i_now - ref)))
@@ -700,6 +715,55 @@ def test_step_interlock_rise(tick):
     assert actions[i0:i0 + 3 * tick] == [0] * (3 * tick) and sealed == 3 * tick and fw.tripped
 
 
+def fall_codes(rng, spc: int, t_len: int, recover: bool) -> np.ndarray:
+    """(spc + t_len, 6) int16: a fault from sample 100 to 200 (currents x3, voltages halved), then
+    the currents back and the voltages back too where ``recover`` (a clearing), else held down (the
+    fault's DC-offset swing, in the simplest form: a fall of the current under a held voltage)."""
+    t = np.arange(-spc, t_len)
+    base = np.sin(2 * np.pi * (t / spc)[:, None] + np.arange(6))
+    fault = (t > 100) & (t <= 200)
+    held = fault | ((t > 200) & (not recover))
+    amp = np.empty((len(t), 6))
+    amp[:, :3] = 6000 * (1 + 2 * fault)[:, None]
+    amp[:, 3:] = 16000 * np.where(held, 0.5, 1.0)[:, None]
+    return np.clip(np.rint(base * amp + rng.normal(0, 50, base.shape)), -32768, 32767).astype(np.int16)
+
+
+def test_step_interlock_voltage_hold():
+    """The reset interlock's voltage hold (``il_v_hold``): a fall of the current under a voltage held
+    below it and not recovering is no clearing, so the pick-up outlasts it; a fall with the voltage
+    recovering (by more than ``il_v_rise``) releases it, as does any fall with the hold off. C ==
+    the written-out reference (``run_composed``) == trainer.relay.ResetInterlock at every step."""
+    relay = pytest.importorskip("trainer.relay")
+    rng = np.random.default_rng(43)
+    spc, steps = 16, 260
+    k_ch = np.full(rfw.N_CH, 2.0 / (spc * 16384 * 20000))   # voltages about 0.8 pu, 0.4 under the fault
+    ends = {}
+    for v_hold in (0.0, 0.9):
+        T = random_tables(rng, spc=spc, il_pu=1e-6, il_rise=1.3, il_k=1 / 64, il_v_hold=v_hold).replace(k_ch=k_ch)
+        for recover in (False, True):
+            codes = fall_codes(rng, spc, steps, recover)
+            run_composed(T, rfw.Firmware(T), codes, open_at=steps)
+            fw = rfw.Firmware(T)
+            fw.prefill(codes[:spc], 0)
+            front, hist = relay.FrontEnd(T["k_ch"], spc), relay.History(1)
+            hist.prefill(front.prefill(codes[None, :spc], 0))
+            lock = relay.ResetInterlock(1, T["il_pu"], T["il_rel"], T["il_rise"], T["il_k"], T["il_v_hold"],
+                                        T["il_v_rise"])
+            lock.prefill(hist.values[:, -1])
+            held = []
+            for n in range(steps):
+                mag = front.step(n, codes[None, spc + n])
+                hist.push(mag)
+                up = lock.step(mag, hist.values[:, 0])
+                fw.step(codes[spc + n], True)
+                assert fw.last.held == bool(up[0])
+                held.append(bool(up[0]))
+            assert not any(held[:100]) and all(held[118:200])   # picked up on the fault's rise
+            ends[v_hold, recover] = held[-1]
+    assert ends == {(0.0, False): False, (0.0, True): False, (0.9, False): True, (0.9, True): False}
+
+
 # ------------------------------------------------------------------ parity with trainer/relay.py
 
 
@@ -768,7 +832,7 @@ def test_step_equals_trainer_pipeline(net, il_pu, il_rise):
     fw.prefill(codes[:spc], 0)
     front, hist, cm = relay.FrontEnd(T["k_ch"], spc), relay.History(1), relay.CounterMachine(1, tick)
     hist.prefill(front.prefill(codes[None, :spc], 0))
-    lock = relay.ResetInterlock(1, T["il_pu"], T["il_rel"], T["il_rise"], T["il_k"])
+    lock = relay.ResetInterlock(1, T["il_pu"], T["il_rel"], T["il_rise"], T["il_k"], T["il_v_hold"], T["il_v_rise"])
     lock.prefill(hist.values[:, -1])
     held = sealed = fw_sealed = picked = 0
     for n in range(300):

@@ -383,7 +383,8 @@ def test_configs_match_paper_toml():
     # Table I/II, plus the counter unit, input grid and through-fault floor the preset sets (the
     # defaults are the paper's)
     beyond = {k: cfg["agent"][k] for k in ("tick", "input_levels", "through_fault_clip_frac",
-                                               "supervision_mult", "reset_interlock_mult", "reset_interlock_rise")}
+                                               "supervision_mult", "reset_interlock_mult", "reset_interlock_rise",
+                                               "reset_interlock_v_hold_pu")}
     assert AgentConfig.from_mapping(cfg["agent"]) == AgentConfig(**beyond)
     a = AgentConfig()
     assert a.n_obs == 26 and a.n_magnitudes == 24 and a.n_actions == 11 and a.op_steps(16) == 0
@@ -423,6 +424,12 @@ def test_configs_match_paper_toml():
     ({"reset_interlock_rise": -0.5}, "reset_interlock_rise"),
     ({"reset_interlock_rise": float("nan")}, "reset_interlock_rise"),
     ({"reset_interlock_rise": True}, "reset_interlock_rise"),
+    ({"reset_interlock_v_hold_pu": -0.1}, "reset_interlock_v_hold_pu"),
+    ({"reset_interlock_v_hold_pu": float("nan")}, "reset_interlock_v_hold_pu"),
+    ({"reset_interlock_v_hold_pu": True}, "reset_interlock_v_hold_pu"),
+    ({"reset_interlock_v_rise_pu": -0.01}, "reset_interlock_v_rise_pu"),
+    ({"reset_interlock_v_rise_pu": float("inf")}, "reset_interlock_v_rise_pu"),
+    ({"reset_interlock_v_rise_pu": "0.02"}, "reset_interlock_v_rise_pu"),
     ({"reset_interlock_memory_cycles": 0}, "reset_interlock_memory_cycles"),
     ({"reset_interlock_memory_cycles": float("inf")}, "reset_interlock_memory_cycles"),
     ({"current_from_zero": 1}, "current_from_zero"), ({"current_from_zero": "true"}, "current_from_zero"),

@@ -46,3 +46,8 @@ def test_markdown_has_every_section():
     md = markdown({**REPORT, "settings": {**REPORT["settings"], "rl": rise}})
     assert ("Reset interlock: once the current has risen to 1.4 times its average over 4.0 cycles (a step, not "
             "a load's drift), at or above 1.5 times that peak a reset is honoured only once") in md
+    assert "pu, or rising" not in md
+    volt = {**rise, "reset_interlock_v_hold_pu": 0.9, "reset_interlock_v_rise_pu": 0.02}
+    md = markdown({**REPORT, "settings": {**REPORT["settings"], "rl": volt}})
+    assert ("three samples back under a voltage at or above 0.9 pu, or rising by more than 0.02 pu (a clearing, "
+            "not the fault's DC swing).") in md

@@ -231,3 +231,28 @@ def test_reset_interlock_rise_tells_a_step_from_a_drift():
     for i in drift[1:40]:
         ref = np.float32(ref + np.float32(np.float32(1 / 64) * np.float32(i - ref)))
     assert run(drift[:40], 1.1)[1][-1] == ref
+
+
+def test_reset_interlock_voltage_hold_tells_a_clearing_from_the_dc_swing():
+    """docs/relay_agent.md section 4a, ``reset_interlock_v_hold_pu``: a fall of the current under a
+    voltage still held below the hold and not recovering (the one-cycle DFT's swing on a fault's
+    decaying DC offset) is no clearing: the interlock keeps holding; the same fall with a phase
+    voltage up by more than ``il_v_rise`` over the history, or under a voltage at or above the hold,
+    or with the hold off, releases it. Absent phases (voltage 0) play no part."""
+    from trainer.relay import ResetInterlock
+
+    def held(v_now, v_old, v_hold=0.9):
+        lock = ResetInterlock(1, np.float32(1.2), np.float32(0.9), 0.0, 0.0, np.float32(v_hold), np.float32(0.02))
+        mag, old = np.zeros((1, 6), np.float32), np.zeros((1, 6), np.float32)
+        mag[0, :2], old[0, :2] = 2.0, 2.5                                 # a 20% fall, still above the level
+        mag[0, 3:], old[0, 3:] = v_now, v_old
+        lock.prefill(old)
+        return bool(lock.step(mag, old)[0])
+
+    assert held([0.6, 0.8, 0.85], [0.6, 0.8, 0.85])          # held down, steady: the DC swing
+    assert held([0.6, 0.8, 0.0], [0.6, 0.79, 0.0])           # a rise of 0.01 pu; the absent phase left out
+    assert not held([0.6, 0.83, 0.85], [0.6, 0.8, 0.85])     # a phase recovering by 0.03 pu: a clearing
+    assert not held([0.95, 0.92, 0.9], [0.95, 0.92, 0.9])    # every present phase at or above the hold
+    assert not held([0.95, 0.92, 0.0], [0.95, 0.92, 0.0])
+    assert not held([0.6, 0.8, 0.85], [0.6, 0.8, 0.85], v_hold=0.0)   # the hold off
+    assert not held([0.0, 0.0, 0.0], [0.0, 0.0, 0.0])        # no phase present: no hold

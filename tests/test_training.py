@@ -87,7 +87,9 @@ def test_export_parity_on_recorded_observations(quick_plant, preset_r5):
                          quick_plant.samples_per_cycle, quick_plant.agent.tick, "test", parity_obs_raw=par,
                          sup_pu=cal["sup_pu"], il_pu=cal["il_pu"], il_rel=quick_plant.agent.reset_interlock_rel,
                          il_rise=quick_plant.agent.reset_interlock_rise,
-                         il_k=quick_plant.agent.il_k(quick_plant.samples_per_cycle))
+                         il_k=quick_plant.agent.il_k(quick_plant.samples_per_cycle),
+                         il_v_hold=quick_plant.agent.reset_interlock_v_hold_pu,
+                         il_v_rise=quick_plant.agent.reset_interlock_v_rise_pu)
     summary = json.loads(arts["summary_R5.json"])
     # the plant's supervision level travels into the C tables (float32, inside the checksum)
     assert cal["sup_pu"] > 0 and summary["sup_pu"] == cal["sup_pu"]
@@ -111,6 +113,9 @@ def test_export_parity_on_recorded_observations(quick_plant, preset_r5):
         check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_rise=np.float32(0)))})
     with pytest.raises(UserError, match=r"reference step 0.03125, .* \(\[agent\] reset_interlock_memory_cycles"):
         check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_k=np.float32(1 / 32)))})
+    assert summary["il_v_hold"] == np.float32(0.9) and summary["il_v_rise"] == np.float32(0.02)
+    with pytest.raises(UserError, match=r"voltage hold 0 pu, the config's is 0.9 pu \(\[agent\] reset_interlock_v_h"):
+        check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_v_hold=np.float32(0)))})
 
 
 def test_model_selection_keeps_the_best_validated_network(quick_plant):

@@ -333,24 +333,31 @@ class ResetInterlock:
     policy's resets are countdowns (``supervise``).
 
     Per relay: level ``il_pu`` (float32; 0: off, never held), ratio ``il_rel`` (float32, in (0, 1]),
-    rise ``il_rise`` (float32 >= 0; 0: no rise needed) and the reference's step ``il_k`` (float32 in
-    [0, 1]). With ``i = i_max(n)``, ``i_old = i_max(n - m + 1)`` (the history's oldest) and the
-    reference ``ref`` (from the previous step)::
+    rise ``il_rise`` (float32 >= 0; 0: no rise needed), the reference's step ``il_k`` (float32 in
+    [0, 1]) and the voltage hold ``il_v_hold`` (float32 pu >= 0; 0: off) with its recovery
+    ``il_v_rise`` (float32 pu >= 0). With ``i = i_max(n)``, ``i_old = i_max(n - m + 1)`` (the
+    history's oldest), ``v_low`` the lowest present phase voltage of step ``n`` (absent phases are 0
+    and left out; none present: no hold), ``v_up`` the largest rise of a phase voltage from ``n - m + 1``
+    to ``n`` and the reference ``ref`` (from the previous step)::
 
-        falling = i < il_rel * i_old
+        falling = i < il_rel * i_old and (il_v_hold == 0 or v_low >= il_v_hold or v_up > il_v_rise)
         held    = il_pu > 0 and i >= il_pu and not falling and (held_prev or i >= il_rise * ref)
         ref     = ref + il_k * (i - ref)   where not held (frozen while held)
 
     float32 throughout (each product and sum rounded, no fused multiply-add). ``prefill`` sets
     ``ref`` to the pre-fault cycle's ``i_max`` and ``held`` to False. With ``il_rise = 0`` the pick-up
-    is the level and the decline test alone: the reference plays no part."""
+    is the level and the decline test alone: the reference plays no part. With ``il_v_hold`` a fall
+    under a voltage still held down and not recovering is the one-cycle DFT's swing on the fault's
+    decaying DC offset, not a clearing (which restores the voltage): the interlock keeps holding."""
 
-    def __init__(self, batch: int, il_pu, il_rel, il_rise=0.0, il_k=0.0):
+    def __init__(self, batch: int, il_pu, il_rel, il_rise=0.0, il_k=0.0, il_v_hold=0.0, il_v_rise=0.0):
         b = (int(batch),)
         self.il_pu = np.broadcast_to(np.asarray(il_pu, dtype=np.float32), b)
         self.il_rel = np.broadcast_to(np.asarray(il_rel, dtype=np.float32), b)
         self.il_rise = np.broadcast_to(np.asarray(il_rise, dtype=np.float32), b)
         self.il_k = np.broadcast_to(np.asarray(il_k, dtype=np.float32), b)
+        self.il_v_hold = np.broadcast_to(np.asarray(il_v_hold, dtype=np.float32), b)
+        self.il_v_rise = np.broadcast_to(np.asarray(il_v_rise, dtype=np.float32), b)
         self.ref = np.zeros(b, dtype=np.float32)
         self.held = np.zeros(b, dtype=bool)
 
@@ -364,6 +371,10 @@ class ResetInterlock:
         (B, 6) float32."""
         i, i_old = i_max_pu(mag_pu), i_max_pu(mag_old_pu)
         falling = i < self.il_rel * i_old                          # float32 product, then the compare
+        v, v_old = np.asarray(mag_pu, dtype=np.float32)[:, 3:], np.asarray(mag_old_pu, dtype=np.float32)[:, 3:]
+        v_low = np.where(v > 0, v, np.float32(np.inf)).min(axis=1)
+        v_up = (v - v_old).max(axis=1)                             # float32 differences
+        falling &= (self.il_v_hold == 0) | (v_low >= self.il_v_hold) | (v_up > self.il_v_rise)
         rise = i >= self.il_rise * self.ref
         self.held = (self.il_pu > 0) & (i >= self.il_pu) & ~falling & (self.held | rise)
         self.ref = np.where(self.held, self.ref, self.ref + self.il_k * (i - self.ref))   # float32
@@ -523,7 +534,11 @@ class AgentConfig:
     observation's history for a reset at or above that level to be honoured (a clearing seen), and
     ``reset_interlock_rise`` (0: off), the rise over a slow reference of the current (an exponential
     average over ``reset_interlock_memory_cycles``, frozen while the interlock holds) without which the
-    interlock does not pick up: a fault's step, not a load's drift (``ResetInterlock``)."""
+    interlock does not pick up: a fault's step, not a load's drift (``ResetInterlock``); and
+    ``reset_interlock_v_hold_pu`` (0: off), under which the relay's lowest phase voltage (pu) makes a
+    fall no clearing unless a phase voltage has risen by more than ``reset_interlock_v_rise_pu`` over
+    the history: the fault still there, the fall the one-cycle DFT's swing on its decaying DC offset
+    (the graded teacher's ``v_hold_pu``)."""
 
     history: int = 4
     counter_max: int = 9
@@ -542,6 +557,8 @@ class AgentConfig:
     reset_interlock_rel: float = 0.9
     reset_interlock_rise: float = 0.0
     reset_interlock_memory_cycles: float = 4.0
+    reset_interlock_v_hold_pu: float = 0.0
+    reset_interlock_v_rise_pu: float = 0.02
 
     def __post_init__(self):
         for key in ("history", "counter_max", "tick"):
@@ -565,7 +582,7 @@ class AgentConfig:
             raise ValueError(f"[agent] current_from_zero must be true or false, got {self.current_from_zero!r}")
         if not isinstance(self.current_zero_input, bool):
             raise ValueError(f"[agent] current_zero_input must be true or false, got {self.current_zero_input!r}")
-        for key in ("supervision_mult", "reset_interlock_mult"):
+        for key in ("supervision_mult", "reset_interlock_mult", "reset_interlock_v_hold_pu"):
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"[agent] {key} must be a finite number >= 0 (0: off), got {v!r}")
@@ -575,6 +592,9 @@ class AgentConfig:
         v = self.reset_interlock_rise
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
             raise ValueError(f"[agent] reset_interlock_rise must be a finite number >= 0 (0: off), got {v!r}")
+        v = self.reset_interlock_v_rise_pu
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
+            raise ValueError(f"[agent] reset_interlock_v_rise_pu must be a finite number >= 0, got {v!r}")
         v = self.reset_interlock_memory_cycles
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
             raise ValueError(f"[agent] reset_interlock_memory_cycles must be a finite number > 0, got {v!r}")

@@ -121,7 +121,8 @@ class FeederSim:
         self.hist.prefill(mag0)
         agent = self.plant.agent
         self.interlock = ResetInterlock(B * R, np.tile(self.il_pu, B), agent.reset_interlock_rel,
-                                        agent.reset_interlock_rise, agent.il_k(N))
+                                        agent.reset_interlock_rise, agent.il_k(N), agent.reset_interlock_v_hold_pu,
+                                        agent.reset_interlock_v_rise_pu)
         self.interlock.prefill(mag0)
         self.counter = CounterMachine(B * R, self.plant.agent.tick, self.plant.agent.counter_max)
         self.breaker = Breaker(B * R, self.op_steps)

@@ -22,8 +22,9 @@
 extern "C" {
 #endif
 
-#define RFW_VERSION_MAJOR 5 /* 2: float Q-values (tables version 3); 3: overcurrent supervision (tables 4);
-                               4: reset interlock (tables 6); 5: its pick-up on a rise (tables 7) */
+#define RFW_VERSION_MAJOR 6 /* 2: float Q-values (tables version 3); 3: overcurrent supervision (tables 4);
+                               4: reset interlock (tables 6); 5: its pick-up on a rise (tables 7);
+                               6: its voltage hold (tables 8) */
 #define RFW_VERSION_MINOR 0
 #define RFW_VERSION_PATCH 0
 /* (major << 16) | (minor << 8) | patch */
@@ -106,7 +107,8 @@ uint32_t rfw_checksum(const rfw_tables_t *t);
 
 /* Validate t (version, shapes, samples_per_cycle supported and <= RFW_MAX_SPC, checksum, tick >= 1,
  * zero points in int8, finite positive in_scale and obs_clip, finite k_ch >= 0 and sup_pu >= 0,
- * finite il_pu >= 0, il_rel in (0, 1], finite il_rise >= 0, il_k in [0, 1],
+ * finite il_pu >= 0, il_rel in (0, 1], finite il_rise >= 0, il_k in [0, 1], finite il_v_hold >= 0
+ * and il_v_rise >= 0,
  * finite normalisation, multipliers and output scales m3) and reset *st. On failure *st is left
  * with magic 0. */
 rfw_status_t rfw_init(rfw_state_t *st, const rfw_tables_t *t);
@@ -122,7 +124,9 @@ rfw_status_t rfw_prefill(rfw_state_t *st, const rfw_tables_t *t, const int16_t c
 /* One sample: front end, observation, policy, overcurrent supervision (docs/relay_agent.md section
  * 4a: the action is reset while every phase-current magnitude is below t->sup_pu; the reset
  * interlock: with t->il_pu > 0, a reset is a countdown while it holds: the largest at or above
- * t->il_pu, not below t->il_rel times its largest RFW_HISTORY - 1 samples back, and held at the
+ * t->il_pu, not below t->il_rel times its largest RFW_HISTORY - 1 samples back (a fall that counts
+ * only where, with t->il_v_hold > 0, the lowest present phase voltage is at or above t->il_v_hold or
+ * a phase voltage has risen by more than t->il_v_rise over those samples), and held at the
  * previous sample or at or above t->il_rise times the reference st->il_ref, which follows the largest
  * by ref += il_k * (largest - ref) while not held and starts at the prefill's), counter machine.
  * out may not be NULL. */

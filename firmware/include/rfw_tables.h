@@ -11,11 +11,12 @@
 
 #include <stdint.h>
 
-#define RFW_TABLES_VERSION 7u  /* 2: obs_clip added; 3: float output layer (zp3, out_scale removed);
+#define RFW_TABLES_VERSION 8u  /* 2: obs_clip added; 3: float output layer (zp3, out_scale removed);
                                   4: sup_pu (the overcurrent supervision, doc section 4a);
                                   5: reset_interlock (one commit's layout, superseded);
                                   6: il_pu and il_rel (the reset interlock, section 4a);
-                                  7: il_rise and il_k (the interlock's pick-up on a rise) */
+                                  7: il_rise and il_k (the interlock's pick-up on a rise);
+                                  8: il_v_hold and il_v_rise (no clearing seen under a held voltage) */
 #define RFW_N_CH 6          /* i_a i_b i_c v_a v_b v_c */
 #define RFW_HISTORY 4       /* m past steps in the observation */
 #define RFW_N_OBS 26        /* RFW_HISTORY * RFW_N_CH + breaker + counter */
@@ -42,6 +43,10 @@ typedef struct {
     float il_rise;                  /* finite, >= 0 (0: no rise needed) */
     float il_k;                     /* the reference's step per sample while not held: ref += il_k *
                                        (magnitude - ref); in [0, 1] */
+    float il_v_hold;                /* a fall is no clearing while the lowest present phase voltage
+                                       (pu) is below il_v_hold and no phase voltage has risen by more
+                                       than il_v_rise over RFW_HISTORY - 1 samples; 0 = off; finite, >= 0 */
+    float il_v_rise;                /* finite, >= 0 */
     float obs_mean[RFW_N_OBS];      /* input normalization: xn = (obs - mean) * inv_std, */
     float obs_inv_std[RFW_N_OBS];
     float obs_clip;                 /* then xn = min(max(xn, -clip), clip); finite, > 0 (doc 3a) */

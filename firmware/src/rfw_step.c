@@ -33,16 +33,40 @@ static int rfw_supervised(const rfw_tables_t *t, const float pu[RFW_N_CH])
     return rfw_i_max(pu) < t->sup_pu;
 }
 
+/* Section 4a: 1 where a fall of the current may be a clearing by the voltage: the hold off
+ * (il_v_hold 0), the lowest present phase voltage of pu at or above il_v_hold (none present: 1), or a
+ * phase voltage risen from pu_old by more than il_v_rise (float32 differences). */
+static int rfw_voltage_released(const rfw_tables_t *t, const float pu[RFW_N_CH], const float pu_old[RFW_N_CH])
+{
+    int ch;
+    int any = 0;
+    float v_low = 0.0f;
+    if (!(t->il_v_hold > 0.0f)) {
+        return 1;
+    }
+    for (ch = RFW_N_CH / 2; ch < RFW_N_CH; ++ch) {
+        if (pu[ch] - pu_old[ch] > t->il_v_rise) {
+            return 1;
+        }
+        if (pu[ch] > 0.0f && (!any || pu[ch] < v_low)) {
+            v_low = pu[ch];
+            any = 1;
+        }
+    }
+    return !any || v_low >= t->il_v_hold;
+}
+
 /* Section 4a, the reset interlock's pick-up after this sample (st->il_held, returned), with i the
  * largest phase-current magnitude of pu and i_old that of pu_old (RFW_HISTORY - 1 samples back):
- *     held = il_pu > 0 and i >= il_pu and not i < il_rel * i_old and (held before or i >= il_rise * ref)
+ *     falling = i < il_rel * i_old and rfw_voltage_released
+ *     held = il_pu > 0 and i >= il_pu and not falling and (held before or i >= il_rise * ref)
  * then, where not held, ref = ref + il_k * (i - ref). float32: each product and sum rounded (the
  * build has -ffp-contract=off), as trainer.relay.ResetInterlock. */
 static int rfw_interlock_step(rfw_state_t *st, const rfw_tables_t *t, const float pu[RFW_N_CH],
                               const float pu_old[RFW_N_CH])
 {
     const float i = rfw_i_max(pu);
-    const int falling = i < t->il_rel * rfw_i_max(pu_old);
+    const int falling = i < t->il_rel * rfw_i_max(pu_old) && rfw_voltage_released(t, pu, pu_old);
     const int rise = i >= t->il_rise * st->il_ref;
     st->il_held = t->il_pu > 0.0f && i >= t->il_pu && !falling && (st->il_held || rise);
     if (!st->il_held) {

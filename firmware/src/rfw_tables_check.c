@@ -85,6 +85,8 @@ uint32_t rfw_checksum(const rfw_tables_t *t)
     c = rfw_crc_f32s(c, &t->il_rel, 1u);
     c = rfw_crc_f32s(c, &t->il_rise, 1u);
     c = rfw_crc_f32s(c, &t->il_k, 1u);
+    c = rfw_crc_f32s(c, &t->il_v_hold, 1u);
+    c = rfw_crc_f32s(c, &t->il_v_rise, 1u);
     c = rfw_crc_f32s(c, t->obs_mean, RFW_N_OBS);
     c = rfw_crc_f32s(c, t->obs_inv_std, RFW_N_OBS);
     c = rfw_crc_f32s(c, &t->obs_clip, 1u);
@@ -144,7 +146,8 @@ rfw_status_t rfw_check_tables_light(const rfw_tables_t *t)
     if (!rfw_pos_finite(t->in_scale) || !rfw_pos_finite(t->obs_clip) || !isfinite(t->sup_pu) ||
         t->sup_pu < 0.0f || !isfinite(t->il_pu) || t->il_pu < 0.0f || !rfw_pos_finite(t->il_rel) ||
         t->il_rel > 1.0f || !isfinite(t->il_rise) || t->il_rise < 0.0f || !isfinite(t->il_k) ||
-        t->il_k < 0.0f || t->il_k > 1.0f) {
+        t->il_k < 0.0f || t->il_k > 1.0f || !isfinite(t->il_v_hold) || t->il_v_hold < 0.0f ||
+        !isfinite(t->il_v_rise) || t->il_v_rise < 0.0f) {
         return RFW_E_PARAM;
     }
     return RFW_OK;
