@@ -33,6 +33,7 @@ def add_arguments(parser):
     parser.add_argument("--table", action="store_true",
                         help="instead: Table V of the learned policies alone (and their int8 firmware, if exported), "
                              "on the evaluation's episodes")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars (--table)")
 
 
 def run(args):
@@ -96,7 +97,7 @@ def _table(args, config, plant, learned, policies: Path, seed: int) -> int:
         from nestrelay.export_stage import firmware_bank
 
         banks["rl_int8"] = firmware_bank(plant, int8)
-    rates = failure_rates(plant, banks, eval_config(config, args.episodes), seed, progress=False)
+    rates = failure_rates(plant, banks, eval_config(config, args.episodes), seed, progress=not args.no_progress)
     out = {"config": config.path, "config_sha256": config.sha256, "seed": seed, "episodes_per_class": args.episodes,
            "failure_rates": rates}
     if args.out:

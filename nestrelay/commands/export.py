@@ -12,6 +12,7 @@ from nestrelay.errors import UserError
 def add_arguments(parser):
     parser.add_argument("--policies", required=True, help="folder with policy_<relay>.pt checkpoints")
     parser.add_argument("--parity-obs", type=int, default=10000, help="recorded observations per relay for parity")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
 def run(args):
@@ -24,7 +25,7 @@ def run(args):
     if args.parity_obs < 100:
         raise UserError(f"--parity-obs must be >= 100, got {args.parity_obs}")
     out = Path(args.out or policies / "export")
-    result = run_export(config, policies, out, parity_obs=args.parity_obs)
+    result = run_export(config, policies, out, progress=not args.no_progress, parity_obs=args.parity_obs)
     if args.json:
         print(json.dumps({"export": result}, indent=2))
     else:
