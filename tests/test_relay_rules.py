@@ -383,8 +383,7 @@ def test_configs_match_paper_toml():
     # Table I/II, plus the counter unit, input grid and through-fault floor the preset sets (the
     # defaults are the paper's)
     beyond = {k: cfg["agent"][k] for k in ("tick", "input_levels", "through_fault_clip_frac",
-                                               "supervision_mult", "reset_interlock_mult", "reset_interlock_rise",
-                                               "reset_interlock_v_hold_pu")}
+                                               "supervision_mult", "reset_interlock_mult", "reset_interlock_rise")}
     assert AgentConfig.from_mapping(cfg["agent"]) == AgentConfig(**beyond)
     a = AgentConfig()
     assert a.n_obs == 26 and a.n_magnitudes == 24 and a.n_actions == 11 and a.op_steps(16) == 0

@@ -113,9 +113,11 @@ def test_export_parity_on_recorded_observations(quick_plant, preset_r5):
         check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_rise=np.float32(0)))})
     with pytest.raises(UserError, match=r"reference step 0.03125, .* \(\[agent\] reset_interlock_memory_cycles"):
         check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_k=np.float32(1 / 32)))})
-    assert summary["il_v_hold"] == np.float32(0.9) and summary["il_v_rise"] == np.float32(0.02)
-    with pytest.raises(UserError, match=r"voltage hold 0 pu, the config's is 0.9 pu \(\[agent\] reset_interlock_v_h"):
-        check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_v_hold=np.float32(0)))})
+    assert summary["il_v_hold"] == 0 and summary["il_v_rise"] == np.float32(0.02)   # the preset: hold off
+    with pytest.raises(UserError, match=r"voltage hold 0.9 pu, the config's is 0 pu \(\[agent\] reset_interlock_v_h"):
+        check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_v_hold=np.float32(0.9)))})
+    with pytest.raises(UserError, match=r"voltage recovery 0.05 pu, the config's is 0.02 pu \(\[agent\] reset_int"):
+        check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_v_rise=np.float32(0.05)))})
 
 
 def test_model_selection_keeps_the_best_validated_network(quick_plant):
