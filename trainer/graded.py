@@ -59,7 +59,7 @@ import numpy as np
 
 from emulator.plant.scenarios import EvalClass
 from trainer.plant import Plant
-from trainer.relay import N_CHANNELS
+from trainer.relay import N_CHANNELS, voltage_released
 from trainer.sim import FeederSim
 
 
@@ -170,9 +170,7 @@ def graded_policy(height: int, delta_pu: float, counters: tuple[int, ...], rule:
         elif rule is ResetRule.DECLINE:
             cleared = (m[:, -1] < rel * m[:, 0] - delta_pu) & (m[:, -1] < m[:, -2])
             if v_hold_pu > 0:
-                v_low = np.where(v[:, -1] > 0, v[:, -1], np.inf).min(axis=1)    # absent phases are 0
-                recovering = (v[:, -1] - v[:, 0]).max(axis=1) > v_rise_pu
-                cleared &= (v_low >= v_hold_pu) | recovering
+                cleared &= voltage_released(v[:, -1], v[:, 0], v_hold_pu, v_rise_pu)
         else:
             raise ValueError(f"unknown reset rule {rule!r}")
         if pickup_pu is not None:

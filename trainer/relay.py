@@ -315,6 +315,17 @@ def i_max_pu(mag_pu) -> np.ndarray:
     return np.asarray(mag_pu, dtype=np.float32)[..., :3].max(axis=-1)
 
 
+def voltage_released(v_pu, v_old_pu, v_hold_pu, v_rise_pu) -> np.ndarray:
+    """(B,) bool: where a fall of the current may be a clearing by the voltage (section 4a's voltage
+    hold, the graded teacher's ``v_hold_pu``): the hold off (``v_hold_pu`` 0), the lowest present phase
+    voltage of ``v_pu`` (B, 3) at or above ``v_hold_pu`` (absent phases are 0 and left out; none
+    present: released), or a phase voltage risen from ``v_old_pu`` (B, 3) by more than ``v_rise_pu``.
+    Computed in the inputs' dtype (the interlock's float32)."""
+    v_low = np.where(v_pu > 0, v_pu, np.float32(np.inf)).min(axis=1)
+    v_up = (v_pu - v_old_pu).max(axis=1)
+    return (v_hold_pu == 0) | (v_low >= v_hold_pu) | (v_up > v_rise_pu)
+
+
 def supervise(actions, mag_pu, sup_pu, reset_action: int = N_ACTIONS - 1, held=None) -> np.ndarray:
     """Section 4a: ``actions`` (...) int with ``reset_action`` (10; ``CounterMachine.reset_action``)
     wherever the largest phase-current magnitude of ``mag_pu`` (..., 6) float32 (the step's ``pu(n)``)
@@ -371,10 +382,9 @@ class ResetInterlock:
         (B, 6) float32."""
         i, i_old = i_max_pu(mag_pu), i_max_pu(mag_old_pu)
         falling = i < self.il_rel * i_old                          # float32 product, then the compare
-        v, v_old = np.asarray(mag_pu, dtype=np.float32)[:, 3:], np.asarray(mag_old_pu, dtype=np.float32)[:, 3:]
-        v_low = np.where(v > 0, v, np.float32(np.inf)).min(axis=1)
-        v_up = (v - v_old).max(axis=1)                             # float32 differences
-        falling &= (self.il_v_hold == 0) | (v_low >= self.il_v_hold) | (v_up > self.il_v_rise)
+        if self.il_v_hold.any():                                   # the hold off (the preset): no voltage test
+            falling &= voltage_released(np.asarray(mag_pu, dtype=np.float32)[:, 3:],
+                                        np.asarray(mag_old_pu, dtype=np.float32)[:, 3:], self.il_v_hold, self.il_v_rise)
         rise = i >= self.il_rise * self.ref
         self.held = (self.il_pu > 0) & (i >= self.il_pu) & ~falling & (self.held | rise)
         self.ref = np.where(self.held, self.ref, self.ref + self.il_k * (i - self.ref))   # float32
