@@ -417,13 +417,16 @@ def run(quick: bool = False, config=None, seed=None) -> dict:
         k_ch, i_max_pu = cal["k_ch"], cal["i_max_a"] / cal["i_nom_a"]
         sup_pu = cal.get("sup_pu", 0.0)   # policies saved before the supervision (section 4a): off
         il_pu = cal.get("il_pu", 0.0)     # and before the reset interlock
+        bs_pu = cal.get("bs_pu", 0.0)     # and before the step backstop
+        bs_delay = int(cal.get("bs_delay_steps", 1))
         source = f"trained ({DEMO_POLICY.relative_to(ROOT)}.pt)"
     spc = int(samp.get("samples_per_cycle", 16))
     steps = int(samp.get("episode_cycles", 12)) * spc
     if trained is None:
         fs = full_scales_pu(I_MAX_PU, float(wave.get("adc_headroom", 1.25)), float(wave.get("v_fs_pu", 1.5)))
         k_ch, i_max_pu = k_channel(fs, np.ones(6), spc), I_MAX_PU
-        sup_pu = il_pu = 0.0   # no plant, no normal-operation peak: the supervision and interlock off
+        sup_pu = il_pu = bs_pu = 0.0   # no plant, no normal-operation peak: the supervision, interlock, backstop off
+        bs_delay = 1
         source = f"random init (seed {seed})"
     episodes = 4 if quick else 12
     lo, hi = scen.get("fault_step_range", (16, 96))
@@ -434,23 +437,23 @@ def run(quick: bool = False, config=None, seed=None) -> dict:
                                       rng)
     if trained is None:
         net, normalizer = random_policy(seed, raw, normal, agent.obs_clip, agent.std_floors(), agent.input_levels)
+    relay_fields = dict(sup_pu=sup_pu, il_pu=il_pu, il_rel=agent.reset_interlock_rel,   # section 4a
+                        il_rise=agent.reset_interlock_rise, il_k=agent.il_k(spc),
+                        il_v_hold=agent.reset_interlock_v_hold_pu, il_v_rise=agent.reset_interlock_v_rise_pu,
+                        bs_pu=bs_pu, bs_rise=agent.backstop_rise, bs_drop=agent.backstop_drop, bs_k=agent.bs_k(spc),
+                        bs_delay=bs_delay)
     t0 = time.perf_counter()
     previous = logging.root.manager.disable
     logging.disable(logging.WARNING)  # onnxruntime's quantizer suggests pre-processing on the root logger
     try:
         arts = export_policy(RELAY, net, normalizer, raw, k_ch, spc, agent.tick, f"benchmarks/firmware.py, {source}",
-                             sup_pu=sup_pu, il_pu=il_pu, il_rel=agent.reset_interlock_rel,
-                             il_rise=agent.reset_interlock_rise, il_k=agent.il_k(spc),
-                             il_v_hold=agent.reset_interlock_v_hold_pu, il_v_rise=agent.reset_interlock_v_rise_pu)
+                             **relay_fields)
     finally:
         logging.disable(previous)
     export_s = time.perf_counter() - t0
     qdq = arts[f"policy_{RELAY}.int8.onnx"]
     mean, inv_std, clip, _step = normalizer_params(normalizer)
-    fields = tables_fields(qdq_to_params(qdq), mean, inv_std, k_ch, spc, agent.tick, obs_clip=clip, sup_pu=sup_pu,
-                           il_pu=il_pu, il_rel=agent.reset_interlock_rel, il_rise=agent.reset_interlock_rise,
-                           il_k=agent.il_k(spc), il_v_hold=agent.reset_interlock_v_hold_pu,
-                           il_v_rise=agent.reset_interlock_v_rise_pu)
+    fields = tables_fields(qdq_to_params(qdq), mean, inv_std, k_ch, spc, agent.tick, obs_clip=clip, **relay_fields)
     tables = rfw.Tables.from_arrays({k: v for k, v in fields.items() if k != "checksum"})
     if int(tables["checksum"]) != int(fields["checksum"]):
         raise RuntimeError("table checksum differs between export and firmware binding")

@@ -65,6 +65,28 @@ def tables_checksum(fields) -> int:
     return layout_checksum(fields, error=ExportError)
 
 
+def _check_backstop(bs_pu, bs_rise, bs_drop, bs_k, bs_delay) -> None:
+    """ExportError unless the step backstop's fields are ones the firmware accepts (section 4a):
+    ``bs_pu`` finite >= 0 (0: off), ``bs_rise`` finite >= 0, ``bs_drop`` finite > 0, ``bs_k`` in [0, 1],
+    ``bs_delay`` an integer in 1..2**31 - 1 (the firmware's timer is int32); where on, ``bs_rise`` > 0
+    and ``bs_drop`` <= ``bs_rise`` (float32 values)."""
+    level, rise, drop = np.float32(bs_pu), np.float32(bs_rise), np.float32(bs_drop)
+    if not (np.isfinite(level) and level >= 0):
+        raise ExportError(f"bs_pu {bs_pu} must be a finite number >= 0 (0: off)")
+    if not (np.isfinite(rise) and rise >= 0):
+        raise ExportError(f"bs_rise {bs_rise} must be a finite number >= 0")
+    if not (np.isfinite(drop) and drop > 0):
+        raise ExportError(f"bs_drop {bs_drop} must be a finite number > 0")
+    if isinstance(bs_k, bool | np.bool_) or not 0 <= np.float32(bs_k) <= 1:
+        raise ExportError(f"bs_k {bs_k!r} must be a number in [0, 1]")
+    if (isinstance(bs_delay, bool | np.bool_) or not isinstance(bs_delay, int | np.integer)
+            or not 1 <= bs_delay <= 2**31 - 1):
+        raise ExportError(f"bs_delay {bs_delay!r} must be an integer in 1..{2**31 - 1} (samples)")
+    if level > 0 and not 0 < drop <= rise:
+        raise ExportError(f"bs_rise {bs_rise} and bs_drop {bs_drop}: the step backstop on (bs_pu {bs_pu}) "
+                          "needs 0 < bs_drop <= bs_rise")
+
+
 def tables_fields(
     params: QuantParams,
     normalizer_mean,
@@ -81,13 +103,21 @@ def tables_fields(
     il_k: float,
     il_v_hold: float,
     il_v_rise: float,
+    bs_pu: float,
+    bs_rise: float,
+    bs_drop: float,
+    bs_k: float,
+    bs_delay: int,
 ) -> OrderedDict[str, np.ndarray]:
     """Every rfw_tables_t field in struct order (numpy arrays of the C types), checksum last.
     ``obs_clip``: the normalizer's clip (``table_clip``: inf is stored as FLT_MAX); ``sup_pu``: the
     relay's overcurrent supervision level (docs/relay_agent.md section 4a; 0: off), stored as float32;
     ``il_pu``, ``il_rel``, ``il_rise``, ``il_k``, ``il_v_hold``, ``il_v_rise``: the reset interlock's level
     (0: off), decline ratio, rise (0: none needed), reference step per sample, voltage hold (pu; 0: off)
-    and the voltage recovery that releases it (pu) (section 4a), stored as float32."""
+    and the voltage recovery that releases it (pu) (section 4a), stored as float32; ``bs_pu``,
+    ``bs_rise``, ``bs_drop``, ``bs_k``, ``bs_delay``: the step backstop's level (0: off), pick-up and
+    drop-out rises over its reference, reference step per sample (float32) and delay (samples, uint32)
+    (section 4a, the step backstop)."""
     if params.shapes != (N_OBS, H1, H2, N_ACT):
         raise ExportError(
             f"network shapes {params.shapes} do not match the firmware's {(N_OBS, H1, H2, N_ACT)}"
@@ -107,6 +137,7 @@ def tables_fields(
         raise ExportError(f"il_rel {il_rel!r} must be a number in (0, 1]")
     if isinstance(il_k, bool | np.bool_) or not 0 <= np.float32(il_k) <= 1:
         raise ExportError(f"il_k {il_k!r} must be a number in [0, 1]")
+    _check_backstop(bs_pu, bs_rise, bs_drop, bs_k, bs_delay)
     l1, l2, l3 = params.layers
     if l1.float_output or l2.float_output or not l3.float_output:
         raise ExportError("the hidden layers must have int8 outputs and the last layer float output")
@@ -128,6 +159,11 @@ def tables_fields(
         "il_k": np.float32(il_k),
         "il_v_hold": np.float32(il_v_hold),
         "il_v_rise": np.float32(il_v_rise),
+        "bs_pu": np.float32(bs_pu),
+        "bs_rise": np.float32(bs_rise),
+        "bs_drop": np.float32(bs_drop),
+        "bs_k": np.float32(bs_k),
+        "bs_delay": int(bs_delay),
         "obs_mean": np.asarray(normalizer_mean, np.float32).reshape(-1),
         "obs_inv_std": np.asarray(normalizer_inv_std, np.float32).reshape(-1),
         "obs_clip": table_clip(obs_clip),
@@ -207,6 +243,11 @@ def generate_tables_c(
     il_k: float,
     il_v_hold: float,
     il_v_rise: float,
+    bs_pu: float,
+    bs_rise: float,
+    bs_drop: float,
+    bs_k: float,
+    bs_delay: int,
 ) -> tuple[str, str]:
     """(header text of rfw_tables_<relay>.h, source text of rfw_tables_<relay>.c)."""
     if not _C_RELAY.match(relay):
@@ -214,7 +255,7 @@ def generate_tables_c(
     fields = tables_fields(
         params, normalizer_mean, normalizer_inv_std, k_ch, samples_per_cycle, tick, obs_clip=obs_clip,
         sup_pu=sup_pu, il_pu=il_pu, il_rel=il_rel, il_rise=il_rise, il_k=il_k, il_v_hold=il_v_hold,
-        il_v_rise=il_v_rise,
+        il_v_rise=il_v_rise, bs_pu=bs_pu, bs_rise=bs_rise, bs_drop=bs_drop, bs_k=bs_k, bs_delay=bs_delay,
     )
     prov = _provenance_line(relay, provenance)
     guard = f"RFW_TABLES_{relay.upper()}_H"

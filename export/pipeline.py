@@ -171,11 +171,19 @@ def export_policy(
     il_k: float,
     il_v_hold: float,
     il_v_rise: float,
+    bs_pu: float,
+    bs_rise: float,
+    bs_drop: float,
+    bs_k: float,
+    bs_delay: int,
 ) -> dict[str, bytes]:
     """All of one relay's artifacts as bytes; ``sup_pu`` the relay's overcurrent supervision level
     (docs/relay_agent.md section 4a; 0: off), ``il_pu``, ``il_rel``, ``il_rise``, ``il_k``, ``il_v_hold``
     and ``il_v_rise`` its reset interlock's level (0: off), decline ratio, rise (0: none needed),
-    reference step per sample, voltage hold (0: off) and the voltage recovery that releases it.
+    reference step per sample, voltage hold (0: off) and the voltage recovery that releases it;
+    ``bs_pu``, ``bs_rise``, ``bs_drop``, ``bs_k`` and ``bs_delay`` its step backstop's level (0: off),
+    pick-up and drop-out rises, reference step per sample and delay (samples) (section 4a, the step
+    backstop).
     Parity is measured on `parity_obs_raw` (default: the calibration observations). The summary JSON
     carries parity, calibration summary, normalization and quantization figures, for the report and
     the manifest."""
@@ -196,13 +204,12 @@ def export_policy(
     check_hidden_scales(params, act_scales)
     versions = tool_versions()
     prov = f"{provenance}; " + ", ".join(f"{k} {v}" for k, v in sorted(versions.items()))
-    header, source = generate_tables_c(
-        relay, params, mean, inv_std, k_ch, samples_per_cycle, tick, prov, obs_clip=clip, sup_pu=sup_pu,
-        il_pu=il_pu, il_rel=il_rel, il_rise=il_rise, il_k=il_k, il_v_hold=il_v_hold, il_v_rise=il_v_rise,
-    )
-    fields = tables_fields(params, mean, inv_std, k_ch, samples_per_cycle, tick, obs_clip=clip, sup_pu=sup_pu,
-                           il_pu=il_pu, il_rel=il_rel, il_rise=il_rise, il_k=il_k, il_v_hold=il_v_hold,
-                           il_v_rise=il_v_rise)
+    relay_fields = dict(obs_clip=clip, sup_pu=sup_pu, il_pu=il_pu, il_rel=il_rel, il_rise=il_rise, il_k=il_k,
+                        il_v_hold=il_v_hold, il_v_rise=il_v_rise, bs_pu=bs_pu, bs_rise=bs_rise, bs_drop=bs_drop,
+                        bs_k=bs_k, bs_delay=bs_delay)
+    header, source = generate_tables_c(relay, params, mean, inv_std, k_ch, samples_per_cycle, tick, prov,
+                                       **relay_fields)
+    fields = tables_fields(params, mean, inv_std, k_ch, samples_per_cycle, tick, **relay_fields)
     p_raw = raw if parity_obs_raw is None else np.asarray(parity_obs_raw, dtype=np.float32)
     px = xn if parity_obs_raw is None else normalize_obs(p_raw, mean, inv_std, clip, step)
     summary = {
@@ -237,6 +244,11 @@ def export_policy(
         "il_k": float(fields["il_k"]),
         "il_v_hold": float(fields["il_v_hold"]),
         "il_v_rise": float(fields["il_v_rise"]),
+        "bs_pu": float(fields["bs_pu"]),     # the step backstop's float32 level, rises and step, its delay
+        "bs_rise": float(fields["bs_rise"]),
+        "bs_drop": float(fields["bs_drop"]),
+        "bs_k": float(fields["bs_k"]),
+        "bs_delay": int(fields["bs_delay"]),
         "tables_version": int(fields["version"]),
         "samples_per_cycle": int(samples_per_cycle),
         "tick": int(tick),

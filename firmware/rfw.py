@@ -207,6 +207,7 @@ class StepOutput:
     supervised: bool  # the overcurrent supervision held the relay (doc section 4a)
     interlocked: bool  # the reset interlock made the policy's reset a countdown (section 4a)
     held: bool  # the reset interlock holds (its pick-up after this sample, whatever the action)
+    backstop: bool  # the step backstop fires (section 4a; whatever the action and the latch)
     counter: int
     trip: bool
     tripped: bool
@@ -244,7 +245,7 @@ class Firmware:
                             1 if breaker_closed else 0, o), "rfw_step")
         self.last = StepOutput(
             action=int(o.action), supervised=bool(o.supervised), interlocked=bool(o.interlocked),
-            held=bool(o.held),
+            held=bool(o.held), backstop=bool(o.backstop),
             counter=int(o.counter), trip=bool(o.trip), tripped=bool(o.tripped),
             q=np.frombuffer(ffi.buffer(o.q), dtype=np.float32).copy(),
             obs=np.frombuffer(ffi.buffer(o.obs), dtype=np.float32).copy(),
@@ -263,6 +264,12 @@ class Firmware:
     def il_ref(self) -> np.float32:
         """The reset interlock's reference current (pu, section 4a)."""
         return np.float32(self._st.il_ref)
+
+    @property
+    def backstop_state(self) -> tuple[np.float32, bool, int]:
+        """The step backstop's (reference current (pu), picked up, timer) (section 4a)."""
+        st = self._st
+        return np.float32(st.bs_ref), bool(st.bs_picked), int(st.bs_timer)
 
     def policy(self, obs) -> tuple[np.ndarray, np.ndarray]:
         """The policy alone on observations (n, 26) float32 (or (26,)) -> (q float32 (n, 11), action (n,))."""

@@ -73,7 +73,9 @@ def _tables_from_qdq(qdq: bytes, summary: dict):
                            np.array(summary["k_ch"], np.float64), summary["samples_per_cycle"], summary["tick"],
                            obs_clip=float(norm["clip"]), sup_pu=summary["sup_pu"], il_pu=summary["il_pu"],
                            il_rel=summary["il_rel"], il_rise=summary["il_rise"], il_k=summary["il_k"],
-                           il_v_hold=summary["il_v_hold"], il_v_rise=summary["il_v_rise"])
+                           il_v_hold=summary["il_v_hold"], il_v_rise=summary["il_v_rise"],
+                           bs_pu=summary["bs_pu"], bs_rise=summary["bs_rise"], bs_drop=summary["bs_drop"],
+                           bs_k=summary["bs_k"], bs_delay=summary["bs_delay"])
     return Tables.from_arrays(fields), params
 
 
@@ -131,7 +133,10 @@ def run_export(config, policies_dir: Path, out: Path, progress: bool = True, par
                                  il_rise=plant.agent.reset_interlock_rise,
                                  il_k=plant.agent.il_k(plant.samples_per_cycle),
                                  il_v_hold=plant.agent.reset_interlock_v_hold_pu,
-                                 il_v_rise=plant.agent.reset_interlock_v_rise_pu)
+                                 il_v_rise=plant.agent.reset_interlock_v_rise_pu,
+                                 bs_pu=cal["bs_pu"], bs_rise=plant.agent.backstop_rise,
+                                 bs_drop=plant.agent.backstop_drop, bs_k=plant.agent.bs_k(plant.samples_per_cycle),
+                                 bs_delay=cal["bs_delay_steps"])
         except UserError:  # ExportError is one: already one clear line
             raise
         except Exception as exc:  # onnx/onnxruntime failures: one line naming the relay
@@ -165,8 +170,9 @@ def run_export(config, policies_dir: Path, out: Path, progress: bool = True, par
 @dataclass(frozen=True)
 class FirmwarePolicy:
     """One relay's exported table set run by the C firmware's policy: obs (n, 26) float32 -> actions
-    (n,). Its tables hold the supervision level ``sup_pu`` and the reset interlock's ``il_pu``,
-    ``il_rel``, ``il_rise``, ``il_k``, ``il_v_hold`` and ``il_v_rise`` (docs/relay_agent.md section 4a),
+    (n,). Its tables hold the supervision level ``sup_pu``, the reset interlock's ``il_pu``,
+    ``il_rel``, ``il_rise``, ``il_k``, ``il_v_hold`` and ``il_v_rise``, and the step backstop's
+    ``bs_pu``, ``bs_rise``, ``bs_drop``, ``bs_k`` and ``bs_delay`` (docs/relay_agent.md section 4a),
     which the simulator applies from the plant (``check_supervision`` compares them)."""
 
     tables: object   # firmware.rfw.Tables
@@ -183,8 +189,9 @@ class FirmwarePolicy:
 
 
 def check_supervision(plant, policies: Mapping[str, FirmwarePolicy]) -> None:
-    """UserError unless every firmware policy's tables hold the plant's supervision level and reset
-    interlock: the evaluation applies the plant's (``FeederSim.step``), a relay the ones in its tables."""
+    """UserError unless every firmware policy's tables hold the plant's supervision level, reset
+    interlock and step backstop: the evaluation applies the plant's (``FeederSim.step``), a relay the
+    ones in its tables."""
     for relay, p in policies.items():
         i = plant.section.names.index(relay)
         wants = (("sup_pu", plant.calibration.sup_pu[i], "supervision level", " pu", "supervision_mult"),
@@ -198,9 +205,18 @@ def check_supervision(plant, policies: Mapping[str, FirmwarePolicy]) -> None:
                  ("il_v_hold", np.float32(plant.agent.reset_interlock_v_hold_pu), "reset interlock voltage hold",
                   " pu", "reset_interlock_v_hold_pu"),
                  ("il_v_rise", np.float32(plant.agent.reset_interlock_v_rise_pu),
-                  "reset interlock voltage recovery", " pu", "reset_interlock_v_rise_pu"))
+                  "reset interlock voltage recovery", " pu", "reset_interlock_v_rise_pu"),
+                 ("bs_pu", plant.calibration.bs_pu[i], "step backstop level", " pu",
+                  "backstop_level_mult / backstop_relays"),
+                 ("bs_rise", np.float32(plant.agent.backstop_rise), "step backstop rise", "", "backstop_rise"),
+                 ("bs_drop", np.float32(plant.agent.backstop_drop), "step backstop drop-out rise", "",
+                  "backstop_drop"),
+                 ("bs_k", plant.agent.bs_k(plant.samples_per_cycle), "step backstop reference step", "",
+                  "backstop_memory_cycles"),
+                 ("bs_delay", int(plant.calibration.bs_delay_steps[i]), "step backstop delay", " samples",
+                  "backstop_delay_cycles / backstop_grade_cycles"))
         for field, want, what, unit, key in wants:
-            got = np.float32(p.tables[field])
+            got = p.tables[field][()]   # the field's C type: float32, the delay uint32
             if got != want:
                 raise UserError(f"export: {relay}'s tables hold the {what} {float(got):.6g}{unit}, the config's "
                                 f"is {float(want):.6g}{unit} ([agent] {key}): export again with it")
@@ -239,7 +255,7 @@ def load_firmware_policies(folder: Path) -> dict[str, FirmwarePolicy]:
         version = summary.get("tables_version")
         if version != TABLES_VERSION:
             raise UserError(f"{folder}: {relay}'s export has table version {version or '3 or older'}, the "
-                            f"firmware's is {TABLES_VERSION} (the supervision level and its reset interlock, "
-                            "docs/relay_agent.md section 4a): run nestrelay export again")
+                            f"firmware's is {TABLES_VERSION} (the supervision level, its reset interlock and the "
+                            "step backstop, docs/relay_agent.md section 4a): run nestrelay export again")
         out[relay] = FirmwarePolicy(_tables_from_qdq(qdq, summary)[0])
     return out

@@ -204,7 +204,8 @@ def run_evaluation(config, policies_dir: Path, out: Path, episodes: int | None =
     robustness = ev.robustness(plant, banks, ecfg, seed + 200, progress=progress)
     hours = ecfg.security_hours if security_hours is None else security_hours
     security = ev.security(plant, banks, ecfg, seed + 300, hours, progress) if hours > 0 else {}
-    names = plant.section.names
+    names, cal = plant.section.names, plant.calibration
+    backstop = np.flatnonzero(cal.bs_pu)   # the relays with a step backstop (section 4a)
     settings = {"threshold": {"pickup_a": dict(zip(names, np.round(th_pick, 3).tolist(), strict=True)),
                               "delay_steps": dict(zip(names, th_delay.tolist(), strict=True))},
                 "inverse_time": {"pickup_a": dict(zip(names, np.round(it_pick, 3).tolist(), strict=True)),
@@ -217,6 +218,12 @@ def run_evaluation(config, policies_dir: Path, out: Path, episodes: int | None =
                        "reset_interlock_memory_cycles": plant.agent.reset_interlock_memory_cycles,
                        "reset_interlock_v_hold_pu": plant.agent.reset_interlock_v_hold_pu,
                        "reset_interlock_v_rise_pu": plant.agent.reset_interlock_v_rise_pu,
+                       "backstop_rise": plant.agent.backstop_rise,
+                       "backstop_drop": plant.agent.backstop_drop,
+                       "backstop_memory_cycles": plant.agent.backstop_memory_cycles,
+                       "backstop_a": {names[i]: round(float(cal.bs_pu[i] * cal.i_nom_a[i]), 3) for i in backstop},
+                       "backstop_delay_cycles": {names[i]: round(int(cal.bs_delay_steps[i]) / plant.samples_per_cycle,
+                                                                 3) for i in backstop},
                        "supervision_a": dict(zip(names, np.round(plant.calibration.sup_pu.astype(float)
                                                                  * plant.calibration.i_nom_a, 3).tolist(),
                                                  strict=True))}}

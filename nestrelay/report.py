@@ -145,6 +145,12 @@ def markdown(report: dict) -> str:
             per = "; ".join(f"{METHOD_LABELS[m]}: "
                             + ", ".join(f"{r} {_pct(v)}" for r, v in row[m]["per_relay"].items()) for m in methods)
             lines.append(f"- {cname.replace('_', ' ')}: {per}")
+        by_backstop = {c: {m: row[m]["backstop_trips"] for m in methods if row[m].get("backstop_trips")}
+                       for c, row in fr.items()}
+        if any(by_backstop.values()):
+            lines += ["", "Episodes in which a relay's trip was its step backstop's (not its learned policy's): "
+                      + "; ".join(f"{c.replace('_', ' ')} " + ", ".join(f"{METHOD_LABELS[m]} {n}" for m, n in d.items())
+                                  for c, d in by_backstop.items() if d) + "."]
         lines.append("")
     lf = report.get("level_floor")
     if lf and len(lf) > 1:
@@ -233,6 +239,13 @@ def markdown(report: dict) -> str:
                 lines.append(f"Reset interlock: {rise}at or above {sup['reset_interlock_mult']} "
                              f"times that peak a reset is honoured only once the current has fallen below "
                              f"{sup['reset_interlock_rel']} times its value three samples back{volt}.")
+            if sup.get("backstop_a"):
+                where = ", ".join(f"{r} at or above {a} A after {sup['backstop_delay_cycles'][r]} cycles"
+                                  for r, a in sup["backstop_a"].items())
+                lines.append(f"Step backstop (a definite-time trip of the relay's own, beside the learned "
+                             f"policy): where the current has risen to {sup['backstop_rise']} times its average "
+                             f"over {sup['backstop_memory_cycles']} cycles and stays above {sup['backstop_drop']} "
+                             f"times it: {where}.")
         lines.append("")
     plots = report.get("plots")
     if plots:

@@ -106,7 +106,9 @@ CLIP = np.float32(6.0)  # synth_obs fault currents reach ~15 pu: many normalized
 SUP = np.float32(1.3)  # an overcurrent supervision level (pu), docs/relay_agent.md section 4a
 SUPERVISION = {"sup_pu": SUP, "il_pu": np.float32(1.7), "il_rel": 0.9,   # and the reset interlock's level, ratio,
                "il_rise": 1.3, "il_k": np.float32(1 / 64),                  # rise, reference step,
-               "il_v_hold": 0.9, "il_v_rise": 0.02}                         # voltage hold and its recovery
+               "il_v_hold": 0.9, "il_v_rise": 0.02,                         # voltage hold and its recovery,
+               "bs_pu": np.float32(0.4), "bs_rise": 1.3, "bs_drop": 1.15,   # the step backstop's level, rises,
+               "bs_k": np.float32(1 / 64), "bs_delay": 192}                 # reference step and delay (samples)
 
 
 @pytest.fixture(scope="module")
@@ -359,7 +361,12 @@ def test_checksum_covers_every_field(setup):
                       ("il_rel", (0.0, -0.1, 1.5, float("nan"), True)),
                       ("il_rise", (-0.1, float("nan"), float("inf"))), ("il_k", (-0.1, 1.5, float("nan"), True)),
                       ("il_v_hold", (-0.1, float("nan"), float("inf"))),
-                      ("il_v_rise", (-0.01, float("nan"), float("inf")))):
+                      ("il_v_rise", (-0.01, float("nan"), float("inf"))),
+                      ("bs_pu", (-0.1, float("nan"), float("inf"))),
+                      ("bs_rise", (-0.1, 0.0, 1.1, float("nan"), float("inf"))),   # on: > 0 and >= bs_drop
+                      ("bs_drop", (0.0, -0.1, 1.5, float("nan"), float("inf"))),
+                      ("bs_k", (-0.1, 1.5, float("nan"), True)),
+                      ("bs_delay", (0, -1, 2**31, 40.0, True, np.float32(40)))):
         for bad in bads:
             with pytest.raises(ExportError, match=key):
                 tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP,
@@ -368,6 +375,13 @@ def test_checksum_covers_every_field(setup):
     assert (f["il_pu"], f["il_rel"], f["il_rise"], f["il_k"]) == (np.float32(1.7), np.float32(0.9), np.float32(1.3),
                                                                 np.float32(1 / 64))
     assert (f["il_v_hold"], f["il_v_rise"]) == (np.float32(0.9), np.float32(0.02))
+    assert (f["bs_pu"], f["bs_rise"], f["bs_drop"], f["bs_k"]) == (np.float32(0.4), np.float32(1.3), np.float32(1.15),
+                                                                 np.float32(1 / 64))
+    assert f["bs_delay"] == 192 and f["bs_delay"].dtype == np.dtype("<u4")
+    # the backstop off (bs_pu 0): its rise may be 0 (the preset's backstop_rise) and the drop above it
+    off = dict(SUPERVISION, bs_pu=0.0, bs_rise=0.0, bs_drop=1.15, bs_delay=np.int64(64))
+    f = tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP, **off)
+    assert (f["bs_pu"], f["bs_rise"], f["bs_drop"], f["bs_delay"]) == (0, 0, np.float32(1.15), 64)
 
 
 def test_table_clip():
@@ -517,6 +531,17 @@ def test_export_policy_pipeline(setup):
     summary = json.loads(out["summary_R5.json"])
     assert summary["normalization"]["clip"] == float(CLIP)
     assert f"    .obs_clip = {float(CLIP).hex()}f" in out["rfw_tables_R5.c"].decode()
+    # the relay's section 4a fields as the tables hold them (float32; the delay an integer)
+    for key in ("sup_pu", "il_pu", "il_rel", "il_rise", "il_k", "il_v_hold", "il_v_rise", "bs_pu", "bs_rise",
+                "bs_drop", "bs_k"):
+        assert summary[key] == float(np.float32(SUPERVISION[key])), key
+    assert summary["bs_delay"] == 192 and type(summary["bs_delay"]) is int
+    assert "    .bs_delay = 192u" in out["rfw_tables_R5.c"].decode()
+    # the summary rebuilds the very table set (the evaluation's firmware policies)
+    from nestrelay.export_stage import _tables_from_qdq
+
+    tables, _ = _tables_from_qdq(out["policy_R5.int8.onnx"], summary)
+    assert int(tables["checksum"]) == quant["tables_checksum"] == tables.c_checksum()
     print("parity summary:", par)
     manifest = build_export_manifest({"R5": out})
     for name, data in out.items():

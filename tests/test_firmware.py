@@ -24,11 +24,14 @@ FW = os.path.join(ROOT, "firmware")
 def random_tables(rng: np.random.Generator, *, spc: int = 16, tick: int = 1, ties: bool = False,
                   relu: bool = True, sup_pu: float = 0.0, il_pu: float = 0.0,
                   il_rel: float = 0.9, il_rise: float = 0.0, il_k: float = 0.0, il_v_hold: float = 0.0,
-                  il_v_rise: float = 0.02) -> rfw.Tables:
+                  il_v_rise: float = 0.02, bs_pu: float = 0.0, bs_rise: float = 1.3, bs_drop: float = 1.15,
+                  bs_k: float = 0.0, bs_delay: int = 1) -> rfw.Tables:
     """A random but realistic table set (hidden outputs spread over the int8 range, Q-values over
     about +-40); supervision level ``sup_pu`` (0: off), reset interlock level ``il_pu`` (0: off),
     ratio ``il_rel``, rise ``il_rise`` (0: none needed), reference step ``il_k``, voltage hold
-    ``il_v_hold`` (0: off) and its recovery ``il_v_rise``."""
+    ``il_v_hold`` (0: off) and its recovery ``il_v_rise``; step backstop level ``bs_pu`` (0: off),
+    pick-up and drop-out rises ``bs_rise``, ``bs_drop``, reference step ``bs_k`` and delay ``bs_delay``
+    (samples)."""
     k_ch = rng.uniform(0.3, 1.5, rfw.N_CH) * 2.0 / (spc * 16384 * 20000)  # ~1 pu at 20000 codes peak
     k_ch[rng.random(rfw.N_CH) < 0.2] = 0.0  # some absent channels
     f = {
@@ -42,6 +45,11 @@ def random_tables(rng: np.random.Generator, *, spc: int = 16, tick: int = 1, tie
         "il_k": np.float32(il_k),
         "il_v_hold": np.float32(il_v_hold),
         "il_v_rise": np.float32(il_v_rise),
+        "bs_pu": np.float32(bs_pu),
+        "bs_rise": np.float32(bs_rise),
+        "bs_drop": np.float32(bs_drop),
+        "bs_k": np.float32(bs_k),
+        "bs_delay": int(bs_delay),
         "obs_mean": rng.normal(0.5, 0.3, rfw.N_OBS).astype(np.float32),
         "obs_inv_std": rng.uniform(0.5, 4.0, rfw.N_OBS).astype(np.float32),
         "obs_clip": np.float32(2.5),  # random_obs reaches |xn| > 2.5 on ~10% of the features
@@ -229,7 +237,7 @@ def test_objects_no_heap_no_printf_no_mutable_globals(static_lib):
 def test_field_list_matches_header():
     names = [name for name, _ in rfw.ffi.typeof("rfw_tables_t").fields]
     assert names == [f[0] for f in rfw.FIELDS]
-    assert rfw.version() == 0x060000
+    assert rfw.version() == 0x070000
 
 
 def test_coefficient_table_is_current():
@@ -247,6 +255,10 @@ def test_checksum_matches_zlib():
     blob = b"".join(np.ascontiguousarray(T[name], dtype=dt).tobytes() for name, dt, _ in rfw.FIELDS[:-1])
     assert T.c_checksum() == zlib.crc32(blob) == int(T["checksum"])
     rfw.Firmware(T)  # accepted
+    # the step backstop's fields, each its own value: in order, the delay as its uint32
+    U = T.replace(bs_pu=np.float32(0.25), bs_rise=np.float32(1.5), bs_drop=np.float32(1.125), bs_k=np.float32(1 / 8),
+                  bs_delay=0x01020304)
+    assert U.c_checksum() == U.checksum() == int(U["checksum"]) != int(T["checksum"])
 
 
 @pytest.mark.parametrize(
@@ -259,7 +271,8 @@ def test_checksum_matches_zlib():
         (dict(version=5), "RFW_E_VERSION"),  # the interlock's first layout (one ratio field)
         (dict(version=6), "RFW_E_VERSION"),  # the interlock without its rise (il_rise, il_k)
         (dict(version=7), "RFW_E_VERSION"),  # the interlock without its voltage hold (il_v_hold, il_v_rise)
-        (dict(version=9), "RFW_E_VERSION"),
+        (dict(version=8), "RFW_E_VERSION"),  # before the step backstop (bs_pu, bs_rise, bs_drop, bs_k, bs_delay)
+        (dict(version=10), "RFW_E_VERSION"),
         (dict(n_obs=25), "RFW_E_SHAPE"),
         (dict(h1=127), "RFW_E_SHAPE"),
         (dict(samples_per_cycle=17), "RFW_E_SHAPE"),
@@ -294,6 +307,20 @@ def test_checksum_matches_zlib():
         (dict(il_v_hold=np.float32(np.inf)), "RFW_E_PARAM"),
         (dict(il_v_rise=np.float32(-0.01)), "RFW_E_PARAM"),
         (dict(il_v_rise=np.float32(np.nan)), "RFW_E_PARAM"),
+        (dict(bs_pu=np.float32(-0.5)), "RFW_E_PARAM"),
+        (dict(bs_pu=np.float32(np.nan)), "RFW_E_PARAM"),
+        (dict(bs_pu=np.float32(np.inf)), "RFW_E_PARAM"),
+        (dict(bs_rise=np.float32(np.nan)), "RFW_E_PARAM"),           # off (bs_pu 0): still finite
+        (dict(bs_drop=np.float32(np.inf)), "RFW_E_PARAM"),
+        (dict(bs_k=np.float32(-0.01)), "RFW_E_PARAM"),
+        (dict(bs_k=np.float32(1.01)), "RFW_E_PARAM"),
+        (dict(bs_k=np.float32(np.nan)), "RFW_E_PARAM"),
+        (dict(bs_pu=np.float32(0.1), bs_rise=np.float32(0)), "RFW_E_PARAM"),   # on: rise > 0 ...
+        (dict(bs_pu=np.float32(0.1), bs_rise=np.float32(-1.3)), "RFW_E_PARAM"),
+        (dict(bs_pu=np.float32(0.1), bs_drop=np.float32(0)), "RFW_E_PARAM"),   # ... 0 < drop <= rise ...
+        (dict(bs_pu=np.float32(0.1), bs_drop=np.float32(-1)), "RFW_E_PARAM"),
+        (dict(bs_pu=np.float32(0.1), bs_drop=np.float32(1.31)), "RFW_E_PARAM"),
+        (dict(bs_pu=np.float32(0.1), bs_delay=0), "RFW_E_PARAM"),              # ... and a delay >= 1
     ],
 )
 def test_init_refuses_bad_tables(change, status):
@@ -304,6 +331,16 @@ def test_init_refuses_bad_tables(change, status):
     with pytest.raises(rfw.FirmwareError, match=status) as e:
         rfw.Firmware(T)
     assert "\n" not in str(e.value) and str(e.value).startswith("rfw_init")
+
+
+@pytest.mark.parametrize("change", [
+    dict(bs_rise=np.float32(0), bs_drop=np.float32(0), bs_delay=0),        # off: any rise, drop and delay
+    dict(bs_rise=np.float32(-1), bs_drop=np.float32(2), bs_k=np.float32(1)),
+    dict(bs_pu=np.float32(0.1), bs_rise=np.float32(1.2), bs_drop=np.float32(1.2), bs_delay=1),   # drop = rise
+    dict(bs_pu=np.float32(0.1), bs_delay=2**32 - 1, bs_k=np.float32(0)),
+])
+def test_init_accepts_backstop_edges(change):
+    rfw.Firmware(random_tables(np.random.default_rng(2)).replace(**change))
 
 
 def test_init_refuses_corrupted_checksum():
@@ -376,7 +413,8 @@ def probe_tables(mean, inv_std, clip, in_scale, feats) -> rfw.Tables:
     return rfw.Tables.from_arrays({
         "samples_per_cycle": 16, "tick": 1, "k_ch": z(rfw.N_CH), "sup_pu": np.float32(0),
         "il_pu": np.float32(0), "il_rel": np.float32(1), "il_rise": np.float32(0), "il_k": np.float32(0),
-        "il_v_hold": np.float32(0), "il_v_rise": np.float32(0),
+        "il_v_hold": np.float32(0), "il_v_rise": np.float32(0), "bs_pu": np.float32(0), "bs_rise": np.float32(0),
+        "bs_drop": np.float32(0), "bs_k": np.float32(0), "bs_delay": 0,
         "obs_mean": mean, "obs_inv_std": inv_std, "obs_clip": np.float32(clip),
         "in_scale": np.float32(in_scale), "in_zp": 0,
         "w1": w1, "b1": z(rfw.H1, int), "m1": np.ones(rfw.H1, np.float32), "zp1": 0,
@@ -565,13 +603,16 @@ def waveform_codes(rng, spc: int, t_len: int, step_at: int = 100) -> np.ndarray:
 
 def run_composed(T: rfw.Tables, fw: rfw.Firmware, codes: np.ndarray, open_at: int) -> tuple[list[int], int, int]:
     """Run fw over codes and check every step against numpy front end + observation (section 3) +
-    numpy policy + supervision and reset interlock (section 4a, written out) + doc counter machine.
-    Returns the actions and the numbers of supervised and of interlocked steps."""
+    numpy policy + supervision, reset interlock and step backstop (section 4a, written out) + doc
+    counter machine and the backstop's trip of a relay not tripped before. Returns the actions and
+    the numbers of supervised and of interlocked steps."""
     spc, tick = int(T["samples_per_cycle"]), int(T["tick"])
     fw.prefill(codes[:spc])
     fe, cm = RefFrontEnd(T["k_ch"], spc), RefCounter(tick)
     hist = [fe.prefill(codes[:spc], 0)] * 4
     ref, picked = max(hist[0][0], hist[0][1], hist[0][2]), False   # the interlock's reference, pick-up
+    bs_ref, bs_picked, bs_timer = ref, False, 0                     # the backstop's reference, pick-up, timer
+    bs_delay = int(T["bs_delay"])
     actions, trips, held, sealed = [], 0, 0, 0
     for n in range(len(codes) - spc):
         breaker = n < open_at
@@ -590,15 +631,25 @@ def run_composed(T: rfw.Tables, fw: rfw.Firmware, codes: np.ndarray, open_at: in
                       and (picked or i_now >= T["il_rise"] * ref))
         if not picked:
             ref = np.float32(ref + np.float32(T["il_k"] * np.float32(i_now - ref)))
+        bs_level = T["bs_drop"] if bs_picked else T["bs_rise"]
+        bs_picked = bool(T["bs_pu"] > 0 and i_now >= T["bs_pu"] and i_now >= np.float32(bs_level * bs_ref))
+        bs_timer = min(bs_timer + 1, bs_delay) if bs_picked else 0
+        if not bs_picked:
+            bs_ref = np.float32(bs_ref + np.float32(T["bs_k"] * np.float32(i_now - bs_ref)))
+        fires = bs_picked and bs_timer >= bs_delay
         interlocked = bool(not supervised and picked and a_ref[0] == 10)
         a_exec = 10 if supervised else 0 if interlocked else int(a_ref[0])
+        was_tripped = cm.tripped
         trip_ref = cm.step(a_exec)
+        if fires and not was_tripped:   # the backstop's trip: the latch only
+            cm.tripped = trip_ref = True
         action, counter, trip = fw.step(codes[spc + n], breaker)
         np.testing.assert_array_equal(fw.last.obs, obs.astype(np.float32))
         assert fw.last.q.dtype == np.float32
         np.testing.assert_array_equal(fw.last.q.view(np.uint32), q_ref[0].view(np.uint32))
         assert (action, counter, trip, fw.last.tripped) == (a_exec, cm.counter, trip_ref, cm.tripped)
         assert (fw.last.supervised, fw.last.interlocked, fw.last.held) == (supervised, interlocked, picked)
+        assert fw.last.backstop == fires and fw.backstop_state == (bs_ref, bs_picked, bs_timer)
         actions.append(action)
         trips += trip
         held += supervised
@@ -729,6 +780,22 @@ def fall_codes(rng, spc: int, t_len: int, recover: bool) -> np.ndarray:
     return np.clip(np.rint(base * amp + rng.normal(0, 50, base.shape)), -32768, 32767).astype(np.int16)
 
 
+def trainer_relay(relay, T: rfw.Tables, codes: np.ndarray):
+    """The firmware and ``relay`` (trainer.relay)'s FrontEnd, History, CounterMachine, ResetInterlock
+    and StepBackstop of one relay with the tables ``T``, each prefilled with the first cycle of
+    ``codes``."""
+    spc = int(T["samples_per_cycle"])
+    fw = rfw.Firmware(T)
+    fw.prefill(codes[:spc], 0)
+    front, hist, cm = relay.FrontEnd(T["k_ch"], spc), relay.History(1), relay.CounterMachine(1, int(T["tick"]))
+    hist.prefill(front.prefill(codes[None, :spc], 0))
+    lock = relay.ResetInterlock(1, T["il_pu"], T["il_rel"], T["il_rise"], T["il_k"], T["il_v_hold"], T["il_v_rise"])
+    lock.prefill(hist.values[:, -1])
+    bs = relay.StepBackstop(1, T["bs_pu"], T["bs_rise"], T["bs_drop"], T["bs_k"], T["bs_delay"])
+    bs.prefill(hist.values[:, -1])
+    return fw, front, hist, cm, lock, bs
+
+
 def test_step_interlock_voltage_hold():
     """The reset interlock's voltage hold (``il_v_hold``): a fall of the current under a voltage held
     below it and not recovering is no clearing, so the pick-up outlasts it; a fall with the voltage
@@ -744,13 +811,7 @@ def test_step_interlock_voltage_hold():
         for recover in (False, True):
             codes = fall_codes(rng, spc, steps, recover)
             run_composed(T, rfw.Firmware(T), codes, open_at=steps)
-            fw = rfw.Firmware(T)
-            fw.prefill(codes[:spc], 0)
-            front, hist = relay.FrontEnd(T["k_ch"], spc), relay.History(1)
-            hist.prefill(front.prefill(codes[None, :spc], 0))
-            lock = relay.ResetInterlock(1, T["il_pu"], T["il_rel"], T["il_rise"], T["il_k"], T["il_v_hold"],
-                                        T["il_v_rise"])
-            lock.prefill(hist.values[:, -1])
+            fw, front, hist, _cm, lock, _bs = trainer_relay(relay, T, codes)
             held = []
             for n in range(steps):
                 mag = front.step(n, codes[None, spc + n])
@@ -762,6 +823,108 @@ def test_step_interlock_voltage_hold():
             assert not any(held[:100]) and all(held[118:200])   # picked up on the fault's rise
             ends[v_hold, recover] = held[-1]
     assert ends == {(0.0, False): False, (0.0, True): False, (0.9, False): True, (0.9, True): False}
+
+
+def step_codes(rng, spc: int, t_len: int) -> np.ndarray:
+    """(spc + t_len, 6) int16: load, the currents up 1.5 times over samples 100 .. 129 (shorter than a
+    40-sample delay: a downstream clearing), back to load, then up 1.5 times again from sample 200 on."""
+    t = np.arange(-spc, t_len)
+    base = np.sin(2 * np.pi * (t / spc)[:, None] + np.arange(6))
+    up = ((t >= 100) & (t < 130)) | (t >= 200)
+    amp = np.tile(rng.uniform(4000, 12000, 6), (len(t), 1))   # about 0.2 .. 0.6 pu at the tests' k_ch
+    amp[:, :3] *= np.where(up, 1.5, 1.0)[:, None]
+    return np.clip(np.rint(base * amp + rng.normal(0, 50, base.shape)), -32768, 32767).astype(np.int16)
+
+
+def reset_tables(rng: np.random.Generator, **kw) -> rfw.Tables:
+    """``random_tables(rng, **kw)`` whose network chooses reset (10) at every step: no counter trip."""
+    b3 = np.full(rfw.N_ACT, -100)
+    b3[10] = 100
+    return random_tables(rng, **kw).replace(w3=np.zeros((rfw.N_ACT, rfw.H2), int), b3=b3)
+
+
+BACKSTOP = dict(bs_rise=1.3, bs_drop=1.15, bs_k=1 / 64, bs_delay=40)
+
+
+@pytest.mark.parametrize("net,bs_pu", [("reset", 0.1), ("reset", 1e6), ("random", 0.1), ("arm_reset", 0.1)])
+def test_step_backstop_equals_trainer(net, bs_pu):
+    """The step backstop (section 4a): on a step of the currents that drops out before its 40-sample
+    delay nothing fires; on one that lasts, it fires 40 samples after its pick-up and trips the relay
+    once (the latch only), and fires on while picked up; with its level above every current it never
+    picks up. C == the written-out reference (``run_composed``) == trainer.relay.StepBackstop +
+    ResetInterlock, supervise and CounterMachine + the simulator's latch rule (``FeederSim.step``: a
+    relay not tripped before the step) at every step, the float32 reference bit for bit. Networks:
+    reset at every step (the backstop's trip the only one), random, and ``arm_reset_tables`` under the
+    reset interlock (its counter trips first: the backstop fires later and issues no trip)."""
+    relay = pytest.importorskip("trainer.relay")
+    rng = np.random.default_rng(44)
+    spc, tick, steps = 16, 2, 300
+    k_ch = np.full(rfw.N_CH, 2.0 / (spc * 16384 * 20000))
+    make = {"reset": reset_tables, "random": random_tables, "arm_reset": arm_reset_tables}[net]
+    kw = dict(il_pu=1e-6) if net == "arm_reset" else {}
+    T = make(rng, spc=spc, tick=tick, bs_pu=bs_pu, **BACKSTOP, **kw).replace(k_ch=k_ch)
+    codes = step_codes(rng, spc, steps)
+    run_composed(T, rfw.Firmware(T), codes, open_at=steps)
+    fw, front, hist, cm, lock, bs = trainer_relay(relay, T, codes)
+    assert fw.backstop_state == (bs.ref[0], False, 0)
+    picked, fired, trips = [], [], []
+    for n in range(steps):
+        mag = front.step(n, codes[None, spc + n])
+        hist.push(mag)
+        obs = relay.build_observation(hist, np.array([True]), cm.remaining())
+        _q, a = rfw.policy(T, obs)
+        a = relay.supervise(a, mag, T["sup_pu"], held=lock.step(mag, hist.values[:, 0]))
+        fires = bs.step(mag)
+        live = ~cm.tripped
+        trip = cm.step(a)
+        direct = fires & live
+        cm.tripped[direct] = True
+        trip = trip | direct
+        _action, _counter, fw_trip = fw.step(codes[spc + n], True)
+        assert (fw.last.backstop, fw_trip, fw.last.tripped) == (bool(fires[0]), bool(trip[0]), bool(cm.tripped[0]))
+        ref, up, timer = fw.backstop_state
+        assert ref.view(np.uint32) == bs.ref[0].view(np.uint32) and (up, timer) == (bs.picked[0], bs.timer[0])
+        picked.append(up)
+        fired.append(fw.last.backstop)
+        trips.append(fw_trip)
+    if bs_pu > 1:
+        assert not any(picked)
+        return
+    first = fired.index(True)
+    assert any(picked[100:140]) and not any(picked[150:200]) and not any(fired[:200])   # dropped out in time
+    assert picked[first - 40] is False and all(picked[first - 39:]) and all(fired[first:])
+    assert 200 < first - 40 < 216 and fw.tripped
+    assert sum(trips) == 1
+    if net == "reset":
+        assert trips.index(True) == first
+    if net == "arm_reset":
+        assert trips.index(True) < 100
+
+
+def test_step_backstop_off_changes_nothing():
+    """With ``bs_pu`` 0 the step backstop never fires, whatever its other fields: every output of
+    rfw_step equals that of the same tables with other (off) backstop fields, on currents that would
+    make it fire at a level."""
+    rng = np.random.default_rng(45)
+    spc, steps = 16, 300
+    k_ch = np.full(rfw.N_CH, 2.0 / (spc * 16384 * 20000))
+    T = random_tables(rng, spc=spc, tick=2, **BACKSTOP).replace(k_ch=k_ch)
+    other = T.replace(bs_rise=np.float32(0), bs_drop=np.float32(0), bs_k=np.float32(0), bs_delay=0)
+    codes = step_codes(rng, spc, steps)
+    run_composed(T, rfw.Firmware(T), codes, open_at=250)
+    fws = [rfw.Firmware(t) for t in (T, other)]
+    for fw in fws:
+        fw.prefill(codes[:spc], 0)
+    for n in range(steps):
+        for fw in fws:
+            fw.step(codes[spc + n], n < 250)
+        a, b = (fw.last for fw in fws)
+        assert not a.backstop and not b.backstop
+        for field in ("action", "supervised", "interlocked", "held", "counter", "trip", "tripped"):
+            assert getattr(a, field) == getattr(b, field), field
+        np.testing.assert_array_equal(a.q.view(np.uint32), b.q.view(np.uint32))
+        np.testing.assert_array_equal(a.obs, b.obs)
+        assert fws[0].backstop_state[1:] == fws[1].backstop_state[1:] == (False, 0)
 
 
 # ------------------------------------------------------------------ parity with trainer/relay.py
@@ -828,12 +991,7 @@ def test_step_equals_trainer_pipeline(net, il_pu, il_rise):
     else:
         T = arm_reset_tables(rng, spc=spc, tick=tick, sup_pu=1.0, il_pu=il_pu, il_rise=il_rise, il_k=1 / 64)
     codes = waveform_codes(rng, spc, 300)
-    fw = rfw.Firmware(T)
-    fw.prefill(codes[:spc], 0)
-    front, hist, cm = relay.FrontEnd(T["k_ch"], spc), relay.History(1), relay.CounterMachine(1, tick)
-    hist.prefill(front.prefill(codes[None, :spc], 0))
-    lock = relay.ResetInterlock(1, T["il_pu"], T["il_rel"], T["il_rise"], T["il_k"], T["il_v_hold"], T["il_v_rise"])
-    lock.prefill(hist.values[:, -1])
+    fw, front, hist, cm, lock, _bs = trainer_relay(relay, T, codes)
     held = sealed = fw_sealed = picked = 0
     for n in range(300):
         closed = np.array([n < 250])

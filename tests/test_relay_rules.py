@@ -383,7 +383,9 @@ def test_configs_match_paper_toml():
     # Table I/II, plus the counter unit, input grid and through-fault floor the preset sets (the
     # defaults are the paper's)
     beyond = {k: cfg["agent"][k] for k in ("tick", "input_levels", "through_fault_clip_frac",
-                                               "supervision_mult", "reset_interlock_mult", "reset_interlock_rise")}
+                                               "supervision_mult", "reset_interlock_mult", "reset_interlock_rise",
+                                               "backstop_rise")}
+    beyond["backstop_relays"] = tuple(cfg["agent"]["backstop_relays"])
     assert AgentConfig.from_mapping(cfg["agent"]) == AgentConfig(**beyond)
     a = AgentConfig()
     assert a.n_obs == 26 and a.n_magnitudes == 24 and a.n_actions == 11 and a.op_steps(16) == 0
@@ -431,6 +433,13 @@ def test_configs_match_paper_toml():
     ({"reset_interlock_v_rise_pu": "0.02"}, "reset_interlock_v_rise_pu"),
     ({"reset_interlock_memory_cycles": 0}, "reset_interlock_memory_cycles"),
     ({"reset_interlock_memory_cycles": float("inf")}, "reset_interlock_memory_cycles"),
+    ({"backstop_relays": "R2"}, "backstop_relays"), ({"backstop_relays": [2]}, "backstop_relays"),
+    ({"backstop_rise": -1.0}, "backstop_rise"), ({"backstop_rise": float("nan")}, "backstop_rise"),
+    ({"backstop_rise": True}, "backstop_rise"), ({"backstop_drop": 0.0}, "backstop_drop"),
+    ({"backstop_rise": 1.3, "backstop_drop": 1.4}, "must not exceed backstop_rise"),
+    ({"backstop_level_mult": -0.1}, "backstop_level_mult"), ({"backstop_memory_cycles": 0}, "backstop_memory_cycles"),
+    ({"backstop_delay_cycles": float("inf")}, "backstop_delay_cycles"),
+    ({"backstop_grade_cycles": -1}, "backstop_grade_cycles"),
     ({"current_from_zero": 1}, "current_from_zero"), ({"current_from_zero": "true"}, "current_from_zero"),
     ({"current_zero_input": 1}, "current_zero_input"), ({"current_zero_input": True}, "needs current_from_zero"),
 ])

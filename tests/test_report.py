@@ -51,3 +51,20 @@ def test_markdown_has_every_section():
     md = markdown({**REPORT, "settings": {**REPORT["settings"], "rl": volt}})
     assert ("three samples back under a voltage at or above 0.9 pu, or rising by more than 0.02 pu (a clearing, "
             "not the fault's DC swing).") in md
+    assert "Step backstop" not in md
+    bs = {**volt, "backstop_rise": 1.3, "backstop_drop": 1.15, "backstop_memory_cycles": 4.0,
+          "backstop_a": {"R2": 12.5, "R3": 30.1}, "backstop_delay_cycles": {"R2": 12.0, "R3": 16.0}}
+    md = markdown({**REPORT, "settings": {**REPORT["settings"], "rl": bs}})
+    assert ("Step backstop (a definite-time trip of the relay's own, beside the learned policy): where the current "
+            "has risen to 1.3 times its average over 4.0 cycles and stays above 1.15 times it: R2 at or above "
+            "12.5 A after 12.0 cycles, R3 at or above 30.1 A after 16.0 cycles.") in md
+
+
+def test_markdown_counts_backstop_trips():
+    """The failure-rate section names, per class, the episodes a step backstop tripped in; none: no line."""
+    assert "step backstop's" not in markdown(REPORT)
+    fr = {c: {"rl": {**ROW, "backstop_trips": n}, "threshold": {**ROW, "backstop_trips": 0}}
+          for c, n in (("local_fault", 3), ("backup", 0), ("remote_fault", 1), ("no_fault", 0))}
+    md = markdown({**REPORT, "failure_rates": fr})
+    assert ("Episodes in which a relay's trip was its step backstop's (not its learned policy's): local fault "
+            "RL (float) 3; remote fault RL (float) 1.") in md

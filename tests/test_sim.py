@@ -256,3 +256,82 @@ def test_reset_interlock_voltage_hold_tells_a_clearing_from_the_dc_swing():
     assert not held([0.95, 0.92, 0.0], [0.95, 0.92, 0.0])
     assert not held([0.6, 0.8, 0.85], [0.6, 0.8, 0.85], v_hold=0.0)   # the hold off
     assert not held([0.0, 0.0, 0.0], [0.0, 0.0, 0.0])        # no phase present: no hold
+
+
+def test_step_backstop_times_a_step_and_not_a_drift():
+    """docs/relay_agent.md section 4a, the step backstop: it picks up where the current has risen to
+    ``bs_rise`` times its slow reference (at or above the level ``bs_pu``), fires once it has stayed
+    up (at or above ``bs_drop`` times the frozen reference) for ``bs_delay`` samples, and starts over
+    when the current falls back; a drift that the reference follows, a current under the level and
+    ``bs_pu = 0`` never pick it up. float32 throughout."""
+    from trainer.relay import StepBackstop
+
+    def run(i_seq, bs_pu=0.3, delay=20):
+        bs = StepBackstop(1, np.float32(bs_pu), np.float32(1.3), np.float32(1.15), np.float32(1 / 64), delay)
+        mag = np.zeros((1, 6), np.float32)
+        mag[0, 0] = i_seq[0]
+        bs.prefill(mag)
+        fires, refs = [], []
+        for i in i_seq:
+            mag[0, 1] = i                                   # the largest phase decides
+            fires.append(bool(bs.step(mag)[0]))
+            refs.append(bs.ref[0])
+        return np.array(fires), refs
+
+    step = [1.0] * 10 + [1.5] * 30
+    fires, refs = run(step)
+    assert not fires[:29].any() and fires[29:].all()        # picked at sample 10, fires 20 samples on
+    assert refs[-1] == refs[9]                               # frozen while picked
+    back = [1.0] * 10 + [1.5] * 15 + [1.1] * 3 + [1.5] * 25  # a fall under 1.15 x ref: the timer starts over
+    fires, _ = run(back)
+    assert not fires[:47].any() and fires[47:].all()
+    hover = [1.0] * 10 + [1.5] * 5 + [1.2] * 30              # down to 1.2 x ref: still picked (drop-out 1.15)
+    assert run(hover)[0][29:].all()
+    drift = list(np.linspace(1.0, 3.0, 400))                 # tripled, but the reference follows
+    assert not run(drift)[0].any()
+    assert not run([0.1] * 10 + [0.2] * 40)[0].any()         # under the level (a dead line's noise)
+    assert not run(step, bs_pu=0.0)[0].any()                 # off
+
+
+def test_step_backstop_trips_relays_deciding_by_actions(quick_plant):
+    """The simulator applies a relay's step backstop to the relays deciding by actions (the learned
+    relays, their teacher): a fault under a relay that only holds trips it ``bs_delay`` samples after
+    its current stepped up, and the trip is counted as the backstop's; normal operation never trips;
+    the conventional baselines (direct trips), ``backstop_rise = 0`` and ``without_supervision`` go
+    without it."""
+    from dataclasses import replace
+
+    from trainer.plant import supervision_calibration, without_supervision
+
+    names = quick_plant.section.names
+    r2 = names.index("R2")
+    cal = quick_plant.calibration
+    on_at = {names[i] for i in np.flatnonzero(cal.bs_pu)}
+    assert on_at == set(quick_plant.agent.backstop_relays) == {"R2", "R3"}   # the preset
+    assert cal.bs_pu[r2] == np.float32(quick_plant.agent.backstop_level_mult * cal.i_peak_pu[r2])
+    assert list(cal.bs_delay_steps[[r2, names.index("R3")]]) == [12 * 16, 16 * 16]   # 4 + 4 per level
+    only_r2 = np.where(np.arange(len(names)) == r2, cal.bs_pu, np.float32(0))
+    on = replace(quick_plant, calibration=replace(cal, bs_pu=only_r2, bs_delay_steps=np.full(len(names), 24)))
+    fault = quick_plant.sampler.sample(np.random.default_rng(8), 8, cls=EvalClass.LOCAL_FAULT, relay="R2")
+    fault.faults.rf_ohm[:] = 0.0
+    fault.fault_step[:] = 20
+    normal = quick_plant.sampler.sample(np.random.default_rng(7), 8, cls=EvalClass.NO_FAULT)
+    hold = np.zeros((8, len(names)), np.int64)
+
+    def run(plant, scen, direct=False):
+        sim = FeederSim(plant, 80, np.random.default_rng(0))
+        sim.reset(scen)
+        for _ in range(80):
+            sim.step(None, np.zeros_like(hold, bool)) if direct else sim.step(hold)
+        return sim
+
+    sim = run(on, fault)
+    t = sim.trip_step
+    assert np.all((t[:, r2] >= 20 + 24 - 1) & (t[:, r2] <= 20 + 24 + 4))   # picked within the DFT's first samples
+    assert np.all(np.delete(t, r2, axis=1) < 0)
+    assert np.array_equal(sim.backstop_tripped, t >= 0)
+    assert np.all(run(quick_plant, normal).trip_step < 0)
+    assert np.all(run(on, fault, direct=True).trip_step < 0)
+    assert np.all(run(without_supervision(on), fault).trip_step < 0)
+    off = replace(quick_plant.agent, backstop_rise=0.0)
+    assert not supervision_calibration(replace(quick_plant, agent=off)).bs_pu.any()

@@ -89,7 +89,11 @@ def test_export_parity_on_recorded_observations(quick_plant, preset_r5):
                          il_rise=quick_plant.agent.reset_interlock_rise,
                          il_k=quick_plant.agent.il_k(quick_plant.samples_per_cycle),
                          il_v_hold=quick_plant.agent.reset_interlock_v_hold_pu,
-                         il_v_rise=quick_plant.agent.reset_interlock_v_rise_pu)
+                         il_v_rise=quick_plant.agent.reset_interlock_v_rise_pu,
+                         bs_pu=cal["bs_pu"], bs_rise=quick_plant.agent.backstop_rise,
+                         bs_drop=quick_plant.agent.backstop_drop,
+                         bs_k=quick_plant.agent.bs_k(quick_plant.samples_per_cycle),
+                         bs_delay=cal["bs_delay_steps"])
     summary = json.loads(arts["summary_R5.json"])
     # the plant's supervision level travels into the C tables (float32, inside the checksum)
     assert cal["sup_pu"] > 0 and summary["sup_pu"] == cal["sup_pu"]
@@ -118,6 +122,16 @@ def test_export_parity_on_recorded_observations(quick_plant, preset_r5):
         check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_v_hold=np.float32(0.9)))})
     with pytest.raises(UserError, match=r"voltage recovery 0.05 pu, the config's is 0.02 pu \(\[agent\] reset_int"):
         check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_v_rise=np.float32(0.05)))})
+    # the preset: the step backstop on (backstop_rise 1.3) but not at R5 (not among backstop_relays: level
+    # 0), its delay R5's
+    assert (summary["bs_pu"], summary["bs_rise"], summary["bs_drop"]) == (0, np.float32(1.3), np.float32(1.15))
+    assert summary["bs_k"] == np.float32(1 / 64) and summary["bs_delay"] == cal["bs_delay_steps"] >= 1
+    with pytest.raises(UserError, match=r"step backstop rise 1.4, the config's is 1.3 \(\[agent\] backstop_rise\)"):
+        check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(bs_rise=np.float32(1.4)))})
+    with pytest.raises(UserError, match=r"step backstop level 0.5 pu, .* \(\[agent\] backstop_level_mult / backs"):
+        check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(bs_pu=np.float32(0.5)))})
+    with pytest.raises(UserError, match=r"step backstop delay 1 samples, .* backstop_delay_cycles / backstop_grade"):
+        check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(bs_delay=1))})
 
 
 def test_model_selection_keeps_the_best_validated_network(quick_plant):

@@ -131,6 +131,7 @@ class RunResult:
     kinds: np.ndarray        # (B, R) Failure values
     open_step: np.ndarray    # (B, R)
     steps: int
+    backstop_tripped: np.ndarray   # (B, R) bool: the relay's trip was its step backstop's (section 4a)
 
 
 def run_episodes(plant: Plant, bank, scen: Scenarios, horizon_steps: int, settle_steps: int,
@@ -149,7 +150,7 @@ def run_episodes(plant: Plant, bank, scen: Scenarios, horizon_steps: int, settle
             if settled.all():
                 break
     rec = sim.record()
-    return RunResult(rec, classify(rec), sim.open_step.copy(), n + 1)
+    return RunResult(rec, classify(rec), sim.open_step.copy(), n + 1, sim.backstop_tripped.copy())
 
 
 def batches(n: int, cfg: EvalConfig, seed: int) -> list[tuple[np.ndarray, int]]:
@@ -172,7 +173,8 @@ def _batched(plant, bank, scen, cfg: EvalConfig, seed: int) -> RunResult:
     cat = lambda f: np.concatenate([getattr(p.record, f) for p in parts])  # noqa: E731
     rec = EpisodeRecord(**{f: cat(f) for f in EpisodeRecord.__dataclass_fields__})
     return RunResult(rec, np.concatenate([p.kinds for p in parts]),
-                     np.concatenate([p.open_step for p in parts]), max(p.steps for p in parts))
+                     np.concatenate([p.open_step for p in parts]), max(p.steps for p in parts),
+                     np.concatenate([p.backstop_tripped for p in parts]))
 
 
 def class_scenarios(plant: Plant, cls: EvalClass, n: int, seed: int,
@@ -299,6 +301,7 @@ def failure_rates(plant: Plant, banks: dict, cfg: EvalConfig, seed: int, progres
             entry["per_relay"] = {names[r]: round(float(failed[who == r].mean()), 6)
                                   for r in range(len(names)) if (who == r).any()}
             entry["kinds"] = kind_counts(res.kinds)
+            entry["backstop_trips"] = int(res.backstop_tripped.any(axis=1).sum())   # episodes (section 4a)
             out[cname][method] = entry
             if keep is not None:
                 keep[(cname, method)] = (scen, who, res)

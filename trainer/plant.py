@@ -35,6 +35,8 @@ class Calibration:
     i_peak_pu: np.ndarray      # (R,) largest phase-current magnitude (pu) of normal operation
     sup_pu: np.ndarray         # (R,) float32 supervision level supervision_mult * i_peak_pu (0: off)
     il_pu: np.ndarray          # (R,) float32 reset interlock level reset_interlock_mult * i_peak_pu (0: off)
+    bs_pu: np.ndarray          # (R,) float32 step backstop level backstop_level_mult * i_peak_pu (0: off)
+    bs_delay_steps: np.ndarray  # (R,) int64 step backstop delay (samples, graded by height)
 
     def as_dict(self) -> dict:
         return {k: np.asarray(getattr(self, k)).tolist() for k in self.__dataclass_fields__}
@@ -64,7 +66,8 @@ class Plant:
                 "i_max_a": float(c.i_max_a[r]),
                 "full_scale": c.full_scale[r].tolist(), "k_ch": c.k_ch[r].tolist(),
                 "present": c.present[r].tolist(), "i_peak_pu": float(c.i_peak_pu[r]),
-                "sup_pu": float(c.sup_pu[r]), "il_pu": float(c.il_pu[r])}
+                "sup_pu": float(c.sup_pu[r]), "il_pu": float(c.il_pu[r]), "bs_pu": float(c.bs_pu[r]),
+                "bs_delay_steps": int(c.bs_delay_steps[r])}
 
     @property
     def observation_spec(self) -> dict:
@@ -129,32 +132,45 @@ def calibrate(feeder: Feeder, solver: PlantSolver, section: RelaySection, scenar
     k = np.where(present, k_channel(np.where(present, fs, 1.0), np.where(present, nominal, 1.0),
                                     waveform.samples_per_cycle), 0.0)
     return Calibration(v_nom, i_nom, i_max, present, fs, nominal, k, np.zeros(R), np.zeros(R, np.float32),
-                       np.zeros(R, np.float32))
+                       np.zeros(R, np.float32), np.zeros(R, np.float32), np.ones(R, np.int64))
 
 
 def supervision_calibration(plant: Plant) -> Calibration:
     """``plant.calibration`` with the normal-operation peak current (``trainer.graded.normal_peak_pu``
     of ``normal_currents_pu``: 200 no-fault episodes over the scenario's load range, noise on, a fixed
     seed), the supervision level ``float32(supervision_mult * i_peak_pu)`` and the reset interlock's
-    ``float32(reset_interlock_mult * i_peak_pu)`` (doc section 4a). The null action those episodes run
-    is the same with or without either."""
+    ``float32(reset_interlock_mult * i_peak_pu)``, and the step backstop's
+    ``float32(backstop_level_mult * i_peak_pu)`` at the ``backstop_relays`` (0 elsewhere, and everywhere
+    while ``backstop_rise`` is 0) with its delay by the relay's height (doc section 4a). The null action
+    those episodes run is the same with or without any of them. ValueError names a backstop relay that
+    is not in the section."""
     from dataclasses import replace
 
     from trainer.graded import normal_currents_pu, normal_peak_pu
 
+    agent, names = plant.agent, plant.section.names
+    unknown = sorted(set(agent.backstop_relays) - set(names))
+    if unknown:
+        raise ValueError(f"[agent] backstop_relays names {unknown[0]!r}, not a relay of the section "
+                         f"({', '.join(names)})")
     peak = normal_peak_pu(normal_currents_pu(plant), plant.samples_per_cycle).astype(np.float64)
+    on = np.array([agent.backstop_rise > 0 and r in agent.backstop_relays for r in names])
+    delay = np.array([agent.bs_delay_steps(plant.section.relays[r].height, plant.samples_per_cycle) for r in names])
     return replace(plant.calibration, i_peak_pu=peak,
-                   sup_pu=(plant.agent.supervision_mult * peak).astype(np.float32),
-                   il_pu=(plant.agent.reset_interlock_mult * peak).astype(np.float32))
+                   sup_pu=(agent.supervision_mult * peak).astype(np.float32),
+                   il_pu=(agent.reset_interlock_mult * peak).astype(np.float32),
+                   bs_pu=np.where(on, agent.backstop_level_mult * peak, 0.0).astype(np.float32),
+                   bs_delay_steps=delay.astype(np.int64))
 
 
 def without_supervision(plant: Plant) -> Plant:
-    """``plant`` with its supervision and reset interlock levels at 0 (off; doc section 4a), everything
-    else shared."""
+    """``plant`` with its supervision, reset interlock and step backstop levels at 0 (off; doc section
+    4a), everything else shared."""
     from dataclasses import replace
 
     cal = plant.calibration
-    return replace(plant, calibration=replace(cal, sup_pu=np.zeros_like(cal.sup_pu), il_pu=np.zeros_like(cal.il_pu)))
+    return replace(plant, calibration=replace(cal, sup_pu=np.zeros_like(cal.sup_pu), il_pu=np.zeros_like(cal.il_pu),
+                                              bs_pu=np.zeros_like(cal.bs_pu)))
 
 
 def build_plant(config) -> Plant:

@@ -391,6 +391,54 @@ class ResetInterlock:
         return self.held.copy()
 
 
+class StepBackstop:
+    """Section 4a's step backstop for ``B`` relays: a definite-time element on a rise of the current
+    over a slow reference, tripping where the learned relay is held by the supervision (a
+    high-impedance fault at light load, whose current stays under the supervision's level).
+
+    Per relay: level ``bs_pu`` (float32; 0: off, never picks up), pick-up rise ``bs_rise`` and
+    drop-out rise ``bs_drop`` (float32, ``0 < bs_drop <= bs_rise``), the reference's step ``bs_k``
+    (float32 in [0, 1]) and the delay ``bs_delay`` (int samples >= 1). With ``i = i_max(n)`` and the
+    reference ``ref`` (from the previous step)::
+
+        picked = bs_pu > 0 and i >= bs_pu and i >= (bs_drop if picked_prev else bs_rise) * ref
+        timer  = min(timer + 1, bs_delay) where picked, else 0
+        ref    = ref + bs_k * (i - ref)   where not picked (frozen while picked)
+        fire   = picked and timer >= bs_delay
+
+    float32 throughout (each product and sum rounded). ``prefill`` sets ``ref`` to the pre-fault
+    cycle's ``i_max``, ``picked`` to False and ``timer`` to 0. Load growth is there from the episode's
+    start and a load's drift is slow, so only a step lifts the current over the reference; a downstream
+    clearing drops the current back under ``bs_drop`` times it, so the delay (graded by the relay's
+    height, ``Calibration.bs_delay_steps``) lets the relays below clear first."""
+
+    def __init__(self, batch: int, bs_pu, bs_rise, bs_drop, bs_k, bs_delay):
+        b = (int(batch),)
+        self.bs_pu = np.broadcast_to(np.asarray(bs_pu, dtype=np.float32), b)
+        self.bs_rise = np.broadcast_to(np.asarray(bs_rise, dtype=np.float32), b)
+        self.bs_drop = np.broadcast_to(np.asarray(bs_drop, dtype=np.float32), b)
+        self.bs_k = np.broadcast_to(np.asarray(bs_k, dtype=np.float32), b)
+        self.bs_delay = np.broadcast_to(np.asarray(bs_delay, dtype=np.int64), b)
+        self.ref = np.zeros(b, dtype=np.float32)
+        self.picked = np.zeros(b, dtype=bool)
+        self.timer = np.zeros(b, dtype=np.int64)
+
+    def prefill(self, mag_pu) -> None:
+        """``ref`` the largest phase current of ``mag_pu`` (B, 6) (the pre-fault cycle's), not picked."""
+        self.ref = i_max_pu(mag_pu)
+        self.picked = np.zeros_like(self.picked)
+        self.timer = np.zeros_like(self.timer)
+
+    def step(self, mag_pu) -> np.ndarray:
+        """Whether the element fires at step ``n`` (a new (B,) bool array) from ``pu(n)`` (B, 6) float32."""
+        i = i_max_pu(mag_pu)
+        rise = np.where(self.picked, self.bs_drop, self.bs_rise)
+        self.picked = (self.bs_pu > 0) & (i >= self.bs_pu) & (i >= rise * self.ref)   # float32 product
+        self.timer = np.where(self.picked, np.minimum(self.timer + 1, self.bs_delay), 0)
+        self.ref = np.where(self.picked, self.ref, self.ref + self.bs_k * (i - self.ref))   # float32
+        return self.picked & (self.timer >= self.bs_delay)
+
+
 # --------------------------------------------------------------------------------------------------
 # Breaker (section 5)
 # --------------------------------------------------------------------------------------------------
@@ -548,7 +596,12 @@ class AgentConfig:
     ``reset_interlock_v_hold_pu`` (0: off), under which the relay's lowest phase voltage (pu) makes a
     fall no clearing unless a phase voltage has risen by more than ``reset_interlock_v_rise_pu`` over
     the history: the fault still there, the fall the one-cycle DFT's swing on its decaying DC offset
-    (the graded teacher's ``v_hold_pu``)."""
+    (the graded teacher's ``v_hold_pu``); and the step backstop (beyond the paper; ``StepBackstop``) at
+    the ``backstop_relays``, on with ``backstop_rise`` > 0: a definite-time trip where the current has
+    risen to ``backstop_rise`` times a slow reference (an exponential average over
+    ``backstop_memory_cycles``, frozen while picked up) and stayed above ``backstop_drop`` times it for
+    ``backstop_delay_cycles`` plus ``backstop_grade_cycles`` per level of the relay tree, at or above
+    ``backstop_level_mult`` times the normal-operation peak (``Calibration.bs_pu``)."""
 
     history: int = 4
     counter_max: int = 9
@@ -569,6 +622,13 @@ class AgentConfig:
     reset_interlock_memory_cycles: float = 4.0
     reset_interlock_v_hold_pu: float = 0.0
     reset_interlock_v_rise_pu: float = 0.02
+    backstop_relays: tuple = ()
+    backstop_rise: float = 0.0
+    backstop_drop: float = 1.15
+    backstop_level_mult: float = 0.3
+    backstop_memory_cycles: float = 4.0
+    backstop_delay_cycles: float = 4.0
+    backstop_grade_cycles: float = 4.0
 
     def __post_init__(self):
         for key in ("history", "counter_max", "tick"):
@@ -608,6 +668,21 @@ class AgentConfig:
         v = self.reset_interlock_memory_cycles
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
             raise ValueError(f"[agent] reset_interlock_memory_cycles must be a finite number > 0, got {v!r}")
+        v = self.backstop_relays
+        if isinstance(v, str) or not isinstance(v, list | tuple) or not all(isinstance(r, str) for r in v):
+            raise ValueError(f"[agent] backstop_relays must be a list of relay names, got {v!r}")
+        object.__setattr__(self, "backstop_relays", tuple(v))
+        for key in ("backstop_rise", "backstop_level_mult", "backstop_delay_cycles", "backstop_grade_cycles"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"[agent] {key} must be a finite number >= 0, got {v!r}")
+        for key in ("backstop_drop", "backstop_memory_cycles"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
+                raise ValueError(f"[agent] {key} must be a finite number > 0, got {v!r}")
+        if self.backstop_rise and self.backstop_drop > self.backstop_rise:
+            raise ValueError(f"[agent] backstop_drop ({self.backstop_drop!r}) must not exceed backstop_rise "
+                             f"({self.backstop_rise!r})")
         if self.current_zero_input and not self.current_from_zero:
             raise ValueError("[agent] current_zero_input = true needs current_from_zero = true")
 
@@ -663,6 +738,17 @@ class AgentConfig:
         """The reset interlock's reference step per sample (``ResetInterlock``): ``float32(1 /
         (reset_interlock_memory_cycles * N))``, capped at 1."""
         return np.float32(min(1.0, 1.0 / (self.reset_interlock_memory_cycles * samples_per_cycle)))
+
+    def bs_k(self, samples_per_cycle: int) -> np.float32:
+        """The step backstop's reference step per sample (``StepBackstop``): ``float32(1 /
+        (backstop_memory_cycles * N))``, capped at 1."""
+        return np.float32(min(1.0, 1.0 / (self.backstop_memory_cycles * samples_per_cycle)))
+
+    def bs_delay_steps(self, height: int, samples_per_cycle: int) -> int:
+        """The step backstop's delay in samples at a relay of ``height`` in the relay tree:
+        ``(backstop_delay_cycles + height * backstop_grade_cycles) * N`` rounded up, at least 1."""
+        x = (self.backstop_delay_cycles + height * self.backstop_grade_cycles) * samples_per_cycle
+        return max(1, int(math.ceil(x - 1e-9)))
 
     def op_steps(self, samples_per_cycle: int) -> int:
         """Breaker operating time in samples: ``breaker_op_cycles * N`` rounded up (never early)."""

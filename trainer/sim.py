@@ -4,7 +4,8 @@ Each step ``n``: the plant's phasors of the current network state give one sampl
 synthesis with DC offset, noise and ADC codes), every relay's front end turns them into per-unit
 magnitudes and an observation, the relays choose actions (or, for the conventional baselines, trip
 decisions), the overcurrent supervision holds the relays whose currents are below their level
-(docs/relay_agent.md section 4a; actions only), the counter machines issue trips, breakers open
+(docs/relay_agent.md section 4a; actions only), the counter machines issue trips (and the step
+backstop of section 4a, for the relays deciding by actions: its definite-time trip), breakers open
 after their operating time unless stuck, and the network state changes (fault inception, breaker
 opening) are solved event-driven for just the episodes that changed. Rewards follow
 docs/relay_agent.md section 7; the episode record feeds the failure classifier
@@ -28,6 +29,7 @@ from trainer.relay import (
     FrontEnd,
     History,
     ResetInterlock,
+    StepBackstop,
     build_observation,
     reward,
     supervise,
@@ -124,6 +126,10 @@ class FeederSim:
                                         agent.reset_interlock_rise, agent.il_k(N), agent.reset_interlock_v_hold_pu,
                                         agent.reset_interlock_v_rise_pu)
         self.interlock.prefill(mag0)
+        cal = self.plant.calibration
+        self.backstop = StepBackstop(B * R, np.tile(cal.bs_pu, B), agent.backstop_rise, agent.backstop_drop,
+                                     agent.bs_k(N), np.tile(cal.bs_delay_steps, B))
+        self.backstop.prefill(mag0)
         self.counter = CounterMachine(B * R, self.plant.agent.tick, self.plant.agent.counter_max)
         self.breaker = Breaker(B * R, self.op_steps)
         self.stuck = scen.breaker_fail.reshape(B * R)
@@ -133,6 +139,7 @@ class FeederSim:
         self.owner_col = own
         self.trip_step = np.full((B, R), -1, dtype=np.int64)
         self.open_step = np.full((B, R), -1, dtype=np.int64)
+        self.backstop_tripped = np.zeros((B, R), dtype=bool)   # the trip was the step backstop's, not the counter's
         self.cleared_step = np.full(B, -1, dtype=np.int64)
         self.cleared_by = np.full(B, -1, dtype=np.int64)
         self.n = 0
@@ -153,6 +160,7 @@ class FeederSim:
         mag = self.front.step(n, codes)
         self.hist.push(mag)
         self.held = self.interlock.step(mag, self.hist.values[:, 0]).reshape(self.B, self.R)
+        self.backstop_fires = self.backstop.step(mag).reshape(self.B, self.R)
         self.mag = mag.reshape(self.B, self.R, 6)
         closed = self.breaker.closed if n > 0 else np.ones(self.B * self.R, bool)
         self.obs = build_observation(self.hist, closed, self.counter.remaining()).reshape(self.B, self.R, -1)
@@ -196,8 +204,13 @@ class FeederSim:
         else:
             actions = supervise(actions, self.mag, self.sup_pu[None, :], self.counter.reset_action, self.held)
         trip = self.counter.step(actions.reshape(B * R)).reshape(B, R)
+        backstop = trips is None and self.backstop_fires.any()
+        if backstop:
+            trips = self.backstop_fires            # the relay's own step backstop (section 4a)
         if trips is not None:
             direct = np.asarray(trips, bool) & live
+            if backstop:
+                self.backstop_tripped |= direct & ~trip
             self.counter.tripped.reshape(B, R)[direct] = True
             trip = trip | direct
         present = self.fault_present

@@ -22,9 +22,9 @@
 extern "C" {
 #endif
 
-#define RFW_VERSION_MAJOR 6 /* 2: float Q-values (tables version 3); 3: overcurrent supervision (tables 4);
+#define RFW_VERSION_MAJOR 7 /* 2: float Q-values (tables version 3); 3: overcurrent supervision (tables 4);
                                4: reset interlock (tables 6); 5: its pick-up on a rise (tables 7);
-                               6: its voltage hold (tables 8) */
+                               6: its voltage hold (tables 8); 7: the step backstop (tables 9) */
 #define RFW_VERSION_MINOR 0
 #define RFW_VERSION_PATCH 0
 /* (major << 16) | (minor << 8) | patch */
@@ -76,6 +76,9 @@ typedef struct {
     float hist[RFW_HISTORY][RFW_N_CH]; /* pu(n-3) .. pu(n), oldest first */
     float il_ref;                      /* the reset interlock's reference current (pu, section 4a) */
     int32_t il_held;                   /* 1 while the reset interlock holds */
+    float bs_ref;                      /* the step backstop's reference current (pu, section 4a) */
+    int32_t bs_picked;                 /* 1 while the step backstop is picked up */
+    int32_t bs_timer;                  /* samples picked up, 0..bs_delay (0 while not picked up) */
     rfw_counter_t cm;
 } rfw_state_t;
 
@@ -86,6 +89,9 @@ typedef struct {
     int32_t supervised;       /* 1 if the supervision held the relay (largest phase current < sup_pu) */
     int32_t interlocked;      /* 1 if the reset interlock made the policy's reset a countdown */
     int32_t held;             /* 1 while the reset interlock holds (its pick-up, whatever the action) */
+    int32_t backstop;         /* 1 if the step backstop fires at this step (its pick-up has lasted
+                                 bs_delay samples, whatever the action and the latch); it trips a
+                                 relay not tripped before this step */
     int32_t counter;          /* counter after this step's update (shown in the next observation) */
     int32_t trip;             /* 1 if the trip command is issued at this step */
     int32_t tripped;          /* latched trip state after this step */
@@ -108,7 +114,8 @@ uint32_t rfw_checksum(const rfw_tables_t *t);
 /* Validate t (version, shapes, samples_per_cycle supported and <= RFW_MAX_SPC, checksum, tick >= 1,
  * zero points in int8, finite positive in_scale and obs_clip, finite k_ch >= 0 and sup_pu >= 0,
  * finite il_pu >= 0, il_rel in (0, 1], finite il_rise >= 0, il_k in [0, 1], finite il_v_hold >= 0
- * and il_v_rise >= 0,
+ * and il_v_rise >= 0, finite bs_pu >= 0, finite bs_rise and bs_drop, bs_k in [0, 1] and, where
+ * bs_pu > 0, bs_rise > 0, 0 < bs_drop <= bs_rise and bs_delay >= 1,
  * finite normalisation, multipliers and output scales m3) and reset *st. On failure *st is left
  * with magic 0. */
 rfw_status_t rfw_init(rfw_state_t *st, const rfw_tables_t *t);
@@ -116,8 +123,9 @@ rfw_status_t rfw_init(rfw_state_t *st, const rfw_tables_t *t);
 /* Start an episode: fill the ring with the pre-fault cycle codes[0..n_samples-1] = samples
  * n0 - N .. n0 - 1 in time order (n_samples must equal N = samples_per_cycle; n0 = 0 is the doc's
  * n = -N .. -1, the same convention as trainer/relay.py FrontEnd.prefill), fill the history with the
- * magnitudes of that ring, set the reset interlock's reference to their largest phase current (not
- * held), reset the counter machine. The next rfw_step is sample n0. */
+ * magnitudes of that ring, set the reset interlock's and the step backstop's references to their
+ * largest phase current (not held, not picked up, its timer 0), reset the counter machine. The next
+ * rfw_step is sample n0. */
 rfw_status_t rfw_prefill(rfw_state_t *st, const rfw_tables_t *t, const int16_t codes[][RFW_N_CH],
                          uint32_t n_samples, int64_t n0);
 
@@ -128,7 +136,14 @@ rfw_status_t rfw_prefill(rfw_state_t *st, const rfw_tables_t *t, const int16_t c
  * only where, with t->il_v_hold > 0, the lowest present phase voltage is at or above t->il_v_hold or
  * a phase voltage has risen by more than t->il_v_rise over those samples), and held at the
  * previous sample or at or above t->il_rise times the reference st->il_ref, which follows the largest
- * by ref += il_k * (largest - ref) while not held and starts at the prefill's), counter machine.
+ * by ref += il_k * (largest - ref) while not held and starts at the prefill's), counter machine,
+ * and the step backstop (section 4a, the step backstop), whatever the action: with t->bs_pu > 0 it
+ * is picked up where the largest is at or above t->bs_pu and at or above t->bs_rise times its
+ * reference st->bs_ref (t->bs_drop times it where picked up at the previous sample); its timer
+ * counts the samples picked up, up to t->bs_delay (0 where not picked up); the reference follows the
+ * largest by ref += bs_k * (largest - ref) while not picked up and starts at the prefill's; it fires
+ * (out->backstop) where picked up with the timer at t->bs_delay, and then trips (out->trip, the
+ * latch set; counter, active and phase unchanged) a relay not tripped before this step.
  * out may not be NULL. */
 rfw_status_t rfw_step(rfw_state_t *st, const rfw_tables_t *t, const int16_t codes[RFW_N_CH],
                       int breaker_closed, rfw_output_t *out);

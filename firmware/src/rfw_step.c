@@ -1,5 +1,7 @@
 /* rfw_step.c: episode start (prefill) and the per-sample step: front end, observation (section 3),
- * policy, overcurrent supervision (section 4a), counter machine. */
+ * policy, overcurrent supervision and reset interlock (section 4a), counter machine, step backstop
+ * (section 4a). */
+#include <stdint.h>
 #include <string.h>
 
 #include "rfw_internal.h"
@@ -75,6 +77,30 @@ static int rfw_interlock_step(rfw_state_t *st, const rfw_tables_t *t, const floa
     return st->il_held;
 }
 
+/* Section 4a, the step backstop, after this sample (st->bs_picked, st->bs_timer, st->bs_ref), with i
+ * the largest phase-current magnitude of pu:
+ *     picked = bs_pu > 0 and i >= bs_pu and i >= (bs_drop if picked before else bs_rise) * ref
+ *     timer  = min(timer + 1, bs_delay) where picked, else 0
+ * then, where not picked, ref = ref + bs_k * (i - ref). Returns whether it fires: picked and timer >=
+ * bs_delay. float32: each product and sum rounded (-ffp-contract=off), as
+ * trainer.relay.StepBackstop. The int32 timer stops at INT32_MAX (a bs_delay beyond it never fires,
+ * 2^31 samples: days at any supported rate). */
+static int rfw_backstop_step(rfw_state_t *st, const rfw_tables_t *t, const float pu[RFW_N_CH])
+{
+    const float i = rfw_i_max(pu);
+    const float rise = st->bs_picked ? t->bs_drop : t->bs_rise;
+    st->bs_picked = t->bs_pu > 0.0f && i >= t->bs_pu && i >= rise * st->bs_ref;
+    if (!st->bs_picked) {
+        st->bs_timer = 0;
+        st->bs_ref = st->bs_ref + t->bs_k * (i - st->bs_ref);
+        return 0;
+    }
+    if ((uint32_t)st->bs_timer < t->bs_delay && st->bs_timer < INT32_MAX) {
+        ++st->bs_timer;
+    }
+    return (uint32_t)st->bs_timer >= t->bs_delay;
+}
+
 rfw_status_t rfw_prefill(rfw_state_t *st, const rfw_tables_t *t, const int16_t codes[][RFW_N_CH],
                          uint32_t n_samples, int64_t n0)
 {
@@ -97,6 +123,9 @@ rfw_status_t rfw_prefill(rfw_state_t *st, const rfw_tables_t *t, const int16_t c
     }
     st->il_ref = rfw_i_max(pu);
     st->il_held = 0;
+    st->bs_ref = st->il_ref;
+    st->bs_picked = 0;
+    st->bs_timer = 0;
     (void)rfw_counter_reset(&st->cm);
     st->prefilled = RFW_READY;
     return RFW_OK;
@@ -109,6 +138,7 @@ rfw_status_t rfw_step(rfw_state_t *st, const rfw_tables_t *t, const int16_t code
     uint32_t h;
     int trip = 0;
     int32_t action = 0;
+    int32_t was_tripped;
     rfw_status_t s;
     if (st == NULL || t == NULL || codes == NULL || out == NULL) {
         return RFW_E_NULL;
@@ -138,6 +168,7 @@ rfw_status_t rfw_step(rfw_state_t *st, const rfw_tables_t *t, const int16_t code
 
     rfw_policy_core(t, out->obs, out->q, &action);
     out->held = rfw_interlock_step(st, t, pu, st->hist[0]);
+    out->backstop = rfw_backstop_step(st, t, pu);
     out->supervised = rfw_supervised(t, pu);
     out->interlocked = !out->supervised && out->held && action == RFW_ACT_RESET;   /* supervision first */
     if (out->supervised) {
@@ -146,9 +177,14 @@ rfw_status_t rfw_step(rfw_state_t *st, const rfw_tables_t *t, const int16_t code
     if (out->interlocked) {
         action = RFW_ACT_COUNTDOWN;
     }
+    was_tripped = st->cm.tripped;
     s = rfw_counter_step(&st->cm, t->tick, (int)action, &trip);
     if (s != RFW_OK) {
         return s; /* unreachable: argmax is 0..10 */
+    }
+    if (out->backstop && !was_tripped) { /* the backstop's direct trip: the latch only */
+        st->cm.tripped = 1;
+        trip = 1;
     }
     out->action = action;
     out->counter = st->cm.counter;

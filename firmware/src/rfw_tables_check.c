@@ -87,6 +87,11 @@ uint32_t rfw_checksum(const rfw_tables_t *t)
     c = rfw_crc_f32s(c, &t->il_k, 1u);
     c = rfw_crc_f32s(c, &t->il_v_hold, 1u);
     c = rfw_crc_f32s(c, &t->il_v_rise, 1u);
+    c = rfw_crc_f32s(c, &t->bs_pu, 1u);
+    c = rfw_crc_f32s(c, &t->bs_rise, 1u);
+    c = rfw_crc_f32s(c, &t->bs_drop, 1u);
+    c = rfw_crc_f32s(c, &t->bs_k, 1u);
+    c = rfw_crc_u32(c, t->bs_delay);
     c = rfw_crc_f32s(c, t->obs_mean, RFW_N_OBS);
     c = rfw_crc_f32s(c, t->obs_inv_std, RFW_N_OBS);
     c = rfw_crc_f32s(c, &t->obs_clip, 1u);
@@ -129,6 +134,18 @@ static int rfw_all_finite_f(const float *v, size_t n)
     return 1;
 }
 
+/* The step backstop's fields (section 4a): bs_pu finite >= 0, bs_rise and bs_drop finite, bs_k in
+ * [0, 1]; where bs_pu > 0 also bs_rise > 0, 0 < bs_drop <= bs_rise and bs_delay >= 1. */
+static int rfw_backstop_ok(const rfw_tables_t *t)
+{
+    if (!isfinite(t->bs_pu) || t->bs_pu < 0.0f || !isfinite(t->bs_rise) || !isfinite(t->bs_drop) ||
+        !isfinite(t->bs_k) || t->bs_k < 0.0f || t->bs_k > 1.0f) {
+        return 0;
+    }
+    return t->bs_pu == 0.0f ||
+           (t->bs_rise > 0.0f && t->bs_drop > 0.0f && t->bs_drop <= t->bs_rise && t->bs_delay >= 1u);
+}
+
 rfw_status_t rfw_check_tables_light(const rfw_tables_t *t)
 {
     if (t == NULL) {
@@ -148,6 +165,9 @@ rfw_status_t rfw_check_tables_light(const rfw_tables_t *t)
         t->il_rel > 1.0f || !isfinite(t->il_rise) || t->il_rise < 0.0f || !isfinite(t->il_k) ||
         t->il_k < 0.0f || t->il_k > 1.0f || !isfinite(t->il_v_hold) || t->il_v_hold < 0.0f ||
         !isfinite(t->il_v_rise) || t->il_v_rise < 0.0f) {
+        return RFW_E_PARAM;
+    }
+    if (!rfw_backstop_ok(t)) {
         return RFW_E_PARAM;
     }
     return RFW_OK;
