@@ -109,6 +109,7 @@ def run_export(config, policies_dir: Path, out: Path, progress: bool = True, par
 
     torch.set_num_threads(1)
     plant = build_plant_or_fail(config)
+    require_no_decline_reset(plant)
     loaded = load_policies(policies_dir, plant)
     seed = int(config.data["nested"]["seed"])
     episodes = 48
@@ -188,10 +189,20 @@ class FirmwarePolicy:
 
 
 
+def require_no_decline_reset(plant) -> None:
+    """UserError where the plant's decline reset is on at a relay (section 4a): the firmware has none
+    yet, so its tables could not hold the policy the simulator evaluates."""
+    on = [r for r, x in zip(plant.section.names, plant.calibration.dr_rel, strict=True) if x > 0]
+    if on:
+        raise UserError(f"export: the decline reset is on at {', '.join(on)} ([agent] decline_reset_rel), and the "
+                        "firmware has none yet (docs/relay_agent.md section 4a): set decline_reset_rel = 0")
+
+
 def check_supervision(plant, policies: Mapping[str, FirmwarePolicy]) -> None:
     """UserError unless every firmware policy's tables hold the plant's supervision level, reset
     interlock and step backstop: the evaluation applies the plant's (``FeederSim.step``), a relay the
-    ones in its tables."""
+    ones in its tables; and none while the plant's decline reset is on (``require_no_decline_reset``)."""
+    require_no_decline_reset(plant)
     for relay, p in policies.items():
         i = plant.section.names.index(relay)
         wants = (("sup_pu", plant.calibration.sup_pu[i], "supervision level", " pu", "supervision_mult"),

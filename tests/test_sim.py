@@ -1,6 +1,7 @@
 """The batched simulator: event-driven network states, clearing, DC offset and the episode record."""
 
 import numpy as np
+import pytest
 
 from emulator.plant.scenarios import EvalClass
 from trainer.failures import Failure, classify
@@ -335,3 +336,53 @@ def test_step_backstop_trips_relays_deciding_by_actions(quick_plant):
     assert np.all(run(without_supervision(on), fault).trip_step < 0)
     off = replace(quick_plant.agent, backstop_rise=0.0)
     assert not supervision_calibration(replace(quick_plant, agent=off)).bs_pu.any()
+
+
+def test_decline_reset_resets_a_counting_relay_on_a_fall(quick_plant):
+    """Section 4a's decline reset: a counting relay's action becomes reset where its largest phase
+    current has fallen below ``dr_rel`` times its value three samples back (float32 product), not at a
+    relay that is not counting, not on a smaller fall, not with ``dr_rel = 0``; the simulator applies it
+    from the calibration at the ``decline_reset_relays``, and ``without_supervision`` turns it off."""
+    from dataclasses import replace
+
+    from trainer.plant import supervision_calibration, without_supervision
+    from trainer.relay import decline_reset
+
+    mag, old = np.zeros((4, 6), np.float32), np.zeros((4, 6), np.float32)
+    old[:, 0] = 2.0
+    mag[:, 2] = [1.6, 1.8, 1.6, 1.6]                # 0.8 and 0.9 times three samples back
+    armed = np.array([True, True, False, True])
+    dr = np.array([0.85, 0.85, 0.85, 0.0], np.float32)
+    out = decline_reset(np.array([3, 0, 0, 0]), mag, old, armed, dr, 10)
+    assert out.tolist() == [10, 0, 0, 0]
+    names = quick_plant.section.names
+    assert not quick_plant.calibration.dr_rel.any()            # the presets: off
+    on = replace(quick_plant.agent, decline_reset_rel=0.85)
+    cal = supervision_calibration(replace(quick_plant, agent=on))
+    assert cal.dr_rel.tolist() == [np.float32(0.85) if r == "R2" else 0.0 for r in names]
+    plant = replace(quick_plant, agent=on, calibration=cal)
+    assert not without_supervision(plant).calibration.dr_rel.any()
+    with pytest.raises(ValueError, match="decline_reset_relays names 'R9'"):
+        supervision_calibration(replace(quick_plant, agent=replace(on, decline_reset_relays=("R9",))))
+    # in the simulator: R2 set counting (counter 9) by a bolted fault in R4's zone that R4 clears at
+    # sample 40: with the decline reset R2 resets on its current's fall, without it it trips
+    r2, r4 = names.index("R2"), names.index("R4")
+    scen = quick_plant.sampler.sample(np.random.default_rng(8), 4, cls=EvalClass.LOCAL_FAULT, relay="R4")
+    scen.faults.rf_ohm[:] = 0.0
+    scen.fault_step[:] = 20
+
+    def r2_trips(p):
+        sim = FeederSim(p, 120, np.random.default_rng(0))
+        sim.reset(scen)
+        for n in range(120):
+            acts = np.zeros((4, len(names)), np.int64)
+            acts[:, r2] = 9 if n == 24 else 0
+            trips = np.zeros((4, len(names)), bool)
+            trips[:, r4] = n == 40
+            sim.step(acts) if n != 40 else sim.step(acts, trips)
+        return sim.trip_step[:, r2]
+
+    assert np.all(r2_trips(without_supervision(plant)) >= 0)
+    assert np.all(r2_trips(replace(plant, calibration=replace(cal, sup_pu=np.zeros_like(cal.sup_pu),
+                                                              il_pu=np.zeros_like(cal.il_pu),
+                                                              bs_pu=np.zeros_like(cal.bs_pu)))) < 0)

@@ -132,6 +132,13 @@ def test_export_parity_on_recorded_observations(quick_plant, preset_r5):
         check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(bs_pu=np.float32(0.5)))})
     with pytest.raises(UserError, match=r"step backstop delay 1 samples, .* backstop_delay_cycles / backstop_grade"):
         check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(bs_delay=1))})
+    # the decline reset (section 4a) is not in the firmware: on, no firmware policy is evaluated or exported
+    from dataclasses import replace
+
+    dr = replace(quick_plant, calibration=replace(quick_plant.calibration,
+                                                  dr_rel=np.where(np.arange(5) == 1, np.float32(0.85), np.float32(0))))
+    with pytest.raises(UserError, match=r"decline reset is on at R2 \(\[agent\] decline_reset_rel\)"):
+        check_supervision(dr, {"R5": FirmwarePolicy(tables)})
 
 
 def test_model_selection_keeps_the_best_validated_network(quick_plant):

@@ -37,6 +37,7 @@ class Calibration:
     il_pu: np.ndarray          # (R,) float32 reset interlock level reset_interlock_mult * i_peak_pu (0: off)
     bs_pu: np.ndarray          # (R,) float32 step backstop level backstop_level_mult * i_peak_pu (0: off)
     bs_delay_steps: np.ndarray  # (R,) int64 step backstop delay (samples, graded by height)
+    dr_rel: np.ndarray         # (R,) float32 decline reset ratio decline_reset_rel at its relays (0: off)
 
     def as_dict(self) -> dict:
         return {k: np.asarray(getattr(self, k)).tolist() for k in self.__dataclass_fields__}
@@ -132,7 +133,7 @@ def calibrate(feeder: Feeder, solver: PlantSolver, section: RelaySection, scenar
     k = np.where(present, k_channel(np.where(present, fs, 1.0), np.where(present, nominal, 1.0),
                                     waveform.samples_per_cycle), 0.0)
     return Calibration(v_nom, i_nom, i_max, present, fs, nominal, k, np.zeros(R), np.zeros(R, np.float32),
-                       np.zeros(R, np.float32), np.zeros(R, np.float32), np.ones(R, np.int64))
+                       np.zeros(R, np.float32), np.zeros(R, np.float32), np.ones(R, np.int64), np.zeros(R, np.float32))
 
 
 def supervision_calibration(plant: Plant) -> Calibration:
@@ -141,18 +142,19 @@ def supervision_calibration(plant: Plant) -> Calibration:
     seed), the supervision level ``float32(supervision_mult * i_peak_pu)`` and the reset interlock's
     ``float32(reset_interlock_mult * i_peak_pu)``, and the step backstop's
     ``float32(backstop_level_mult * i_peak_pu)`` at the ``backstop_relays`` (0 elsewhere, and everywhere
-    while ``backstop_rise`` is 0) with its delay by the relay's height (doc section 4a). The null action
-    those episodes run is the same with or without any of them. ValueError names a backstop relay that
-    is not in the section."""
+    while ``backstop_rise`` is 0) with its delay by the relay's height, and the decline reset's ratio
+    ``decline_reset_rel`` at the ``decline_reset_relays`` (doc section 4a). The null action those
+    episodes run is the same with or without any of them. ValueError names a backstop or decline reset
+    relay that is not in the section."""
     from dataclasses import replace
 
     from trainer.graded import normal_currents_pu, normal_peak_pu
 
     agent, names = plant.agent, plant.section.names
-    unknown = sorted(set(agent.backstop_relays) - set(names))
-    if unknown:
-        raise ValueError(f"[agent] backstop_relays names {unknown[0]!r}, not a relay of the section "
-                         f"({', '.join(names)})")
+    for key in ("backstop_relays", "decline_reset_relays"):
+        unknown = sorted(set(getattr(agent, key)) - set(names))
+        if unknown:
+            raise ValueError(f"[agent] {key} names {unknown[0]!r}, not a relay of the section ({', '.join(names)})")
     peak = normal_peak_pu(normal_currents_pu(plant), plant.samples_per_cycle).astype(np.float64)
     on = np.array([agent.backstop_rise > 0 and r in agent.backstop_relays for r in names])
     delay = np.array([agent.bs_delay_steps(plant.section.relays[r].height, plant.samples_per_cycle) for r in names])
@@ -160,17 +162,19 @@ def supervision_calibration(plant: Plant) -> Calibration:
                    sup_pu=(agent.supervision_mult * peak).astype(np.float32),
                    il_pu=(agent.reset_interlock_mult * peak).astype(np.float32),
                    bs_pu=np.where(on, agent.backstop_level_mult * peak, 0.0).astype(np.float32),
-                   bs_delay_steps=delay.astype(np.int64))
+                   bs_delay_steps=delay.astype(np.int64),
+                   dr_rel=np.array([agent.decline_reset_rel if r in agent.decline_reset_relays else 0.0
+                                    for r in names], np.float32))
 
 
 def without_supervision(plant: Plant) -> Plant:
-    """``plant`` with its supervision, reset interlock and step backstop levels at 0 (off; doc section
-    4a), everything else shared."""
+    """``plant`` with its supervision, reset interlock and step backstop levels and its decline reset
+    ratio at 0 (off; doc section 4a), everything else shared."""
     from dataclasses import replace
 
     cal = plant.calibration
     return replace(plant, calibration=replace(cal, sup_pu=np.zeros_like(cal.sup_pu), il_pu=np.zeros_like(cal.il_pu),
-                                              bs_pu=np.zeros_like(cal.bs_pu)))
+                                              bs_pu=np.zeros_like(cal.bs_pu), dr_rel=np.zeros_like(cal.dr_rel)))
 
 
 def build_plant(config) -> Plant:

@@ -339,6 +339,17 @@ def supervise(actions, mag_pu, sup_pu, reset_action: int = N_ACTIONS - 1, held=N
     return np.where(i_max_pu(mag_pu) < np.asarray(sup_pu, dtype=np.float32), reset_action, a)
 
 
+def decline_reset(actions, mag_pu, mag_old_pu, armed, dr_rel, reset_action: int = N_ACTIONS - 1) -> np.ndarray:
+    """Section 4a's decline reset (beyond the paper; not in the firmware yet): ``actions`` (...) int
+    with ``reset_action`` wherever the counter is ``armed`` (...) bool and the largest phase current of
+    ``mag_pu`` (..., 6) float32 (``pu(n)``) is below ``dr_rel`` (broadcast, float32; 0: off) times that
+    of ``mag_old_pu`` (``pu(n - m + 1)``, the history's oldest): a clearing seen while the relay still
+    counts. Applied before ``supervise``. A new array; ``actions`` is not changed."""
+    fall = np.asarray(armed, dtype=bool) & (i_max_pu(mag_pu) < np.asarray(dr_rel, dtype=np.float32)
+                                            * i_max_pu(mag_old_pu))
+    return np.where(fall, reset_action, np.asarray(actions))
+
+
 class ResetInterlock:
     """Section 4a's reset interlock for ``B`` relays: its pick-up ``held`` (B,) bool, under which the
     policy's resets are countdowns (``supervise``).
@@ -629,6 +640,8 @@ class AgentConfig:
     backstop_memory_cycles: float = 4.0
     backstop_delay_cycles: float = 4.0
     backstop_grade_cycles: float = 4.0
+    decline_reset_relays: tuple = ()
+    decline_reset_rel: float = 0.0
 
     def __post_init__(self):
         for key in ("history", "counter_max", "tick"):
@@ -683,6 +696,13 @@ class AgentConfig:
         if self.backstop_rise and self.backstop_drop > self.backstop_rise:
             raise ValueError(f"[agent] backstop_drop ({self.backstop_drop!r}) must not exceed backstop_rise "
                              f"({self.backstop_rise!r})")
+        v = self.decline_reset_relays
+        if isinstance(v, str) or not isinstance(v, list | tuple) or not all(isinstance(r, str) for r in v):
+            raise ValueError(f"[agent] decline_reset_relays must be a list of relay names, got {v!r}")
+        object.__setattr__(self, "decline_reset_relays", tuple(v))
+        v = self.decline_reset_rel
+        if isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v < 1:
+            raise ValueError(f"[agent] decline_reset_rel must be a number in [0, 1) (0: off), got {v!r}")
         if self.current_zero_input and not self.current_from_zero:
             raise ValueError("[agent] current_zero_input = true needs current_from_zero = true")
 

@@ -31,6 +31,7 @@ from trainer.relay import (
     ResetInterlock,
     StepBackstop,
     build_observation,
+    decline_reset,
     reward,
     supervise,
 )
@@ -202,6 +203,10 @@ class FeederSim:
         if actions is None:
             actions = np.zeros((B, R), dtype=np.int64)
         else:
+            dr_rel = self.plant.calibration.dr_rel
+            if dr_rel.any():   # section 4a's decline reset, before the supervision
+                actions = decline_reset(actions, self.mag, self.hist.values[:, 0].reshape(B, R, -1),
+                                        self.counter.active.reshape(B, R), dr_rel[None, :], self.counter.reset_action)
             actions = supervise(actions, self.mag, self.sup_pu[None, :], self.counter.reset_action, self.held)
         trip = self.counter.step(actions.reshape(B * R)).reshape(B, R)
         backstop = trips is None and self.backstop_fires.any()
