@@ -108,6 +108,7 @@ def tables_fields(
     bs_drop: float,
     bs_k: float,
     bs_delay: int,
+    dr_rel: float,
 ) -> OrderedDict[str, np.ndarray]:
     """Every rfw_tables_t field in struct order (numpy arrays of the C types), checksum last.
     ``obs_clip``: the normalizer's clip (``table_clip``: inf is stored as FLT_MAX); ``sup_pu``: the
@@ -117,7 +118,7 @@ def tables_fields(
     and the voltage recovery that releases it (pu) (section 4a), stored as float32; ``bs_pu``,
     ``bs_rise``, ``bs_drop``, ``bs_k``, ``bs_delay``: the step backstop's level (0: off), pick-up and
     drop-out rises over its reference, reference step per sample (float32) and delay (samples, uint32)
-    (section 4a, the step backstop)."""
+    (section 4a, the step backstop); ``dr_rel``: the decline reset's ratio (0: off; in [0, 1)), float32."""
     if params.shapes != (N_OBS, H1, H2, N_ACT):
         raise ExportError(
             f"network shapes {params.shapes} do not match the firmware's {(N_OBS, H1, H2, N_ACT)}"
@@ -138,6 +139,8 @@ def tables_fields(
     if isinstance(il_k, bool | np.bool_) or not 0 <= np.float32(il_k) <= 1:
         raise ExportError(f"il_k {il_k!r} must be a number in [0, 1]")
     _check_backstop(bs_pu, bs_rise, bs_drop, bs_k, bs_delay)
+    if isinstance(dr_rel, bool | np.bool_) or not 0 <= np.float32(dr_rel) < 1:
+        raise ExportError(f"dr_rel {dr_rel!r} must be a number in [0, 1) (0: off)")
     l1, l2, l3 = params.layers
     if l1.float_output or l2.float_output or not l3.float_output:
         raise ExportError("the hidden layers must have int8 outputs and the last layer float output")
@@ -164,6 +167,7 @@ def tables_fields(
         "bs_drop": np.float32(bs_drop),
         "bs_k": np.float32(bs_k),
         "bs_delay": int(bs_delay),
+        "dr_rel": np.float32(dr_rel),
         "obs_mean": np.asarray(normalizer_mean, np.float32).reshape(-1),
         "obs_inv_std": np.asarray(normalizer_inv_std, np.float32).reshape(-1),
         "obs_clip": table_clip(obs_clip),
@@ -248,6 +252,7 @@ def generate_tables_c(
     bs_drop: float,
     bs_k: float,
     bs_delay: int,
+    dr_rel: float,
 ) -> tuple[str, str]:
     """(header text of rfw_tables_<relay>.h, source text of rfw_tables_<relay>.c)."""
     if not _C_RELAY.match(relay):
@@ -255,7 +260,7 @@ def generate_tables_c(
     fields = tables_fields(
         params, normalizer_mean, normalizer_inv_std, k_ch, samples_per_cycle, tick, obs_clip=obs_clip,
         sup_pu=sup_pu, il_pu=il_pu, il_rel=il_rel, il_rise=il_rise, il_k=il_k, il_v_hold=il_v_hold,
-        il_v_rise=il_v_rise, bs_pu=bs_pu, bs_rise=bs_rise, bs_drop=bs_drop, bs_k=bs_k, bs_delay=bs_delay,
+        il_v_rise=il_v_rise, bs_pu=bs_pu, bs_rise=bs_rise, bs_drop=bs_drop, bs_k=bs_k, bs_delay=bs_delay, dr_rel=dr_rel,
     )
     prov = _provenance_line(relay, provenance)
     guard = f"RFW_TABLES_{relay.upper()}_H"

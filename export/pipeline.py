@@ -176,6 +176,7 @@ def export_policy(
     bs_drop: float,
     bs_k: float,
     bs_delay: int,
+    dr_rel: float,
 ) -> dict[str, bytes]:
     """All of one relay's artifacts as bytes; ``sup_pu`` the relay's overcurrent supervision level
     (docs/relay_agent.md section 4a; 0: off), ``il_pu``, ``il_rel``, ``il_rise``, ``il_k``, ``il_v_hold``
@@ -183,7 +184,7 @@ def export_policy(
     reference step per sample, voltage hold (0: off) and the voltage recovery that releases it;
     ``bs_pu``, ``bs_rise``, ``bs_drop``, ``bs_k`` and ``bs_delay`` its step backstop's level (0: off),
     pick-up and drop-out rises, reference step per sample and delay (samples) (section 4a, the step
-    backstop).
+    backstop); ``dr_rel`` its decline reset's ratio (0: off).
     Parity is measured on `parity_obs_raw` (default: the calibration observations). The summary JSON
     carries parity, calibration summary, normalization and quantization figures, for the report and
     the manifest."""
@@ -206,7 +207,7 @@ def export_policy(
     prov = f"{provenance}; " + ", ".join(f"{k} {v}" for k, v in sorted(versions.items()))
     relay_fields = dict(obs_clip=clip, sup_pu=sup_pu, il_pu=il_pu, il_rel=il_rel, il_rise=il_rise, il_k=il_k,
                         il_v_hold=il_v_hold, il_v_rise=il_v_rise, bs_pu=bs_pu, bs_rise=bs_rise, bs_drop=bs_drop,
-                        bs_k=bs_k, bs_delay=bs_delay)
+                        bs_k=bs_k, bs_delay=bs_delay, dr_rel=dr_rel)
     header, source = generate_tables_c(relay, params, mean, inv_std, k_ch, samples_per_cycle, tick, prov,
                                        **relay_fields)
     fields = tables_fields(params, mean, inv_std, k_ch, samples_per_cycle, tick, **relay_fields)
@@ -249,6 +250,7 @@ def export_policy(
         "bs_drop": float(fields["bs_drop"]),
         "bs_k": float(fields["bs_k"]),
         "bs_delay": int(fields["bs_delay"]),
+        "dr_rel": float(fields["dr_rel"]),   # the decline reset's float32 ratio
         "tables_version": int(fields["version"]),
         "samples_per_cycle": int(samples_per_cycle),
         "tick": int(tick),

@@ -208,6 +208,7 @@ class StepOutput:
     interlocked: bool  # the reset interlock made the policy's reset a countdown (section 4a)
     held: bool  # the reset interlock holds (its pick-up after this sample, whatever the action)
     backstop: bool  # the step backstop fires (section 4a; whatever the action and the latch)
+    declined: bool  # the decline reset made the action a reset (section 4a)
     counter: int
     trip: bool
     tripped: bool
@@ -245,7 +246,7 @@ class Firmware:
                             1 if breaker_closed else 0, o), "rfw_step")
         self.last = StepOutput(
             action=int(o.action), supervised=bool(o.supervised), interlocked=bool(o.interlocked),
-            held=bool(o.held), backstop=bool(o.backstop),
+            held=bool(o.held), backstop=bool(o.backstop), declined=bool(o.declined),
             counter=int(o.counter), trip=bool(o.trip), tripped=bool(o.tripped),
             q=np.frombuffer(ffi.buffer(o.q), dtype=np.float32).copy(),
             obs=np.frombuffer(ffi.buffer(o.obs), dtype=np.float32).copy(),

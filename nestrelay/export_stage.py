@@ -75,7 +75,7 @@ def _tables_from_qdq(qdq: bytes, summary: dict):
                            il_rel=summary["il_rel"], il_rise=summary["il_rise"], il_k=summary["il_k"],
                            il_v_hold=summary["il_v_hold"], il_v_rise=summary["il_v_rise"],
                            bs_pu=summary["bs_pu"], bs_rise=summary["bs_rise"], bs_drop=summary["bs_drop"],
-                           bs_k=summary["bs_k"], bs_delay=summary["bs_delay"])
+                           bs_k=summary["bs_k"], bs_delay=summary["bs_delay"], dr_rel=summary["dr_rel"])
     return Tables.from_arrays(fields), params
 
 
@@ -109,7 +109,6 @@ def run_export(config, policies_dir: Path, out: Path, progress: bool = True, par
 
     torch.set_num_threads(1)
     plant = build_plant_or_fail(config)
-    require_no_decline_reset(plant)
     loaded = load_policies(policies_dir, plant)
     seed = int(config.data["nested"]["seed"])
     episodes = 48
@@ -137,7 +136,7 @@ def run_export(config, policies_dir: Path, out: Path, progress: bool = True, par
                                  il_v_rise=plant.agent.reset_interlock_v_rise_pu,
                                  bs_pu=cal["bs_pu"], bs_rise=plant.agent.backstop_rise,
                                  bs_drop=plant.agent.backstop_drop, bs_k=plant.agent.bs_k(plant.samples_per_cycle),
-                                 bs_delay=cal["bs_delay_steps"])
+                                 bs_delay=cal["bs_delay_steps"], dr_rel=cal["dr_rel"])
         except UserError:  # ExportError is one: already one clear line
             raise
         except Exception as exc:  # onnx/onnxruntime failures: one line naming the relay
@@ -173,7 +172,8 @@ class FirmwarePolicy:
     """One relay's exported table set run by the C firmware's policy: obs (n, 26) float32 -> actions
     (n,). Its tables hold the supervision level ``sup_pu``, the reset interlock's ``il_pu``,
     ``il_rel``, ``il_rise``, ``il_k``, ``il_v_hold`` and ``il_v_rise``, and the step backstop's
-    ``bs_pu``, ``bs_rise``, ``bs_drop``, ``bs_k`` and ``bs_delay`` (docs/relay_agent.md section 4a),
+    ``bs_pu``, ``bs_rise``, ``bs_drop``, ``bs_k`` and ``bs_delay``, and the decline reset's ``dr_rel``
+    (docs/relay_agent.md section 4a),
     which the simulator applies from the plant (``check_supervision`` compares them)."""
 
     tables: object   # firmware.rfw.Tables
@@ -189,20 +189,10 @@ class FirmwarePolicy:
 
 
 
-def require_no_decline_reset(plant) -> None:
-    """UserError where the plant's decline reset is on at a relay (section 4a): the firmware has none
-    yet, so its tables could not hold the policy the simulator evaluates."""
-    on = [r for r, x in zip(plant.section.names, plant.calibration.dr_rel, strict=True) if x > 0]
-    if on:
-        raise UserError(f"export: the decline reset is on at {', '.join(on)} ([agent] decline_reset_rel), and the "
-                        "firmware has none yet (docs/relay_agent.md section 4a): set decline_reset_rel = 0")
-
-
 def check_supervision(plant, policies: Mapping[str, FirmwarePolicy]) -> None:
     """UserError unless every firmware policy's tables hold the plant's supervision level, reset
-    interlock and step backstop: the evaluation applies the plant's (``FeederSim.step``), a relay the
-    ones in its tables; and none while the plant's decline reset is on (``require_no_decline_reset``)."""
-    require_no_decline_reset(plant)
+    interlock, step backstop and decline reset: the evaluation applies the plant's (``FeederSim.step``), a
+    relay the ones in its tables."""
     for relay, p in policies.items():
         i = plant.section.names.index(relay)
         wants = (("sup_pu", plant.calibration.sup_pu[i], "supervision level", " pu", "supervision_mult"),
@@ -225,7 +215,9 @@ def check_supervision(plant, policies: Mapping[str, FirmwarePolicy]) -> None:
                  ("bs_k", plant.agent.bs_k(plant.samples_per_cycle), "step backstop reference step", "",
                   "backstop_memory_cycles"),
                  ("bs_delay", int(plant.calibration.bs_delay_steps[i]), "step backstop delay", " samples",
-                  "backstop_delay_cycles / backstop_grade_cycles"))
+                  "backstop_delay_cycles / backstop_grade_cycles"),
+                 ("dr_rel", plant.calibration.dr_rel[i], "decline reset ratio", "",
+                  "decline_reset_rel / decline_reset_relays"))
         for field, want, what, unit, key in wants:
             got = p.tables[field][()]   # the field's C type: float32, the delay uint32
             if got != want:
@@ -266,7 +258,8 @@ def load_firmware_policies(folder: Path) -> dict[str, FirmwarePolicy]:
         version = summary.get("tables_version")
         if version != TABLES_VERSION:
             raise UserError(f"{folder}: {relay}'s export has table version {version or '3 or older'}, the "
-                            f"firmware's is {TABLES_VERSION} (the supervision level, its reset interlock and the "
-                            "step backstop, docs/relay_agent.md section 4a): run nestrelay export again")
+                            f"firmware's is {TABLES_VERSION} (the supervision level, its reset interlock, the "
+                            "step backstop and the decline reset, docs/relay_agent.md section 4a): run nestrelay "
+                            "export again")
         out[relay] = FirmwarePolicy(_tables_from_qdq(qdq, summary)[0])
     return out

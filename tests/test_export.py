@@ -108,7 +108,8 @@ SUPERVISION = {"sup_pu": SUP, "il_pu": np.float32(1.7), "il_rel": 0.9,   # and t
                "il_rise": 1.3, "il_k": np.float32(1 / 64),                  # rise, reference step,
                "il_v_hold": 0.9, "il_v_rise": 0.02,                         # voltage hold and its recovery,
                "bs_pu": np.float32(0.4), "bs_rise": 1.3, "bs_drop": 1.15,   # the step backstop's level, rises,
-               "bs_k": np.float32(1 / 64), "bs_delay": 192}                 # reference step and delay (samples)
+               "bs_k": np.float32(1 / 64), "bs_delay": 192,                 # reference step and delay (samples),
+               "dr_rel": 0.85}                                              # the decline reset's ratio
 
 
 @pytest.fixture(scope="module")
@@ -366,7 +367,8 @@ def test_checksum_covers_every_field(setup):
                       ("bs_rise", (-0.1, 0.0, 1.1, float("nan"), float("inf"))),   # on: > 0 and >= bs_drop
                       ("bs_drop", (0.0, -0.1, 1.5, float("nan"), float("inf"))),
                       ("bs_k", (-0.1, 1.5, float("nan"), True)),
-                      ("bs_delay", (0, -1, 2**31, 40.0, True, np.float32(40)))):
+                      ("bs_delay", (0, -1, 2**31, 40.0, True, np.float32(40))),
+                      ("dr_rel", (-0.1, 1.0, float("nan"), True))):
         for bad in bads:
             with pytest.raises(ExportError, match=key):
                 tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP,
@@ -533,7 +535,7 @@ def test_export_policy_pipeline(setup):
     assert f"    .obs_clip = {float(CLIP).hex()}f" in out["rfw_tables_R5.c"].decode()
     # the relay's section 4a fields as the tables hold them (float32; the delay an integer)
     for key in ("sup_pu", "il_pu", "il_rel", "il_rise", "il_k", "il_v_hold", "il_v_rise", "bs_pu", "bs_rise",
-                "bs_drop", "bs_k"):
+                "bs_drop", "bs_k", "dr_rel"):
         assert summary[key] == float(np.float32(SUPERVISION[key])), key
     assert summary["bs_delay"] == 192 and type(summary["bs_delay"]) is int
     assert "    .bs_delay = 192u" in out["rfw_tables_R5.c"].decode()

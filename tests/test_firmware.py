@@ -25,13 +25,13 @@ def random_tables(rng: np.random.Generator, *, spc: int = 16, tick: int = 1, tie
                   relu: bool = True, sup_pu: float = 0.0, il_pu: float = 0.0,
                   il_rel: float = 0.9, il_rise: float = 0.0, il_k: float = 0.0, il_v_hold: float = 0.0,
                   il_v_rise: float = 0.02, bs_pu: float = 0.0, bs_rise: float = 1.3, bs_drop: float = 1.15,
-                  bs_k: float = 0.0, bs_delay: int = 1) -> rfw.Tables:
+                  bs_k: float = 0.0, bs_delay: int = 1, dr_rel: float = 0.0) -> rfw.Tables:
     """A random but realistic table set (hidden outputs spread over the int8 range, Q-values over
     about +-40); supervision level ``sup_pu`` (0: off), reset interlock level ``il_pu`` (0: off),
     ratio ``il_rel``, rise ``il_rise`` (0: none needed), reference step ``il_k``, voltage hold
     ``il_v_hold`` (0: off) and its recovery ``il_v_rise``; step backstop level ``bs_pu`` (0: off),
     pick-up and drop-out rises ``bs_rise``, ``bs_drop``, reference step ``bs_k`` and delay ``bs_delay``
-    (samples)."""
+    (samples); decline reset ratio ``dr_rel`` (0: off)."""
     k_ch = rng.uniform(0.3, 1.5, rfw.N_CH) * 2.0 / (spc * 16384 * 20000)  # ~1 pu at 20000 codes peak
     k_ch[rng.random(rfw.N_CH) < 0.2] = 0.0  # some absent channels
     f = {
@@ -50,6 +50,7 @@ def random_tables(rng: np.random.Generator, *, spc: int = 16, tick: int = 1, tie
         "bs_drop": np.float32(bs_drop),
         "bs_k": np.float32(bs_k),
         "bs_delay": int(bs_delay),
+        "dr_rel": np.float32(dr_rel),
         "obs_mean": rng.normal(0.5, 0.3, rfw.N_OBS).astype(np.float32),
         "obs_inv_std": rng.uniform(0.5, 4.0, rfw.N_OBS).astype(np.float32),
         "obs_clip": np.float32(2.5),  # random_obs reaches |xn| > 2.5 on ~10% of the features
@@ -237,7 +238,7 @@ def test_objects_no_heap_no_printf_no_mutable_globals(static_lib):
 def test_field_list_matches_header():
     names = [name for name, _ in rfw.ffi.typeof("rfw_tables_t").fields]
     assert names == [f[0] for f in rfw.FIELDS]
-    assert rfw.version() == 0x070000
+    assert rfw.version() == 0x080000
 
 
 def test_coefficient_table_is_current():
@@ -272,7 +273,8 @@ def test_checksum_matches_zlib():
         (dict(version=6), "RFW_E_VERSION"),  # the interlock without its rise (il_rise, il_k)
         (dict(version=7), "RFW_E_VERSION"),  # the interlock without its voltage hold (il_v_hold, il_v_rise)
         (dict(version=8), "RFW_E_VERSION"),  # before the step backstop (bs_pu, bs_rise, bs_drop, bs_k, bs_delay)
-        (dict(version=10), "RFW_E_VERSION"),
+        (dict(version=9), "RFW_E_VERSION"),   # before the decline reset (dr_rel)
+        (dict(version=11), "RFW_E_VERSION"),
         (dict(n_obs=25), "RFW_E_SHAPE"),
         (dict(h1=127), "RFW_E_SHAPE"),
         (dict(samples_per_cycle=17), "RFW_E_SHAPE"),
@@ -321,6 +323,8 @@ def test_checksum_matches_zlib():
         (dict(bs_pu=np.float32(0.1), bs_drop=np.float32(-1)), "RFW_E_PARAM"),
         (dict(bs_pu=np.float32(0.1), bs_drop=np.float32(1.31)), "RFW_E_PARAM"),
         (dict(bs_pu=np.float32(0.1), bs_delay=0), "RFW_E_PARAM"),              # ... and a delay >= 1
+        (dict(dr_rel=np.float32(-0.1)), "RFW_E_PARAM"), (dict(dr_rel=np.float32(1)), "RFW_E_PARAM"),
+        (dict(dr_rel=np.float32(np.nan)), "RFW_E_PARAM"),
     ],
 )
 def test_init_refuses_bad_tables(change, status):
@@ -414,7 +418,7 @@ def probe_tables(mean, inv_std, clip, in_scale, feats) -> rfw.Tables:
         "samples_per_cycle": 16, "tick": 1, "k_ch": z(rfw.N_CH), "sup_pu": np.float32(0),
         "il_pu": np.float32(0), "il_rel": np.float32(1), "il_rise": np.float32(0), "il_k": np.float32(0),
         "il_v_hold": np.float32(0), "il_v_rise": np.float32(0), "bs_pu": np.float32(0), "bs_rise": np.float32(0),
-        "bs_drop": np.float32(0), "bs_k": np.float32(0), "bs_delay": 0,
+        "bs_drop": np.float32(0), "bs_k": np.float32(0), "bs_delay": 0, "dr_rel": np.float32(0),
         "obs_mean": mean, "obs_inv_std": inv_std, "obs_clip": np.float32(clip),
         "in_scale": np.float32(in_scale), "in_zp": 0,
         "w1": w1, "b1": z(rfw.H1, int), "m1": np.ones(rfw.H1, np.float32), "zp1": 0,
@@ -637,8 +641,10 @@ def run_composed(T: rfw.Tables, fw: rfw.Firmware, codes: np.ndarray, open_at: in
         if not bs_picked:
             bs_ref = np.float32(bs_ref + np.float32(T["bs_k"] * np.float32(i_now - bs_ref)))
         fires = bs_picked and bs_timer >= bs_delay
-        interlocked = bool(not supervised and picked and a_ref[0] == 10)
-        a_exec = 10 if supervised else 0 if interlocked else int(a_ref[0])
+        declined = bool(cm.active and i_now < np.float32(T["dr_rel"] * i_old))   # the decline reset (4a)
+        a_pol = 10 if declined else int(a_ref[0])
+        interlocked = bool(not supervised and picked and a_pol == 10)
+        a_exec = 10 if supervised else 0 if interlocked else a_pol
         was_tripped = cm.tripped
         trip_ref = cm.step(a_exec)
         if fires and not was_tripped:   # the backstop's trip: the latch only
@@ -650,6 +656,7 @@ def run_composed(T: rfw.Tables, fw: rfw.Firmware, codes: np.ndarray, open_at: in
         assert (action, counter, trip, fw.last.tripped) == (a_exec, cm.counter, trip_ref, cm.tripped)
         assert (fw.last.supervised, fw.last.interlocked, fw.last.held) == (supervised, interlocked, picked)
         assert fw.last.backstop == fires and fw.backstop_state == (bs_ref, bs_picked, bs_timer)
+        assert fw.last.declined == declined
         actions.append(action)
         trips += trip
         held += supervised
@@ -1015,3 +1022,48 @@ def test_step_equals_trainer_pipeline(net, il_pu, il_rise):
         picked += bool(up[0])
     assert fw_sealed == sealed and (picked > 0) == (il_pu > 0) and (sealed > 0) == (net == "arm_reset")
     assert 0 < held < 300 if net == "random" else fw.tripped   # the random waveforms cross the level
+
+
+def arm_count_tables(rng: np.random.Generator, **kw) -> rfw.Tables:
+    """``arm_reset_tables(rng, **kw)`` whose network sets 9 while the counter is 0 and counts down once
+    armed: it trips unless something resets it."""
+    T = arm_reset_tables(rng, **kw)
+    w3 = np.zeros((rfw.N_ACT, rfw.H2), int)
+    w3[0, 0] = 1                          # q[0] = 16 * counter
+    b3 = np.full(rfw.N_ACT, -100)
+    b3[9], b3[0] = 2, 0                   # counter 0 -> set 9, counter 0.25..9 -> countdown
+    return T.replace(w3=w3, b3=b3)
+
+
+@pytest.mark.parametrize("dr_rel", [0.0, 0.85])
+def test_step_decline_reset_equals_trainer(dr_rel):
+    """The decline reset (section 4a): a counting relay's action becomes reset where its current falls
+    below ``dr_rel`` times its value three samples back (a fall to a quarter at sample 130), before the
+    supervision and the interlock. C == the written-out reference (``run_composed``) ==
+    trainer.relay.decline_reset + supervise + CounterMachine at every step; off (0) it never acts."""
+    relay = pytest.importorskip("trainer.relay")
+    rng = np.random.default_rng(45)
+    spc, tick, steps = 16, 16, 300
+    k_ch = np.full(rfw.N_CH, 2.0 / (spc * 16384 * 20000))
+    T = arm_count_tables(rng, spc=spc, tick=tick, dr_rel=dr_rel).replace(k_ch=k_ch)
+    t = np.arange(-spc, steps)
+    amp = np.tile(rng.uniform(2000, 6000, 6), (len(t), 1))   # the currents 4 times up over 100 .. 129
+    amp[:, :3] *= np.where((t >= 100) & (t < 130), 4.0, 1.0)[:, None]
+    wave = np.sin(2 * np.pi * (t / spc)[:, None] + np.arange(6)) * amp + rng.normal(0, 50, amp.shape)
+    codes = np.clip(np.rint(wave), -32768, 32767).astype(np.int16)
+    run_composed(T, rfw.Firmware(T), codes, open_at=steps)
+    fw, front, hist, cm, lock, _bs = trainer_relay(relay, T, codes)
+    declined = []
+    for n in range(steps):
+        mag = front.step(n, codes[None, spc + n])
+        hist.push(mag)
+        obs = relay.build_observation(hist, np.array([True]), cm.remaining())
+        _q, a = rfw.policy(T, obs)
+        a = relay.decline_reset(a, mag, hist.values[:, 0], cm.active, T["dr_rel"])
+        a = relay.supervise(a, mag, T["sup_pu"], held=lock.step(mag, hist.values[:, 0]))
+        trip = cm.step(a)
+        action, counter, fw_trip = fw.step(codes[spc + n], True)
+        assert (action, counter, fw_trip) == (int(a[0]), int(cm.counter[0]), bool(trip[0]))
+        declined.append(fw.last.declined)
+    assert any(declined) == (dr_rel > 0)
+    assert not any(declined[:130])        # the rise and the load: no fall of 15% over three samples

@@ -93,7 +93,7 @@ def test_export_parity_on_recorded_observations(quick_plant, preset_r5):
                          bs_pu=cal["bs_pu"], bs_rise=quick_plant.agent.backstop_rise,
                          bs_drop=quick_plant.agent.backstop_drop,
                          bs_k=quick_plant.agent.bs_k(quick_plant.samples_per_cycle),
-                         bs_delay=cal["bs_delay_steps"])
+                         bs_delay=cal["bs_delay_steps"], dr_rel=cal["dr_rel"])
     summary = json.loads(arts["summary_R5.json"])
     # the plant's supervision level travels into the C tables (float32, inside the checksum)
     assert cal["sup_pu"] > 0 and summary["sup_pu"] == cal["sup_pu"]
@@ -132,13 +132,9 @@ def test_export_parity_on_recorded_observations(quick_plant, preset_r5):
         check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(bs_pu=np.float32(0.5)))})
     with pytest.raises(UserError, match=r"step backstop delay 1 samples, .* backstop_delay_cycles / backstop_grade"):
         check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(bs_delay=1))})
-    # the decline reset (section 4a) is not in the firmware: on, no firmware policy is evaluated or exported
-    from dataclasses import replace
-
-    dr = replace(quick_plant, calibration=replace(quick_plant.calibration,
-                                                  dr_rel=np.where(np.arange(5) == 1, np.float32(0.85), np.float32(0))))
-    with pytest.raises(UserError, match=r"decline reset is on at R2 \(\[agent\] decline_reset_rel\)"):
-        check_supervision(dr, {"R5": FirmwarePolicy(tables)})
+    assert summary["dr_rel"] == 0   # the preset: the decline reset off
+    with pytest.raises(UserError, match=r"decline reset ratio 0.85, the config's is 0 \(\[agent\] decline_reset_rel"):
+        check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(dr_rel=np.float32(0.85)))})
 
 
 def test_model_selection_keeps_the_best_validated_network(quick_plant):

@@ -68,7 +68,7 @@ class Plant:
                 "full_scale": c.full_scale[r].tolist(), "k_ch": c.k_ch[r].tolist(),
                 "present": c.present[r].tolist(), "i_peak_pu": float(c.i_peak_pu[r]),
                 "sup_pu": float(c.sup_pu[r]), "il_pu": float(c.il_pu[r]), "bs_pu": float(c.bs_pu[r]),
-                "bs_delay_steps": int(c.bs_delay_steps[r])}
+                "bs_delay_steps": int(c.bs_delay_steps[r]), "dr_rel": float(c.dr_rel[r])}
 
     @property
     def observation_spec(self) -> dict:

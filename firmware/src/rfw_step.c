@@ -167,6 +167,11 @@ rfw_status_t rfw_step(rfw_state_t *st, const rfw_tables_t *t, const int16_t code
     out->obs[RFW_HISTORY * RFW_N_CH + 1] = (float)st->cm.counter - (float)st->cm.phase / (float)t->tick;
 
     rfw_policy_core(t, out->obs, out->q, &action);
+    /* section 4a, the decline reset, before the supervision: a counting relay whose current falls */
+    out->declined = st->cm.active && rfw_i_max(pu) < t->dr_rel * rfw_i_max(st->hist[0]);
+    if (out->declined) {
+        action = RFW_ACT_RESET;
+    }
     out->held = rfw_interlock_step(st, t, pu, st->hist[0]);
     out->backstop = rfw_backstop_step(st, t, pu);
     out->supervised = rfw_supervised(t, pu);
