@@ -246,6 +246,10 @@ def markdown(report: dict) -> str:
                              f"policy): where the current has risen to {sup['backstop_rise']} times its average "
                              f"over {sup['backstop_memory_cycles']} cycles and stays above {sup['backstop_drop']} "
                              f"times it: {where}.")
+            if sup.get("decline_reset_rel"):
+                where = ", ".join(f"{r} {x:g}" for r, x in sup["decline_reset_rel"].items())
+                lines.append(f"Decline reset: a counting relay resets where its largest phase current has fallen "
+                             f"below this ratio times its value three samples back: {where}.")
         lines.append("")
     plots = report.get("plots")
     if plots:

@@ -58,6 +58,10 @@ def test_markdown_has_every_section():
     assert ("Step backstop (a definite-time trip of the relay's own, beside the learned policy): where the current "
             "has risen to 1.3 times its average over 4.0 cycles and stays above 1.15 times it: R2 at or above "
             "12.5 A after 12.0 cycles, R3 at or above 30.1 A after 16.0 cycles.") in md
+    assert "Decline reset" not in md
+    md = markdown({**REPORT, "settings": {**REPORT["settings"], "rl": {**bs, "decline_reset_rel": {"R2": 0.85}}}})
+    assert ("Decline reset: a counting relay resets where its largest phase current has fallen below this ratio "
+            "times its value three samples back: R2 0.85.") in md
 
 
 def test_markdown_counts_backstop_trips():

@@ -340,7 +340,7 @@ def supervise(actions, mag_pu, sup_pu, reset_action: int = N_ACTIONS - 1, held=N
 
 
 def decline_reset(actions, mag_pu, mag_old_pu, armed, dr_rel, reset_action: int = N_ACTIONS - 1) -> np.ndarray:
-    """Section 4a's decline reset (beyond the paper; not in the firmware yet): ``actions`` (...) int
+    """Section 4a's decline reset (beyond the paper): ``actions`` (...) int
     with ``reset_action`` wherever the counter is ``armed`` (...) bool and the largest phase current of
     ``mag_pu`` (..., 6) float32 (``pu(n)``) is below ``dr_rel`` (broadcast, float32; 0: off) times that
     of ``mag_old_pu`` (``pu(n - m + 1)``, the history's oldest): a clearing seen while the relay still
@@ -612,7 +612,10 @@ class AgentConfig:
     risen to ``backstop_rise`` times a slow reference (an exponential average over
     ``backstop_memory_cycles``, frozen while picked up) and stayed above ``backstop_drop`` times it for
     ``backstop_delay_cycles`` plus ``backstop_grade_cycles`` per level of the relay tree, at or above
-    ``backstop_level_mult`` times the normal-operation peak (``Calibration.bs_pu``)."""
+    ``backstop_level_mult`` times the normal-operation peak (``Calibration.bs_pu``); and the decline
+    reset (beyond the paper; ``decline_reset``) at the ``decline_reset_relays``, on with
+    ``decline_reset_rel`` > 0: a counting relay's action is reset where its largest phase current has
+    fallen below that ratio times its value over the history (``Calibration.dr_rel``)."""
 
     history: int = 4
     counter_max: int = 9
