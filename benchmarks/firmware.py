@@ -397,7 +397,7 @@ def latencies(tables, qdq: bytes, net, xn: np.ndarray, raw: np.ndarray, quick: b
 def run(quick: bool = False, config=None, seed=None) -> dict:
     import logging
 
-    from export.ctables import tables_fields
+    from export.ctables import RelayRules, tables_fields
     from export.pipeline import export_policy, normalizer_params
     from export.quantize import qdq_to_params
     from firmware import rfw
@@ -438,23 +438,23 @@ def run(quick: bool = False, config=None, seed=None) -> dict:
                                       rng)
     if trained is None:
         net, normalizer = random_policy(seed, raw, normal, agent.obs_clip, agent.std_floors(), agent.input_levels)
-    relay_fields = dict(sup_pu=sup_pu, il_pu=il_pu, il_rel=agent.reset_interlock_rel,   # section 4a
-                        il_rise=agent.reset_interlock_rise, il_k=agent.il_k(spc),
-                        il_v_hold=agent.reset_interlock_v_hold_pu, il_v_rise=agent.reset_interlock_v_rise_pu,
-                        bs_pu=bs_pu, bs_rise=agent.backstop_rise, bs_drop=agent.backstop_drop, bs_k=agent.bs_k(spc),
-                        bs_delay=bs_delay, dr_rel=dr_rel)
+    rules = RelayRules(sup_pu=sup_pu, il_pu=il_pu, il_rel=agent.reset_interlock_rel,   # section 4a
+                       il_rise=agent.reset_interlock_rise, il_k=agent.il_k(spc),
+                       il_v_hold=agent.reset_interlock_v_hold_pu, il_v_rise=agent.reset_interlock_v_rise_pu,
+                       bs_pu=bs_pu, bs_rise=agent.backstop_rise, bs_drop=agent.backstop_drop, bs_k=agent.bs_k(spc),
+                       bs_delay=bs_delay, dr_rel=dr_rel)
     t0 = time.perf_counter()
     previous = logging.root.manager.disable
     logging.disable(logging.WARNING)  # onnxruntime's quantizer suggests pre-processing on the root logger
     try:
         arts = export_policy(RELAY, net, normalizer, raw, k_ch, spc, agent.tick, f"benchmarks/firmware.py, {source}",
-                             **relay_fields)
+                             rules=rules)
     finally:
         logging.disable(previous)
     export_s = time.perf_counter() - t0
     qdq = arts[f"policy_{RELAY}.int8.onnx"]
     mean, inv_std, clip, _step = normalizer_params(normalizer)
-    fields = tables_fields(qdq_to_params(qdq), mean, inv_std, k_ch, spc, agent.tick, obs_clip=clip, **relay_fields)
+    fields = tables_fields(qdq_to_params(qdq), mean, inv_std, k_ch, spc, agent.tick, obs_clip=clip, rules=rules)
     tables = rfw.Tables.from_arrays({k: v for k, v in fields.items() if k != "checksum"})
     if int(tables["checksum"]) != int(fields["checksum"]):
         raise RuntimeError("table checksum differs between export and firmware binding")

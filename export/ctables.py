@@ -1,5 +1,6 @@
 """C table set (rfw_tables_t, firmware/include/rfw_tables.h) generated from the folded QDQ model.
 
+`RelayRules` holds a relay's section 4a rules (docs/relay_agent.md) beside its network, checked once.
 `tables_fields` gives every struct field, in struct order, as a numpy array of the field's C type
 (scalars 0-d); `tables_checksum` is zlib.crc32 over all fields but `checksum`, each as its
 little-endian bytes, arrays row-major, no padding. `generate_tables_c` renders the header and the
@@ -12,6 +13,8 @@ from __future__ import annotations
 
 import re
 from collections import OrderedDict
+from dataclasses import dataclass
+from dataclasses import fields as dataclass_fields
 
 import numpy as np
 
@@ -65,26 +68,85 @@ def tables_checksum(fields) -> int:
     return layout_checksum(fields, error=ExportError)
 
 
-def _check_backstop(bs_pu, bs_rise, bs_drop, bs_k, bs_delay) -> None:
-    """ExportError unless the step backstop's fields are ones the firmware accepts (section 4a):
-    ``bs_pu`` finite >= 0 (0: off), ``bs_rise`` finite >= 0, ``bs_drop`` finite > 0, ``bs_k`` in [0, 1],
-    ``bs_delay`` an integer in 1..2**31 - 1 (the firmware's timer is int32); where on, ``bs_rise`` > 0
-    and ``bs_drop`` <= ``bs_rise`` (float32 values)."""
-    level, rise, drop = np.float32(bs_pu), np.float32(bs_rise), np.float32(bs_drop)
-    if not (np.isfinite(level) and level >= 0):
-        raise ExportError(f"bs_pu {bs_pu} must be a finite number >= 0 (0: off)")
-    if not (np.isfinite(rise) and rise >= 0):
-        raise ExportError(f"bs_rise {bs_rise} must be a finite number >= 0")
-    if not (np.isfinite(drop) and drop > 0):
-        raise ExportError(f"bs_drop {bs_drop} must be a finite number > 0")
-    if isinstance(bs_k, bool | np.bool_) or not 0 <= np.float32(bs_k) <= 1:
-        raise ExportError(f"bs_k {bs_k!r} must be a number in [0, 1]")
-    if (isinstance(bs_delay, bool | np.bool_) or not isinstance(bs_delay, int | np.integer)
-            or not 1 <= bs_delay <= 2**31 - 1):
-        raise ExportError(f"bs_delay {bs_delay!r} must be an integer in 1..{2**31 - 1} (samples)")
-    if level > 0 and not 0 < drop <= rise:
-        raise ExportError(f"bs_rise {bs_rise} and bs_drop {bs_drop}: the step backstop on (bs_pu {bs_pu}) "
-                          "needs 0 < bs_drop <= bs_rise")
+def _number(name: str, v, ok, what: str) -> np.float32:
+    """float32 of ``v``, ExportError naming ``name`` unless it is one number (not a bool; 0-d arrays
+    too) ``ok`` accepts."""
+    a = np.asarray(v)
+    if a.ndim != 0 or a.dtype.kind not in "iuf":
+        raise ExportError(f"{name} {v!r} must be {what}")
+    x = np.float32(a)
+    if not ok(x):
+        raise ExportError(f"{name} {v!r} must be {what}")
+    return x
+
+
+def _level(x) -> bool:
+    return bool(np.isfinite(x) and x >= 0)
+
+
+def _ratio(x) -> bool:
+    return bool(0 <= x <= 1)
+
+
+@dataclass(frozen=True)
+class RelayRules:
+    """The rules a relay's tables hold beside its network (docs/relay_agent.md section 4a), every one
+    required (0: off, said explicitly) and held as the tables' C types (float32; ``bs_delay`` int).
+    Checked on construction: ExportError naming the field unless the firmware accepts it.
+
+    - ``sup_pu``: the overcurrent supervision level (pu; 0: off), finite >= 0.
+    - The reset interlock: ``il_pu`` its level (0: off), ``il_rel`` its decline ratio in (0, 1],
+      ``il_rise`` the rise it picks up on (0: none needed), ``il_k`` its reference step per sample in
+      [0, 1], ``il_v_hold`` its voltage hold (pu; 0: off), ``il_v_rise`` the voltage recovery that
+      releases it (pu); levels finite >= 0.
+    - The step backstop: ``bs_pu`` its level (0: off), ``bs_rise`` and ``bs_drop`` its pick-up and
+      drop-out rises over its reference (finite, >= 0 and > 0; where on 0 < bs_drop <= bs_rise),
+      ``bs_k`` its reference step per sample in [0, 1], ``bs_delay`` its delay in samples, an integer
+      in 1..2**31 - 1 (the firmware's timer is int32).
+    - ``dr_rel``: the decline reset's ratio in [0, 1) (0: off).
+    """
+
+    sup_pu: float
+    il_pu: float
+    il_rel: float
+    il_rise: float
+    il_k: float
+    il_v_hold: float
+    il_v_rise: float
+    bs_pu: float
+    bs_rise: float
+    bs_drop: float
+    bs_k: float
+    bs_delay: int
+    dr_rel: float
+
+    def __post_init__(self) -> None:
+        level = "a finite number >= 0 (0: off)"
+        checks = {"sup_pu": (_level, level), "il_pu": (_level, level), "il_rise": (_level, level),
+                  "il_v_hold": (_level, level), "il_v_rise": (_level, "a finite number >= 0"),
+                  "il_rel": (lambda x: 0 < x <= 1, "a number in (0, 1]"), "il_k": (_ratio, "a number in [0, 1]"),
+                  "bs_pu": (_level, level), "bs_rise": (_level, "a finite number >= 0"),
+                  "bs_drop": (lambda x: bool(np.isfinite(x) and x > 0), "a finite number > 0"),
+                  "bs_k": (_ratio, "a number in [0, 1]"),
+                  "dr_rel": (lambda x: 0 <= x < 1, "a number in [0, 1) (0: off)")}
+        for name, (ok, what) in checks.items():
+            object.__setattr__(self, name, _number(name, getattr(self, name), ok, what))
+        d = np.asarray(self.bs_delay)
+        if d.ndim != 0 or d.dtype.kind not in "iu" or not 1 <= d <= 2**31 - 1:
+            raise ExportError(f"bs_delay {self.bs_delay!r} must be an integer in 1..{2**31 - 1} (samples)")
+        object.__setattr__(self, "bs_delay", int(d))
+        if self.bs_pu > 0 and not 0 < self.bs_drop <= self.bs_rise:
+            raise ExportError(f"bs_rise {self.bs_rise} and bs_drop {self.bs_drop}: the step backstop on "
+                              f"(bs_pu {self.bs_pu}) needs 0 < bs_drop <= bs_rise")
+
+    @classmethod
+    def from_mapping(cls, m) -> RelayRules:
+        """The rules from a mapping holding every field (an export summary, a table set); other keys ignored."""
+        return cls(**{f.name: m[f.name] for f in dataclass_fields(cls)})
+
+    def as_dict(self) -> dict:
+        """``{field: value}`` in field order (float32, ``bs_delay`` int)."""
+        return {f.name: getattr(self, f.name) for f in dataclass_fields(self)}
 
 
 def tables_fields(
@@ -96,29 +158,11 @@ def tables_fields(
     tick: int,
     *,
     obs_clip,
-    sup_pu: float,
-    il_pu: float,
-    il_rel: float,
-    il_rise: float,
-    il_k: float,
-    il_v_hold: float,
-    il_v_rise: float,
-    bs_pu: float,
-    bs_rise: float,
-    bs_drop: float,
-    bs_k: float,
-    bs_delay: int,
-    dr_rel: float,
+    rules: RelayRules,
 ) -> OrderedDict[str, np.ndarray]:
     """Every rfw_tables_t field in struct order (numpy arrays of the C types), checksum last.
-    ``obs_clip``: the normalizer's clip (``table_clip``: inf is stored as FLT_MAX); ``sup_pu``: the
-    relay's overcurrent supervision level (docs/relay_agent.md section 4a; 0: off), stored as float32;
-    ``il_pu``, ``il_rel``, ``il_rise``, ``il_k``, ``il_v_hold``, ``il_v_rise``: the reset interlock's level
-    (0: off), decline ratio, rise (0: none needed), reference step per sample, voltage hold (pu; 0: off)
-    and the voltage recovery that releases it (pu) (section 4a), stored as float32; ``bs_pu``,
-    ``bs_rise``, ``bs_drop``, ``bs_k``, ``bs_delay``: the step backstop's level (0: off), pick-up and
-    drop-out rises over its reference, reference step per sample (float32) and delay (samples, uint32)
-    (section 4a, the step backstop); ``dr_rel``: the decline reset's ratio (0: off; in [0, 1)), float32."""
+    ``obs_clip``: the normalizer's clip (``table_clip``: inf is stored as FLT_MAX); ``rules``: the
+    relay's section 4a rules (docs/relay_agent.md), stored as they are held."""
     if params.shapes != (N_OBS, H1, H2, N_ACT):
         raise ExportError(
             f"network shapes {params.shapes} do not match the firmware's {(N_OBS, H1, H2, N_ACT)}"
@@ -129,18 +173,8 @@ def tables_fields(
         raise ExportError(f"tick {tick} must be >= 1")
     if np.asarray(k_ch).shape != (N_CH,) or np.any(np.asarray(k_ch, np.float64) < 0):
         raise ExportError(f"k_ch must be {N_CH} non-negative float64 values")
-    for name, level in (("sup_pu", sup_pu), ("il_pu", il_pu), ("il_rise", il_rise), ("il_v_hold", il_v_hold)):
-        if not (np.isfinite(np.float32(level)) and np.float32(level) >= 0):
-            raise ExportError(f"{name} {level} must be a finite number >= 0 (0: off)")
-    if not (np.isfinite(np.float32(il_v_rise)) and np.float32(il_v_rise) >= 0):
-        raise ExportError(f"il_v_rise {il_v_rise} must be a finite number >= 0")
-    if isinstance(il_rel, bool | np.bool_) or not 0 < np.float32(il_rel) <= 1:
-        raise ExportError(f"il_rel {il_rel!r} must be a number in (0, 1]")
-    if isinstance(il_k, bool | np.bool_) or not 0 <= np.float32(il_k) <= 1:
-        raise ExportError(f"il_k {il_k!r} must be a number in [0, 1]")
-    _check_backstop(bs_pu, bs_rise, bs_drop, bs_k, bs_delay)
-    if isinstance(dr_rel, bool | np.bool_) or not 0 <= np.float32(dr_rel) < 1:
-        raise ExportError(f"dr_rel {dr_rel!r} must be a number in [0, 1) (0: off)")
+    if not isinstance(rules, RelayRules):
+        raise ExportError(f"rules must be a RelayRules, got {type(rules).__name__}")
     l1, l2, l3 = params.layers
     if l1.float_output or l2.float_output or not l3.float_output:
         raise ExportError("the hidden layers must have int8 outputs and the last layer float output")
@@ -155,19 +189,7 @@ def tables_fields(
         "samples_per_cycle": int(samples_per_cycle),
         "tick": int(tick),
         "k_ch": np.asarray(k_ch, np.float64),
-        "sup_pu": np.float32(sup_pu),
-        "il_pu": np.float32(il_pu),
-        "il_rel": np.float32(il_rel),
-        "il_rise": np.float32(il_rise),
-        "il_k": np.float32(il_k),
-        "il_v_hold": np.float32(il_v_hold),
-        "il_v_rise": np.float32(il_v_rise),
-        "bs_pu": np.float32(bs_pu),
-        "bs_rise": np.float32(bs_rise),
-        "bs_drop": np.float32(bs_drop),
-        "bs_k": np.float32(bs_k),
-        "bs_delay": int(bs_delay),
-        "dr_rel": np.float32(dr_rel),
+        **rules.as_dict(),
         "obs_mean": np.asarray(normalizer_mean, np.float32).reshape(-1),
         "obs_inv_std": np.asarray(normalizer_inv_std, np.float32).reshape(-1),
         "obs_clip": table_clip(obs_clip),
@@ -240,27 +262,13 @@ def generate_tables_c(
     provenance: str,
     *,
     obs_clip,
-    sup_pu: float,
-    il_pu: float,
-    il_rel: float,
-    il_rise: float,
-    il_k: float,
-    il_v_hold: float,
-    il_v_rise: float,
-    bs_pu: float,
-    bs_rise: float,
-    bs_drop: float,
-    bs_k: float,
-    bs_delay: int,
-    dr_rel: float,
+    rules: RelayRules,
 ) -> tuple[str, str]:
     """(header text of rfw_tables_<relay>.h, source text of rfw_tables_<relay>.c)."""
     if not _C_RELAY.match(relay):
         raise ExportError(f"relay name {relay!r} is not a C identifier")
     fields = tables_fields(
-        params, normalizer_mean, normalizer_inv_std, k_ch, samples_per_cycle, tick, obs_clip=obs_clip,
-        sup_pu=sup_pu, il_pu=il_pu, il_rel=il_rel, il_rise=il_rise, il_k=il_k, il_v_hold=il_v_hold,
-        il_v_rise=il_v_rise, bs_pu=bs_pu, bs_rise=bs_rise, bs_drop=bs_drop, bs_k=bs_k, bs_delay=bs_delay, dr_rel=dr_rel,
+        params, normalizer_mean, normalizer_inv_std, k_ch, samples_per_cycle, tick, obs_clip=obs_clip, rules=rules
     )
     prov = _provenance_line(relay, provenance)
     guard = f"RFW_TABLES_{relay.upper()}_H"

@@ -23,7 +23,7 @@ from typing import NamedTuple
 import numpy as np
 
 from export.common import N_OBS, ExportError
-from export.ctables import generate_tables_c, table_clip, tables_fields
+from export.ctables import RelayRules, generate_tables_c, table_clip, tables_fields
 from export.manifest import build_manifest, calibration_summary, default_obs_spec, tool_versions
 from export.onnx_export import check_onnx, export_float_onnx, run_onnx
 from export.quantize import HIDDEN_ZP, QuantParams, qdq_to_params, quantize_int8
@@ -164,27 +164,10 @@ def export_policy(
     provenance: str,
     parity_obs_raw: np.ndarray | None = None,
     *,
-    sup_pu: float,
-    il_pu: float,
-    il_rel: float,
-    il_rise: float,
-    il_k: float,
-    il_v_hold: float,
-    il_v_rise: float,
-    bs_pu: float,
-    bs_rise: float,
-    bs_drop: float,
-    bs_k: float,
-    bs_delay: int,
-    dr_rel: float,
+    rules: RelayRules,
 ) -> dict[str, bytes]:
-    """All of one relay's artifacts as bytes; ``sup_pu`` the relay's overcurrent supervision level
-    (docs/relay_agent.md section 4a; 0: off), ``il_pu``, ``il_rel``, ``il_rise``, ``il_k``, ``il_v_hold``
-    and ``il_v_rise`` its reset interlock's level (0: off), decline ratio, rise (0: none needed),
-    reference step per sample, voltage hold (0: off) and the voltage recovery that releases it;
-    ``bs_pu``, ``bs_rise``, ``bs_drop``, ``bs_k`` and ``bs_delay`` its step backstop's level (0: off),
-    pick-up and drop-out rises, reference step per sample and delay (samples) (section 4a, the step
-    backstop); ``dr_rel`` its decline reset's ratio (0: off).
+    """All of one relay's artifacts as bytes; ``rules`` the relay's section 4a rules
+    (docs/relay_agent.md: supervision, reset interlock, step backstop, decline reset).
     Parity is measured on `parity_obs_raw` (default: the calibration observations). The summary JSON
     carries parity, calibration summary, normalization and quantization figures, for the report and
     the manifest."""
@@ -205,12 +188,9 @@ def export_policy(
     check_hidden_scales(params, act_scales)
     versions = tool_versions()
     prov = f"{provenance}; " + ", ".join(f"{k} {v}" for k, v in sorted(versions.items()))
-    relay_fields = dict(obs_clip=clip, sup_pu=sup_pu, il_pu=il_pu, il_rel=il_rel, il_rise=il_rise, il_k=il_k,
-                        il_v_hold=il_v_hold, il_v_rise=il_v_rise, bs_pu=bs_pu, bs_rise=bs_rise, bs_drop=bs_drop,
-                        bs_k=bs_k, bs_delay=bs_delay, dr_rel=dr_rel)
     header, source = generate_tables_c(relay, params, mean, inv_std, k_ch, samples_per_cycle, tick, prov,
-                                       **relay_fields)
-    fields = tables_fields(params, mean, inv_std, k_ch, samples_per_cycle, tick, **relay_fields)
+                                       obs_clip=clip, rules=rules)
+    fields = tables_fields(params, mean, inv_std, k_ch, samples_per_cycle, tick, obs_clip=clip, rules=rules)
     p_raw = raw if parity_obs_raw is None else np.asarray(parity_obs_raw, dtype=np.float32)
     px = xn if parity_obs_raw is None else normalize_obs(p_raw, mean, inv_std, clip, step)
     summary = {
@@ -238,19 +218,8 @@ def export_policy(
             "tables_checksum": int(fields["checksum"]),
         },
         "k_ch": [float(v) for v in np.asarray(k_ch, np.float64)],
-        "sup_pu": float(fields["sup_pu"]),   # the float32 level the tables hold
-        "il_pu": float(fields["il_pu"]),     # the reset interlock's float32 level, ratio, rise and step
-        "il_rel": float(fields["il_rel"]),
-        "il_rise": float(fields["il_rise"]),
-        "il_k": float(fields["il_k"]),
-        "il_v_hold": float(fields["il_v_hold"]),
-        "il_v_rise": float(fields["il_v_rise"]),
-        "bs_pu": float(fields["bs_pu"]),     # the step backstop's float32 level, rises and step, its delay
-        "bs_rise": float(fields["bs_rise"]),
-        "bs_drop": float(fields["bs_drop"]),
-        "bs_k": float(fields["bs_k"]),
-        "bs_delay": int(fields["bs_delay"]),
-        "dr_rel": float(fields["dr_rel"]),   # the decline reset's float32 ratio
+        # the section 4a rules as the tables hold them (float32 values; bs_delay in samples)
+        **{k: v if isinstance(v, int) else float(v) for k, v in rules.as_dict().items()},
         "tables_version": int(fields["version"]),
         "samples_per_cycle": int(samples_per_cycle),
         "tick": int(tick),

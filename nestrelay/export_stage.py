@@ -62,8 +62,37 @@ def build_firmware() -> str:
     return str(REPO / "firmware" / "build" / "librfw.a")
 
 
+def relay_rules(plant, relay: str):
+    """The section 4a rules (docs/relay_agent.md) the plant applies at ``relay``, as its tables hold them
+    (``export.ctables.RelayRules``): the export writes them, ``check_supervision`` compares them."""
+    from export.ctables import RelayRules
+
+    i, c, a, spc = plant.section.names.index(relay), plant.calibration, plant.agent, plant.samples_per_cycle
+    return RelayRules(sup_pu=c.sup_pu[i], il_pu=c.il_pu[i], il_rel=a.reset_interlock_rel,
+                      il_rise=a.reset_interlock_rise, il_k=a.il_k(spc), il_v_hold=a.reset_interlock_v_hold_pu,
+                      il_v_rise=a.reset_interlock_v_rise_pu, bs_pu=c.bs_pu[i], bs_rise=a.backstop_rise,
+                      bs_drop=a.backstop_drop, bs_k=a.bs_k(spc), bs_delay=int(c.bs_delay_steps[i]),
+                      dr_rel=c.dr_rel[i])
+
+
+# what each rule is and the [agent] config keys that set it, for check_supervision's error line
+_RULES_SAID = {"sup_pu": ("supervision level", " pu", "supervision_mult"),
+               "il_pu": ("reset interlock level", " pu", "reset_interlock_mult"),
+               "il_rel": ("reset interlock ratio", "", "reset_interlock_rel"),
+               "il_rise": ("reset interlock rise", "", "reset_interlock_rise"),
+               "il_k": ("reset interlock reference step", "", "reset_interlock_memory_cycles"),
+               "il_v_hold": ("reset interlock voltage hold", " pu", "reset_interlock_v_hold_pu"),
+               "il_v_rise": ("reset interlock voltage recovery", " pu", "reset_interlock_v_rise_pu"),
+               "bs_pu": ("step backstop level", " pu", "backstop_level_mult / backstop_relays"),
+               "bs_rise": ("step backstop rise", "", "backstop_rise"),
+               "bs_drop": ("step backstop drop-out rise", "", "backstop_drop"),
+               "bs_k": ("step backstop reference step", "", "backstop_memory_cycles"),
+               "bs_delay": ("step backstop delay", " samples", "backstop_delay_cycles / backstop_grade_cycles"),
+               "dr_rel": ("decline reset ratio", "", "decline_reset_rel / decline_reset_relays")}
+
+
 def _tables_from_qdq(qdq: bytes, summary: dict):
-    from export.ctables import tables_fields
+    from export.ctables import RelayRules, tables_fields
     from export.quantize import qdq_to_params
     from firmware.rfw import Tables
 
@@ -71,11 +100,7 @@ def _tables_from_qdq(qdq: bytes, summary: dict):
     norm = summary["normalization"]
     fields = tables_fields(params, np.array(norm["mean"], np.float32), np.array(norm["inv_std"], np.float32),
                            np.array(summary["k_ch"], np.float64), summary["samples_per_cycle"], summary["tick"],
-                           obs_clip=float(norm["clip"]), sup_pu=summary["sup_pu"], il_pu=summary["il_pu"],
-                           il_rel=summary["il_rel"], il_rise=summary["il_rise"], il_k=summary["il_k"],
-                           il_v_hold=summary["il_v_hold"], il_v_rise=summary["il_v_rise"],
-                           bs_pu=summary["bs_pu"], bs_rise=summary["bs_rise"], bs_drop=summary["bs_drop"],
-                           bs_k=summary["bs_k"], bs_delay=summary["bs_delay"], dr_rel=summary["dr_rel"])
+                           obs_clip=float(norm["clip"]), rules=RelayRules.from_mapping(summary))
     return Tables.from_arrays(fields), params
 
 
@@ -128,15 +153,7 @@ def run_export(config, policies_dir: Path, out: Path, progress: bool = True, par
         prov = f"nestrelay export of policy_{relay}.pt sha256 {pt_hash[:16]}, feeder {plant.feeder_hash[:16]}"
         try:
             arts = export_policy(relay, net, norm, calib, np.array(cal["k_ch"]), plant.samples_per_cycle,
-                                 plant.agent.tick, prov, parity_obs_raw=par, sup_pu=cal["sup_pu"],
-                                 il_pu=cal["il_pu"], il_rel=plant.agent.reset_interlock_rel,
-                                 il_rise=plant.agent.reset_interlock_rise,
-                                 il_k=plant.agent.il_k(plant.samples_per_cycle),
-                                 il_v_hold=plant.agent.reset_interlock_v_hold_pu,
-                                 il_v_rise=plant.agent.reset_interlock_v_rise_pu,
-                                 bs_pu=cal["bs_pu"], bs_rise=plant.agent.backstop_rise,
-                                 bs_drop=plant.agent.backstop_drop, bs_k=plant.agent.bs_k(plant.samples_per_cycle),
-                                 bs_delay=cal["bs_delay_steps"], dr_rel=cal["dr_rel"])
+                                 plant.agent.tick, prov, parity_obs_raw=par, rules=relay_rules(plant, relay))
         except UserError:  # ExportError is one: already one clear line
             raise
         except Exception as exc:  # onnx/onnxruntime failures: one line naming the relay
@@ -170,11 +187,8 @@ def run_export(config, policies_dir: Path, out: Path, progress: bool = True, par
 @dataclass(frozen=True)
 class FirmwarePolicy:
     """One relay's exported table set run by the C firmware's policy: obs (n, 26) float32 -> actions
-    (n,). Its tables hold the supervision level ``sup_pu``, the reset interlock's ``il_pu``,
-    ``il_rel``, ``il_rise``, ``il_k``, ``il_v_hold`` and ``il_v_rise``, and the step backstop's
-    ``bs_pu``, ``bs_rise``, ``bs_drop``, ``bs_k`` and ``bs_delay``, and the decline reset's ``dr_rel``
-    (docs/relay_agent.md section 4a),
-    which the simulator applies from the plant (``check_supervision`` compares them)."""
+    (n,). Its tables hold the relay's section 4a rules (docs/relay_agent.md; ``relay_rules``), which
+    the simulator applies from the plant (``check_supervision`` compares them)."""
 
     tables: object   # firmware.rfw.Tables
 
@@ -194,35 +208,12 @@ def check_supervision(plant, policies: Mapping[str, FirmwarePolicy]) -> None:
     interlock, step backstop and decline reset: the evaluation applies the plant's (``FeederSim.step``), a
     relay the ones in its tables."""
     for relay, p in policies.items():
-        i = plant.section.names.index(relay)
-        wants = (("sup_pu", plant.calibration.sup_pu[i], "supervision level", " pu", "supervision_mult"),
-                 ("il_pu", plant.calibration.il_pu[i], "reset interlock level", " pu", "reset_interlock_mult"),
-                 ("il_rel", np.float32(plant.agent.reset_interlock_rel), "reset interlock ratio", "",
-                  "reset_interlock_rel"),
-                 ("il_rise", np.float32(plant.agent.reset_interlock_rise), "reset interlock rise", "",
-                  "reset_interlock_rise"),
-                 ("il_k", plant.agent.il_k(plant.samples_per_cycle), "reset interlock reference step", "",
-                  "reset_interlock_memory_cycles"),
-                 ("il_v_hold", np.float32(plant.agent.reset_interlock_v_hold_pu), "reset interlock voltage hold",
-                  " pu", "reset_interlock_v_hold_pu"),
-                 ("il_v_rise", np.float32(plant.agent.reset_interlock_v_rise_pu),
-                  "reset interlock voltage recovery", " pu", "reset_interlock_v_rise_pu"),
-                 ("bs_pu", plant.calibration.bs_pu[i], "step backstop level", " pu",
-                  "backstop_level_mult / backstop_relays"),
-                 ("bs_rise", np.float32(plant.agent.backstop_rise), "step backstop rise", "", "backstop_rise"),
-                 ("bs_drop", np.float32(plant.agent.backstop_drop), "step backstop drop-out rise", "",
-                  "backstop_drop"),
-                 ("bs_k", plant.agent.bs_k(plant.samples_per_cycle), "step backstop reference step", "",
-                  "backstop_memory_cycles"),
-                 ("bs_delay", int(plant.calibration.bs_delay_steps[i]), "step backstop delay", " samples",
-                  "backstop_delay_cycles / backstop_grade_cycles"),
-                 ("dr_rel", plant.calibration.dr_rel[i], "decline reset ratio", "",
-                  "decline_reset_rel / decline_reset_relays"))
-        for field, want, what, unit, key in wants:
+        want = relay_rules(plant, relay)
+        for field, (what, unit, key) in _RULES_SAID.items():
             got = p.tables[field][()]   # the field's C type: float32, the delay uint32
-            if got != want:
+            if got != getattr(want, field):
                 raise UserError(f"export: {relay}'s tables hold the {what} {float(got):.6g}{unit}, the config's "
-                                f"is {float(want):.6g}{unit} ([agent] {key}): export again with it")
+                                f"is {float(getattr(want, field)):.6g}{unit} ([agent] {key}): export again with it")
 
 
 def firmware_bank(plant, policies: Mapping[str, FirmwarePolicy]):

@@ -20,6 +20,7 @@ from export.ctables import (
     FLT_MAX,
     TABLE_LAYOUT,
     TABLES_VERSION,
+    RelayRules,
     generate_tables_c,
     table_clip,
     tables_checksum,
@@ -110,6 +111,7 @@ SUPERVISION = {"sup_pu": SUP, "il_pu": np.float32(1.7), "il_rel": 0.9,   # and t
                "bs_pu": np.float32(0.4), "bs_rise": 1.3, "bs_drop": 1.15,   # the step backstop's level, rises,
                "bs_k": np.float32(1 / 64), "bs_delay": 192,                 # reference step and delay (samples),
                "dr_rel": 0.85}                                              # the decline reset's ratio
+RULES = RelayRules(**SUPERVISION)
 
 
 @pytest.fixture(scope="module")
@@ -333,7 +335,7 @@ def test_layout_matches_firmware_header():
 
 def _fields(setup, spc=16, tick=1):
     return tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, spc, tick, obs_clip=CLIP,
-                         **SUPERVISION)
+                         rules=RULES)
 
 
 def test_checksum_covers_every_field(setup):
@@ -349,16 +351,18 @@ def test_checksum_covers_every_field(setup):
         g[name] = a
         assert tables_checksum(g) != crc, name
     with pytest.raises(ExportError):
-        tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 65, 1, obs_clip=CLIP, **SUPERVISION)
+        tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 65, 1, obs_clip=CLIP, rules=RULES)
     with pytest.raises(ExportError):
-        tables_fields(setup["params"], setup["mean"][:25], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP, **SUPERVISION)
+        tables_fields(setup["params"], setup["mean"][:25], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP, rules=RULES)
     with pytest.raises(TypeError):  # the clip is required: a table set never silently loses it
-        tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, **SUPERVISION)
-    for key in SUPERVISION:  # so are the supervision level and the reset interlock (0: off, said explicitly)
+        tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, rules=RULES)
+    with pytest.raises(ExportError, match="RelayRules"):
+        tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP, rules=SUPERVISION)
+    for key in SUPERVISION:  # so is every section 4a rule (0: off, said explicitly)
         with pytest.raises(TypeError):
-            tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP,
-                          **{k: v for k, v in SUPERVISION.items() if k != key})
-    for key, bads in (("sup_pu", (-0.1, float("nan"), float("inf"))), ("il_pu", (-0.1, float("nan"), float("inf"))),
+            RelayRules(**{k: v for k, v in SUPERVISION.items() if k != key})
+    for key, bads in (("sup_pu", (-0.1, float("nan"), float("inf"), True, "1")),
+                      ("il_pu", (-0.1, float("nan"), float("inf"))),
                       ("il_rel", (0.0, -0.1, 1.5, float("nan"), True)),
                       ("il_rise", (-0.1, float("nan"), float("inf"))), ("il_k", (-0.1, 1.5, float("nan"), True)),
                       ("il_v_hold", (-0.1, float("nan"), float("inf"))),
@@ -371,8 +375,10 @@ def test_checksum_covers_every_field(setup):
                       ("dr_rel", (-0.1, 1.0, float("nan"), True))):
         for bad in bads:
             with pytest.raises(ExportError, match=key):
-                tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP,
-                              **{**SUPERVISION, key: bad})
+                RelayRules(**{**SUPERVISION, key: bad})
+    # held as the tables' C types; from_mapping reads them back from a summary or a table set
+    assert RULES.sup_pu == SUP and type(RULES.il_rel) is np.float32 and type(RULES.bs_delay) is int
+    assert RelayRules.from_mapping({**SUPERVISION, "other": 1}) == RULES == RelayRules.from_mapping(_fields(setup))
     f = _fields(setup)
     assert (f["il_pu"], f["il_rel"], f["il_rise"], f["il_k"]) == (np.float32(1.7), np.float32(0.9), np.float32(1.3),
                                                                 np.float32(1 / 64))
@@ -381,8 +387,8 @@ def test_checksum_covers_every_field(setup):
                                                                  np.float32(1 / 64))
     assert f["bs_delay"] == 192 and f["bs_delay"].dtype == np.dtype("<u4")
     # the backstop off (bs_pu 0): its rise may be 0 (the preset's backstop_rise) and the drop above it
-    off = dict(SUPERVISION, bs_pu=0.0, bs_rise=0.0, bs_drop=1.15, bs_delay=np.int64(64))
-    f = tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP, **off)
+    off = RelayRules(**dict(SUPERVISION, bs_pu=0.0, bs_rise=0.0, bs_drop=1.15, bs_delay=np.int64(64)))
+    f = tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP, rules=off)
     assert (f["bs_pu"], f["bs_rise"], f["bs_drop"], f["bs_delay"]) == (0, 0, np.float32(1.15), 64)
 
 
@@ -445,7 +451,7 @@ def test_generated_tables_compile_and_match_python(setup, tmp_path):
     relay = "R5"
     h, c = generate_tables_c(
         relay, setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 2, "ckpt sha256 abc", obs_clip=CLIP,
-        **SUPERVISION,
+        rules=RULES,
     )
     assert (
         h.startswith("/* nestrelay export: relay R5; ckpt sha256 abc */\n")
@@ -458,7 +464,7 @@ def test_generated_tables_compile_and_match_python(setup, tmp_path):
     assert not re.search(r"20\d\d-\d\d-\d\d", h + c)  # no timestamp
     assert (h, c) == generate_tables_c(
         relay, setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 2, "ckpt sha256 abc", obs_clip=CLIP,
-        **SUPERVISION,
+        rules=RULES,
     )
     (tmp_path / f"rfw_tables_{relay}.h").write_text(h)
     (tmp_path / f"rfw_tables_{relay}.c").write_text(c)
@@ -485,10 +491,10 @@ def test_generated_tables_compile_and_match_python(setup, tmp_path):
     assert int(got["crc_c"][0]) == int(f["checksum"]) == tables_checksum(f)
     with pytest.raises(ExportError):
         generate_tables_c("R-5", setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 2, "x", obs_clip=CLIP,
-                          **SUPERVISION)
+                          rules=RULES)
     with pytest.raises(ExportError):
         generate_tables_c("R5", setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 2, "a */ b", obs_clip=CLIP,
-                          **SUPERVISION)
+                          rules=RULES)
 
 
 # ------------------------------------------------------------------------------------- manifest, pipeline
@@ -517,7 +523,7 @@ def test_export_policy_pipeline(setup):
     raw = setup["raw"]
     norm = (setup["mean"], setup["inv_std"], CLIP)
     out = export_policy(
-        "R5", WrappedQNet(setup["net"]), norm, raw[:6000], K_CH, 16, 1, "test", parity_obs_raw=raw, **SUPERVISION
+        "R5", WrappedQNet(setup["net"]), norm, raw[:6000], K_CH, 16, 1, "test", parity_obs_raw=raw, rules=RULES
     )
     assert sorted(out) == sorted(
         ["policy_R5.onnx", "policy_R5.int8.onnx", "rfw_tables_R5.h", "rfw_tables_R5.c", "summary_R5.json"]
@@ -549,7 +555,7 @@ def test_export_policy_pipeline(setup):
     for name, data in out.items():
         verify_artifact(manifest, name, data)
     with pytest.raises(ExportError):
-        export_policy("R5", setup["net"], norm, raw[:, :25], K_CH, 16, 1, "test", **SUPERVISION)
+        export_policy("R5", setup["net"], norm, raw[:, :25], K_CH, 16, 1, "test", rules=RULES)
 
 
 def test_normalizer_params_carry_the_clip(setup):
@@ -587,7 +593,7 @@ def test_input_grid_fixes_the_input_quantization(setup):
     assert step == np.float32(6.0 / 127)
     norm = ObsNormalizer(setup["mean"], setup["inv_std"], CLIP, step)
     raw = setup["raw"]
-    arts = export_policy("R5", setup["net"], norm, raw[:6000], K_CH, 16, 1, "test", parity_obs_raw=raw, **SUPERVISION)
+    arts = export_policy("R5", setup["net"], norm, raw[:6000], K_CH, 16, 1, "test", parity_obs_raw=raw, rules=RULES)
     qdq = arts["policy_R5.int8.onnx"]
     params = qdq_to_params(qdq)
     assert params.in_scale == step and params.in_zp == 0
@@ -602,7 +608,7 @@ def test_input_grid_fixes_the_input_quantization(setup):
     q_ref = reference_q(xn_grid, params)
     np.testing.assert_array_equal(q_ref.view(np.uint32), run_onnx(qdq, xn_grid).view(np.uint32))
     rfw = pytest.importorskip("firmware.rfw")
-    f = tables_fields(params, setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP, **SUPERVISION)
+    f = tables_fields(params, setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=CLIP, rules=RULES)
     q_c, _ = rfw.policy(rfw.Tables.from_arrays({k: v for k, v in f.items() if k != "checksum"}), raw)
     np.testing.assert_array_equal(q_c.view(np.uint32), q_ref.view(np.uint32))
 
@@ -616,7 +622,7 @@ def test_c_tables_equal_reference_on_raw_observations(setup, clip):
     raw[:20] = np.float32(np.inf)
     raw[20:40] = np.float32(1e30)
     raw[40:60, :24] = np.float32(250.0)  # bolted-fault-sized magnitudes
-    f = tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=clip, **SUPERVISION)
+    f = tables_fields(setup["params"], setup["mean"], setup["inv_std"], K_CH, 16, 1, obs_clip=clip, rules=RULES)
     assert f["obs_clip"] == table_clip(clip)
     T = rfw.Tables.from_arrays({k: v for k, v in f.items() if k != "checksum"})
     assert int(T["checksum"]) == int(f["checksum"]) == T.c_checksum()
@@ -712,7 +718,7 @@ def test_exports_the_trainers_qnetwork():
         norm = networks.ObsNormalizer.fit(raw, clip=4.0)
     except (AttributeError, TypeError) as e:  # the trainer's API moved: not this module's test
         pytest.skip(f"trainer.networks API differs: {e}")
-    out = export_policy("R7", net, norm, raw, K_CH, 16, 1, "qnetwork", **SUPERVISION)
+    out = export_policy("R7", net, norm, raw, K_CH, 16, 1, "qnetwork", rules=RULES)
     summary = json.loads(out["summary_R7.json"])
     par = summary["parity"]
     assert par["reference_eq_ort_outputs"] == par["outputs"] == 3000 * 11
@@ -757,7 +763,7 @@ def qat_policy():
             opt.step()
         net.eval()
         arts = export_policy("R5", net, norm, raw[:12_000], K_CH, 16, 1, "qat", parity_obs_raw=raw[12_000:],
-                             **SUPERVISION)
+                             rules=RULES)
     finally:
         torch.set_num_threads(n_threads)
     return dict(net=net, norm=norm, raw=raw, xn=xn, arts=arts)
@@ -816,11 +822,11 @@ def test_folded_input_shift_exports_the_shifted_network(qat_policy):
     k[:24] = np.tile([127, 127, 127, 0, 0, 0], 4)
     shifted = ObsNormalizer(norm.mean, norm.inv_std, norm.clip, norm.step, k * norm.step)
     with pytest.raises(ExportError, match="shift"):
-        export_policy("R5", net, shifted, raw[:2000], K_CH, 16, 1, "shifted", **SUPERVISION)
+        export_policy("R5", net, shifted, raw[:2000], K_CH, 16, 1, "shifted", rules=RULES)
     folded, plain = fold_input_shift(net, shifted)
     assert not plain.shift.any() and np.array_equal(plain.mean, norm.mean) and folded is not net
     arts = export_policy("R5", folded, plain, raw[:12_000], K_CH, 16, 1, "folded", parity_obs_raw=raw[12_000:],
-                         **SUPERVISION)
+                         rules=RULES)
     params = qdq_to_params(arts["policy_R5.int8.onnx"])
     w = net.net[0].weight.detach().numpy()
     s_w = weight_scales(w)
@@ -851,7 +857,7 @@ def test_qat_float_onnx_is_the_float_shadow(qat_policy):
     assert manifest["qat"] == {"R5": True}
     assert json.loads(build_export_manifest({"R5": export_policy(
         "R5", make_net(0), (np.zeros(26), np.ones(26), CLIP), synth_obs(500), K_CH, 16, 1, "t",
-        **SUPERVISION)}))["qat"] == {"R5": False}
+        rules=RULES)}))["qat"] == {"R5": False}
 
 
 def test_qat_export_refuses_other_hidden_scales(qat_policy, monkeypatch):
@@ -863,7 +869,7 @@ def test_qat_export_refuses_other_hidden_scales(qat_policy, monkeypatch):
     monkeypatch.setattr(pipeline, "quantize_int8", lambda f, xn, in_scale=None, act_scales=None: real(f, xn, in_scale))
     with pytest.raises(ExportError, match="not the trained") as ei:
         export_policy("R5", qat_policy["net"], qat_policy["norm"], qat_policy["raw"][:3000], K_CH, 16, 1, "t",
-                      **SUPERVISION)
+                      rules=RULES)
     assert "\n" not in str(ei.value)
     f = export_float_onnx(qat_policy["net"])
     xn = qat_policy["xn"][:2000]

@@ -70,11 +70,13 @@ def test_export_parity_on_recorded_observations(quick_plant, preset_r5):
     from export.pipeline import export_policy
     from nestrelay.errors import UserError
     from nestrelay.export_stage import (
+        _RULES_SAID,
         FirmwarePolicy,
         _tables_from_qdq,
         c_parity,
         check_supervision,
         record_observations,
+        relay_rules,
     )
 
     agent = preset_r5.agents["R5"]
@@ -85,15 +87,7 @@ def test_export_parity_on_recorded_observations(quick_plant, preset_r5):
     cal = quick_plant.relay_calibration("R5")
     arts = export_policy("R5", agent.q, agent.normalizer, calib, np.array(cal["k_ch"]),
                          quick_plant.samples_per_cycle, quick_plant.agent.tick, "test", parity_obs_raw=par,
-                         sup_pu=cal["sup_pu"], il_pu=cal["il_pu"], il_rel=quick_plant.agent.reset_interlock_rel,
-                         il_rise=quick_plant.agent.reset_interlock_rise,
-                         il_k=quick_plant.agent.il_k(quick_plant.samples_per_cycle),
-                         il_v_hold=quick_plant.agent.reset_interlock_v_hold_pu,
-                         il_v_rise=quick_plant.agent.reset_interlock_v_rise_pu,
-                         bs_pu=cal["bs_pu"], bs_rise=quick_plant.agent.backstop_rise,
-                         bs_drop=quick_plant.agent.backstop_drop,
-                         bs_k=quick_plant.agent.bs_k(quick_plant.samples_per_cycle),
-                         bs_delay=cal["bs_delay_steps"], dr_rel=cal["dr_rel"])
+                         rules=relay_rules(quick_plant, "R5"))
     summary = json.loads(arts["summary_R5.json"])
     # the plant's supervision level travels into the C tables (float32, inside the checksum)
     assert cal["sup_pu"] > 0 and summary["sup_pu"] == cal["sup_pu"]
@@ -104,6 +98,8 @@ def test_export_parity_on_recorded_observations(quick_plant, preset_r5):
     assert cp["c_equals_reference"] and cp["c_equals_ort"] and cp["c_actions_equal_reference"]
     # the evaluation applies the plant's supervision level: the tables must hold the same one
     check_supervision(quick_plant, {"R5": FirmwarePolicy(tables)})
+    # it compares every rule the tables hold, each named with its config keys
+    assert list(_RULES_SAID) == list(relay_rules(quick_plant, "R5").as_dict())
     with pytest.raises(UserError, match="R5's tables hold the supervision level 0 pu"):
         check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(sup_pu=np.float32(0)))})
     assert cal["il_pu"] == cal["sup_pu"] > 0 and summary["il_pu"] == cal["il_pu"]   # the preset: at the supervision's

@@ -350,6 +350,11 @@ def decline_reset(actions, mag_pu, mag_old_pu, armed, dr_rel, reset_action: int 
     return np.where(fall, reset_action, np.asarray(actions))
 
 
+def _per_relay(x, dtype, shape: tuple) -> np.ndarray:
+    """``x`` (a scalar or one value per row) as a read-only ``shape`` array of ``dtype``."""
+    return np.broadcast_to(np.asarray(x, dtype=dtype), shape)
+
+
 class ResetInterlock:
     """Section 4a's reset interlock for ``B`` relays: its pick-up ``held`` (B,) bool, under which the
     policy's resets are countdowns (``supervise``).
@@ -374,12 +379,8 @@ class ResetInterlock:
 
     def __init__(self, batch: int, il_pu, il_rel, il_rise=0.0, il_k=0.0, il_v_hold=0.0, il_v_rise=0.0):
         b = (int(batch),)
-        self.il_pu = np.broadcast_to(np.asarray(il_pu, dtype=np.float32), b)
-        self.il_rel = np.broadcast_to(np.asarray(il_rel, dtype=np.float32), b)
-        self.il_rise = np.broadcast_to(np.asarray(il_rise, dtype=np.float32), b)
-        self.il_k = np.broadcast_to(np.asarray(il_k, dtype=np.float32), b)
-        self.il_v_hold = np.broadcast_to(np.asarray(il_v_hold, dtype=np.float32), b)
-        self.il_v_rise = np.broadcast_to(np.asarray(il_v_rise, dtype=np.float32), b)
+        self.il_pu, self.il_rel, self.il_rise, self.il_k, self.il_v_hold, self.il_v_rise = (
+            _per_relay(x, np.float32, b) for x in (il_pu, il_rel, il_rise, il_k, il_v_hold, il_v_rise))
         self.ref = np.zeros(b, dtype=np.float32)
         self.held = np.zeros(b, dtype=bool)
 
@@ -425,11 +426,9 @@ class StepBackstop:
 
     def __init__(self, batch: int, bs_pu, bs_rise, bs_drop, bs_k, bs_delay):
         b = (int(batch),)
-        self.bs_pu = np.broadcast_to(np.asarray(bs_pu, dtype=np.float32), b)
-        self.bs_rise = np.broadcast_to(np.asarray(bs_rise, dtype=np.float32), b)
-        self.bs_drop = np.broadcast_to(np.asarray(bs_drop, dtype=np.float32), b)
-        self.bs_k = np.broadcast_to(np.asarray(bs_k, dtype=np.float32), b)
-        self.bs_delay = np.broadcast_to(np.asarray(bs_delay, dtype=np.int64), b)
+        self.bs_pu, self.bs_rise, self.bs_drop, self.bs_k = (_per_relay(x, np.float32, b)
+                                                             for x in (bs_pu, bs_rise, bs_drop, bs_k))
+        self.bs_delay = _per_relay(bs_delay, np.int64, b)
         self.ref = np.zeros(b, dtype=np.float32)
         self.picked = np.zeros(b, dtype=bool)
         self.timer = np.zeros(b, dtype=np.int64)

@@ -209,15 +209,12 @@ class FeederSim:
                                         self.counter.active.reshape(B, R), dr_rel[None, :], self.counter.reset_action)
             actions = supervise(actions, self.mag, self.sup_pu[None, :], self.counter.reset_action, self.held)
         trip = self.counter.step(actions.reshape(B * R)).reshape(B, R)
-        backstop = trips is None and self.backstop_fires.any()
-        if backstop:
-            trips = self.backstop_fires            # the relay's own step backstop (section 4a)
-        if trips is not None:
-            direct = np.asarray(trips, bool) & live
-            if backstop:
-                self.backstop_tripped |= direct & ~trip
-            self.counter.tripped.reshape(B, R)[direct] = True
-            trip = trip | direct
+        if trips is None:   # relays deciding by actions: their own step backstop beside the counter (section 4a)
+            trips = self.backstop_fires
+            self.backstop_tripped |= trips & live & ~trip
+        direct = np.asarray(trips, bool) & live
+        self.counter.tripped.reshape(B, R)[direct] = True
+        trip = trip | direct
         present = self.fault_present
         rew = np.zeros((B, R), dtype=np.float32)
         pf = self.primary_failed()
