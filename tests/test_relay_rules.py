@@ -384,7 +384,7 @@ def test_configs_match_paper_toml():
     # defaults are the paper's)
     beyond = {k: cfg["agent"][k] for k in ("tick", "input_levels", "through_fault_clip_frac",
                                                "supervision_mult", "reset_interlock_mult", "reset_interlock_rise",
-                                               "backstop_rise")}
+                                               "backstop_rise", "decline_reset_rel")}
     beyond["backstop_relays"] = tuple(cfg["agent"]["backstop_relays"])
     beyond["decline_reset_relays"] = tuple(cfg["agent"]["decline_reset_relays"])
     assert AgentConfig.from_mapping(cfg["agent"]) == AgentConfig(**beyond)

@@ -356,10 +356,13 @@ def test_decline_reset_resets_a_counting_relay_on_a_fall(quick_plant):
     out = decline_reset(np.array([3, 0, 0, 0]), mag, old, armed, dr, 10)
     assert out.tolist() == [10, 0, 0, 0]
     names = quick_plant.section.names
-    assert not quick_plant.calibration.dr_rel.any()            # the presets: off
+    at_r2 = [np.float32(0.85) if r == "R2" else 0.0 for r in names]
+    assert quick_plant.calibration.dr_rel.tolist() == at_r2            # the presets: on at R2, 0.85
+    off = replace(quick_plant.agent, decline_reset_rel=0.0)
+    assert not supervision_calibration(replace(quick_plant, agent=off)).dr_rel.any()
     on = replace(quick_plant.agent, decline_reset_rel=0.85)
     cal = supervision_calibration(replace(quick_plant, agent=on))
-    assert cal.dr_rel.tolist() == [np.float32(0.85) if r == "R2" else 0.0 for r in names]
+    assert cal.dr_rel.tolist() == at_r2
     plant = replace(quick_plant, agent=on, calibration=cal)
     assert not without_supervision(plant).calibration.dr_rel.any()
     with pytest.raises(ValueError, match="decline_reset_relays names 'R9'"):
