@@ -224,7 +224,8 @@ def run_evaluation(config, policies_dir: Path, out: Path, episodes: int | None =
                        "backstop_a": {names[i]: round(float(cal.bs_pu[i] * cal.i_nom_a[i]), 3) for i in backstop},
                        "backstop_delay_cycles": {names[i]: round(int(cal.bs_delay_steps[i]) / plant.samples_per_cycle,
                                                                  3) for i in backstop},
-                       "decline_reset_rel": {names[i]: float(cal.dr_rel[i]) for i in np.flatnonzero(cal.dr_rel)},
+                       "decline_reset_rel": {names[i]: round(float(cal.dr_rel[i]), 6)
+                                             for i in np.flatnonzero(cal.dr_rel)},
                        "supervision_a": dict(zip(names, np.round(plant.calibration.sup_pu.astype(float)
                                                                  * plant.calibration.i_nom_a, 3).tolist(),
                                                  strict=True))}}
