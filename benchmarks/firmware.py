@@ -420,6 +420,7 @@ def run(quick: bool = False, config=None, seed=None) -> dict:
         bs_pu = cal.get("bs_pu", 0.0)     # and before the step backstop
         bs_delay = int(cal.get("bs_delay_steps", 1))
         dr_rel = cal.get("dr_rel", 0.0)   # and before the decline reset
+        mc_on = int(cal.get("mc_on", False))   # and before the monotone countdown
         source = f"trained ({DEMO_POLICY.relative_to(ROOT)}.pt)"
     spc = int(samp.get("samples_per_cycle", 16))
     steps = int(samp.get("episode_cycles", 12)) * spc
@@ -427,7 +428,7 @@ def run(quick: bool = False, config=None, seed=None) -> dict:
         fs = full_scales_pu(I_MAX_PU, float(wave.get("adc_headroom", 1.25)), float(wave.get("v_fs_pu", 1.5)))
         k_ch, i_max_pu = k_channel(fs, np.ones(6), spc), I_MAX_PU
         sup_pu = il_pu = bs_pu = 0.0   # no plant, no normal-operation peak: the supervision, interlock, backstop off
-        bs_delay, dr_rel = 1, 0.0
+        bs_delay, dr_rel, mc_on = 1, 0.0, 0
         source = f"random init (seed {seed})"
     episodes = 4 if quick else 12
     lo, hi = scen.get("fault_step_range", (16, 96))
@@ -442,7 +443,7 @@ def run(quick: bool = False, config=None, seed=None) -> dict:
                        il_rise=agent.reset_interlock_rise, il_k=agent.il_k(spc),
                        il_v_hold=agent.reset_interlock_v_hold_pu, il_v_rise=agent.reset_interlock_v_rise_pu,
                        bs_pu=bs_pu, bs_rise=agent.backstop_rise, bs_drop=agent.backstop_drop, bs_k=agent.bs_k(spc),
-                       bs_delay=bs_delay, dr_rel=dr_rel)
+                       bs_delay=bs_delay, dr_rel=dr_rel, mc_on=mc_on)
     t0 = time.perf_counter()
     previous = logging.root.manager.disable
     logging.disable(logging.WARNING)  # onnxruntime's quantizer suggests pre-processing on the root logger

@@ -91,7 +91,8 @@ def _ratio(x) -> bool:
 @dataclass(frozen=True)
 class RelayRules:
     """The rules a relay's tables hold beside its network (docs/relay_agent.md section 4a), every one
-    required (0: off, said explicitly) and held as the tables' C types (float32; ``bs_delay`` int).
+    required (0: off, said explicitly) and held as the tables' C types (float32; ``bs_delay`` and
+    ``mc_on`` int).
     Checked on construction: ExportError naming the field unless the firmware accepts it.
 
     - ``sup_pu``: the overcurrent supervision level (pu; 0: off), finite >= 0.
@@ -104,6 +105,7 @@ class RelayRules:
       ``bs_k`` its reference step per sample in [0, 1], ``bs_delay`` its delay in samples, an integer
       in 1..2**31 - 1 (the firmware's timer is int32).
     - ``dr_rel``: the decline reset's ratio in [0, 1) (0: off).
+    - ``mc_on``: the monotone countdown, 1 (on: an armed count is never held or extended) or 0 (off).
     """
 
     sup_pu: float
@@ -119,6 +121,7 @@ class RelayRules:
     bs_k: float
     bs_delay: int
     dr_rel: float
+    mc_on: int
 
     def __post_init__(self) -> None:
         level = "a finite number >= 0 (0: off)"
@@ -135,6 +138,10 @@ class RelayRules:
         if d.ndim != 0 or d.dtype.kind not in "iu" or not 1 <= d <= 2**31 - 1:
             raise ExportError(f"bs_delay {self.bs_delay!r} must be an integer in 1..{2**31 - 1} (samples)")
         object.__setattr__(self, "bs_delay", int(d))
+        m = np.asarray(self.mc_on)
+        if m.ndim != 0 or m.dtype.kind not in "biu" or m not in (0, 1):
+            raise ExportError(f"mc_on {self.mc_on!r} must be 0 (off) or 1 (on)")
+        object.__setattr__(self, "mc_on", int(m))
         if self.bs_pu > 0 and not 0 < self.bs_drop <= self.bs_rise:
             raise ExportError(f"bs_rise {self.bs_rise} and bs_drop {self.bs_drop}: the step backstop on "
                               f"(bs_pu {self.bs_pu}) needs 0 < bs_drop <= bs_rise")
@@ -145,7 +152,7 @@ class RelayRules:
         return cls(**{f.name: m[f.name] for f in dataclass_fields(cls)})
 
     def as_dict(self) -> dict:
-        """``{field: value}`` in field order (float32, ``bs_delay`` int)."""
+        """``{field: value}`` in field order (float32, ``bs_delay`` and ``mc_on`` int)."""
         return {f.name: getattr(self, f.name) for f in dataclass_fields(self)}
 
 

@@ -218,7 +218,7 @@ def export_policy(
             "tables_checksum": int(fields["checksum"]),
         },
         "k_ch": [float(v) for v in np.asarray(k_ch, np.float64)],
-        # the section 4a rules as the tables hold them (float32 values; bs_delay in samples)
+        # the section 4a rules as the tables hold them (float32 values; bs_delay in samples, mc_on 0/1)
         **{k: v if isinstance(v, int) else float(v) for k, v in rules.as_dict().items()},
         "tables_version": int(fields["version"]),
         "samples_per_cycle": int(samples_per_cycle),

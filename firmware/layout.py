@@ -12,12 +12,12 @@ from collections.abc import Mapping
 
 import numpy as np
 
-TABLES_VERSION = 10 # 2: obs_clip (docs/relay_agent.md section 3a); 3: float output layer (section 3b);
+TABLES_VERSION = 11 # 2: obs_clip (docs/relay_agent.md section 3a); 3: float output layer (section 3b);
 #                    4: sup_pu, the overcurrent supervision (section 4a); 5: reset_interlock (ce86f2a only);
 #                    6: il_pu, il_rel (the reset interlock, 4a); 7: il_rise, il_k (its pick-up on a rise);
 #                    8: il_v_hold, il_v_rise (its voltage hold);
 #                    9: bs_pu, bs_rise, bs_drop, bs_k, bs_delay (the step backstop, 4a);
-#                    10: dr_rel (the decline reset, 4a)
+#                    10: dr_rel (the decline reset, 4a); 11: mc_on (the monotone countdown, 4a)
 N_CH, HISTORY, N_OBS, H1, H2, N_ACT, MAX_SPC = 6, 4, 26, 128, 64, 11, 64
 
 # (field, little-endian dtype, shape) in rfw_tables_t order; the checksum covers all but the last.
@@ -43,6 +43,7 @@ FIELDS: tuple[tuple[str, str, tuple[int, ...]], ...] = (
     ("bs_k", "<f4", ()),      # the reference's step per sample while not picked up, in [0, 1]
     ("bs_delay", "<u4", ()),  # samples picked up before it trips (>= 1 where on)
     ("dr_rel", "<f4", ()),    # decline reset ratio (0: off; in [0, 1))
+    ("mc_on", "<u4", ()),     # monotone countdown (1: an armed count is never held or extended; 0: off)
     ("obs_mean", "<f4", (N_OBS,)),
     ("obs_inv_std", "<f4", (N_OBS,)),
     ("obs_clip", "<f4", ()),

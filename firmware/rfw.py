@@ -209,6 +209,7 @@ class StepOutput:
     held: bool  # the reset interlock holds (its pick-up after this sample, whatever the action)
     backstop: bool  # the step backstop fires (section 4a; whatever the action and the latch)
     declined: bool  # the decline reset made the action a reset (section 4a)
+    kept: bool  # the monotone countdown made the policy's "set k" a countdown (section 4a)
     counter: int
     trip: bool
     tripped: bool
@@ -247,6 +248,7 @@ class Firmware:
         self.last = StepOutput(
             action=int(o.action), supervised=bool(o.supervised), interlocked=bool(o.interlocked),
             held=bool(o.held), backstop=bool(o.backstop), declined=bool(o.declined),
+            kept=bool(o.kept),
             counter=int(o.counter), trip=bool(o.trip), tripped=bool(o.tripped),
             q=np.frombuffer(ffi.buffer(o.q), dtype=np.float32).copy(),
             obs=np.frombuffer(ffi.buffer(o.obs), dtype=np.float32).copy(),

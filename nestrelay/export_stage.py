@@ -72,7 +72,7 @@ def relay_rules(plant, relay: str):
                       il_rise=a.reset_interlock_rise, il_k=a.il_k(spc), il_v_hold=a.reset_interlock_v_hold_pu,
                       il_v_rise=a.reset_interlock_v_rise_pu, bs_pu=c.bs_pu[i], bs_rise=a.backstop_rise,
                       bs_drop=a.backstop_drop, bs_k=a.bs_k(spc), bs_delay=int(c.bs_delay_steps[i]),
-                      dr_rel=c.dr_rel[i])
+                      dr_rel=c.dr_rel[i], mc_on=int(c.mc_on[i]))
 
 
 # what each rule is and the [agent] config keys that set it, for check_supervision's error line
@@ -88,7 +88,8 @@ _RULES_SAID = {"sup_pu": ("supervision level", " pu", "supervision_mult"),
                "bs_drop": ("step backstop drop-out rise", "", "backstop_drop"),
                "bs_k": ("step backstop reference step", "", "backstop_memory_cycles"),
                "bs_delay": ("step backstop delay", " samples", "backstop_delay_cycles / backstop_grade_cycles"),
-               "dr_rel": ("decline reset ratio", "", "decline_reset_rel / decline_reset_relays")}
+               "dr_rel": ("decline reset ratio", "", "decline_reset_rel / decline_reset_relays"),
+               "mc_on": ("monotone countdown", " (1: on)", "monotone_countdown_relays")}
 
 
 def _tables_from_qdq(qdq: bytes, summary: dict):

@@ -226,6 +226,7 @@ def run_evaluation(config, policies_dir: Path, out: Path, episodes: int | None =
                                                                  3) for i in backstop},
                        "decline_reset_rel": {names[i]: round(float(cal.dr_rel[i]), 6)
                                              for i in np.flatnonzero(cal.dr_rel)},
+                       "monotone_countdown": [names[i] for i in np.flatnonzero(cal.mc_on)],
                        "supervision_a": dict(zip(names, np.round(plant.calibration.sup_pu.astype(float)
                                                                  * plant.calibration.i_nom_a, 3).tolist(),
                                                  strict=True))}}

@@ -250,6 +250,10 @@ def markdown(report: dict) -> str:
                 where = ", ".join(f"{r} {x:g}" for r, x in sup["decline_reset_rel"].items())
                 lines.append(f"Decline reset: a counting relay resets where its largest phase current has fallen "
                              f"below this ratio times its value three samples back: {where}.")
+            if sup.get("monotone_countdown"):
+                lines.append("Monotone countdown: a counting relay's set-counter action at or above the count still to "
+                             f"run becomes a countdown, so an armed count is never held or extended: "
+                             f"{', '.join(sup['monotone_countdown'])}.")
         lines.append("")
     plots = report.get("plots")
     if plots:

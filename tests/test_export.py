@@ -110,7 +110,8 @@ SUPERVISION = {"sup_pu": SUP, "il_pu": np.float32(1.7), "il_rel": 0.9,   # and t
                "il_v_hold": 0.9, "il_v_rise": 0.02,                         # voltage hold and its recovery,
                "bs_pu": np.float32(0.4), "bs_rise": 1.3, "bs_drop": 1.15,   # the step backstop's level, rises,
                "bs_k": np.float32(1 / 64), "bs_delay": 192,                 # reference step and delay (samples),
-               "dr_rel": 0.85}                                              # the decline reset's ratio
+               "dr_rel": 0.85, "mc_on": 1}                                  # the decline reset's ratio,
+                                                                            # the monotone countdown on
 RULES = RelayRules(**SUPERVISION)
 
 
@@ -372,12 +373,14 @@ def test_checksum_covers_every_field(setup):
                       ("bs_drop", (0.0, -0.1, 1.5, float("nan"), float("inf"))),
                       ("bs_k", (-0.1, 1.5, float("nan"), True)),
                       ("bs_delay", (0, -1, 2**31, 40.0, True, np.float32(40))),
-                      ("dr_rel", (-0.1, 1.0, float("nan"), True))):
+                      ("dr_rel", (-0.1, 1.0, float("nan"), True)),
+                      ("mc_on", (2, -1, 0.5, "1", np.float32(1), np.ones(1, int)))):
         for bad in bads:
             with pytest.raises(ExportError, match=key):
                 RelayRules(**{**SUPERVISION, key: bad})
     # held as the tables' C types; from_mapping reads them back from a summary or a table set
     assert RULES.sup_pu == SUP and type(RULES.il_rel) is np.float32 and type(RULES.bs_delay) is int
+    assert RelayRules(**{**SUPERVISION, "mc_on": True}).mc_on == 1 and type(RULES.mc_on) is int
     assert RelayRules.from_mapping({**SUPERVISION, "other": 1}) == RULES == RelayRules.from_mapping(_fields(setup))
     f = _fields(setup)
     assert (f["il_pu"], f["il_rel"], f["il_rise"], f["il_k"]) == (np.float32(1.7), np.float32(0.9), np.float32(1.3),
@@ -544,6 +547,8 @@ def test_export_policy_pipeline(setup):
                 "bs_drop", "bs_k", "dr_rel"):
         assert summary[key] == float(np.float32(SUPERVISION[key])), key
     assert summary["bs_delay"] == 192 and type(summary["bs_delay"]) is int
+    assert summary["mc_on"] == 1 and type(summary["mc_on"]) is int
+    assert "    .mc_on = 1u" in out["rfw_tables_R5.c"].decode()
     assert "    .bs_delay = 192u" in out["rfw_tables_R5.c"].decode()
     # the summary rebuilds the very table set (the evaluation's firmware policies)
     from nestrelay.export_stage import _tables_from_qdq

@@ -25,13 +25,13 @@ def random_tables(rng: np.random.Generator, *, spc: int = 16, tick: int = 1, tie
                   relu: bool = True, sup_pu: float = 0.0, il_pu: float = 0.0,
                   il_rel: float = 0.9, il_rise: float = 0.0, il_k: float = 0.0, il_v_hold: float = 0.0,
                   il_v_rise: float = 0.02, bs_pu: float = 0.0, bs_rise: float = 1.3, bs_drop: float = 1.15,
-                  bs_k: float = 0.0, bs_delay: int = 1, dr_rel: float = 0.0) -> rfw.Tables:
+                  bs_k: float = 0.0, bs_delay: int = 1, dr_rel: float = 0.0, mc_on: int = 0) -> rfw.Tables:
     """A random but realistic table set (hidden outputs spread over the int8 range, Q-values over
     about +-40); supervision level ``sup_pu`` (0: off), reset interlock level ``il_pu`` (0: off),
     ratio ``il_rel``, rise ``il_rise`` (0: none needed), reference step ``il_k``, voltage hold
     ``il_v_hold`` (0: off) and its recovery ``il_v_rise``; step backstop level ``bs_pu`` (0: off),
     pick-up and drop-out rises ``bs_rise``, ``bs_drop``, reference step ``bs_k`` and delay ``bs_delay``
-    (samples); decline reset ratio ``dr_rel`` (0: off)."""
+    (samples); decline reset ratio ``dr_rel`` (0: off); monotone countdown ``mc_on`` (0: off)."""
     k_ch = rng.uniform(0.3, 1.5, rfw.N_CH) * 2.0 / (spc * 16384 * 20000)  # ~1 pu at 20000 codes peak
     k_ch[rng.random(rfw.N_CH) < 0.2] = 0.0  # some absent channels
     f = {
@@ -51,6 +51,7 @@ def random_tables(rng: np.random.Generator, *, spc: int = 16, tick: int = 1, tie
         "bs_k": np.float32(bs_k),
         "bs_delay": int(bs_delay),
         "dr_rel": np.float32(dr_rel),
+        "mc_on": int(mc_on),
         "obs_mean": rng.normal(0.5, 0.3, rfw.N_OBS).astype(np.float32),
         "obs_inv_std": rng.uniform(0.5, 4.0, rfw.N_OBS).astype(np.float32),
         "obs_clip": np.float32(2.5),  # random_obs reaches |xn| > 2.5 on ~10% of the features
@@ -238,7 +239,7 @@ def test_objects_no_heap_no_printf_no_mutable_globals(static_lib):
 def test_field_list_matches_header():
     names = [name for name, _ in rfw.ffi.typeof("rfw_tables_t").fields]
     assert names == [f[0] for f in rfw.FIELDS]
-    assert rfw.version() == 0x080000
+    assert rfw.version() == 0x090000
 
 
 def test_coefficient_table_is_current():
@@ -274,7 +275,8 @@ def test_checksum_matches_zlib():
         (dict(version=7), "RFW_E_VERSION"),  # the interlock without its voltage hold (il_v_hold, il_v_rise)
         (dict(version=8), "RFW_E_VERSION"),  # before the step backstop (bs_pu, bs_rise, bs_drop, bs_k, bs_delay)
         (dict(version=9), "RFW_E_VERSION"),   # before the decline reset (dr_rel)
-        (dict(version=11), "RFW_E_VERSION"),
+        (dict(version=10), "RFW_E_VERSION"),  # before the monotone countdown (mc_on)
+        (dict(version=12), "RFW_E_VERSION"),
         (dict(n_obs=25), "RFW_E_SHAPE"),
         (dict(h1=127), "RFW_E_SHAPE"),
         (dict(samples_per_cycle=17), "RFW_E_SHAPE"),
@@ -325,6 +327,7 @@ def test_checksum_matches_zlib():
         (dict(bs_pu=np.float32(0.1), bs_delay=0), "RFW_E_PARAM"),              # ... and a delay >= 1
         (dict(dr_rel=np.float32(-0.1)), "RFW_E_PARAM"), (dict(dr_rel=np.float32(1)), "RFW_E_PARAM"),
         (dict(dr_rel=np.float32(np.nan)), "RFW_E_PARAM"),
+        (dict(mc_on=2), "RFW_E_PARAM"), (dict(mc_on=2**32 - 1), "RFW_E_PARAM"),
     ],
 )
 def test_init_refuses_bad_tables(change, status):
@@ -419,7 +422,7 @@ def probe_tables(mean, inv_std, clip, in_scale, feats) -> rfw.Tables:
         "il_pu": np.float32(0), "il_rel": np.float32(1), "il_rise": np.float32(0), "il_k": np.float32(0),
         "il_v_hold": np.float32(0), "il_v_rise": np.float32(0), "bs_pu": np.float32(0), "bs_rise": np.float32(0),
         "bs_drop": np.float32(0), "bs_k": np.float32(0), "bs_delay": 0, "dr_rel": np.float32(0),
-        "obs_mean": mean, "obs_inv_std": inv_std, "obs_clip": np.float32(clip),
+        "mc_on": 0, "obs_mean": mean, "obs_inv_std": inv_std, "obs_clip": np.float32(clip),
         "in_scale": np.float32(in_scale), "in_zp": 0,
         "w1": w1, "b1": z(rfw.H1, int), "m1": np.ones(rfw.H1, np.float32), "zp1": 0,
         "w2": w2, "b2": z(rfw.H2, int), "m2": np.ones(rfw.H2, np.float32), "zp2": 0,
@@ -641,8 +644,12 @@ def run_composed(T: rfw.Tables, fw: rfw.Firmware, codes: np.ndarray, open_at: in
         if not bs_picked:
             bs_ref = np.float32(bs_ref + np.float32(T["bs_k"] * np.float32(i_now - bs_ref)))
         fires = bs_picked and bs_timer >= bs_delay
+        a_pol = int(a_ref[0])
+        kept = bool(T["mc_on"] and cm.active and 1 <= a_pol <= 9               # the monotone countdown (4a)
+                    and a_pol * tick >= cm.counter * tick - cm.phase)
+        a_pol = 0 if kept else a_pol
         declined = bool(cm.active and i_now < np.float32(T["dr_rel"] * i_old))   # the decline reset (4a)
-        a_pol = 10 if declined else int(a_ref[0])
+        a_pol = 10 if declined else a_pol
         interlocked = bool(not supervised and picked and a_pol == 10)
         a_exec = 10 if supervised else 0 if interlocked else a_pol
         was_tripped = cm.tripped
@@ -656,7 +663,7 @@ def run_composed(T: rfw.Tables, fw: rfw.Firmware, codes: np.ndarray, open_at: in
         assert (action, counter, trip, fw.last.tripped) == (a_exec, cm.counter, trip_ref, cm.tripped)
         assert (fw.last.supervised, fw.last.interlocked, fw.last.held) == (supervised, interlocked, picked)
         assert fw.last.backstop == fires and fw.backstop_state == (bs_ref, bs_picked, bs_timer)
-        assert fw.last.declined == declined
+        assert fw.last.declined == declined and fw.last.kept == kept
         actions.append(action)
         trips += trip
         held += supervised
@@ -669,13 +676,15 @@ def test_step_equals_composed_reference():
     """rfw_step == numpy front end + observation + numpy policy + supervision + reset interlock + doc
     counter machine, random tables, the supervision off and at a level the waveforms cross, each with
     the reset interlock off, on above the level, on alone and on below it (the supervision first),
-    with and without its rise (``test_step_interlock_path`` drives the interlock itself)."""
+    with and without its rise, with and without the monotone countdown (``test_step_interlock_path``
+    drives the interlock itself)."""
     rng = np.random.default_rng(30)
     seen, held, steps = set(), 0, 0
-    for tick, spc, sup_pu, il_pu, il_rise in (
+    for i, (tick, spc, sup_pu, il_pu, il_rise) in enumerate((
             (1, 16, 0.0, 0.0, 0.0), (3, 12, 0.0, 2.0, 0.0), (1, 16, 2.5, 0.0, 0.0), (3, 12, 2.5, 0.0, 0.0),
-            (1, 16, 2.5, 3.0, 0.0), (3, 12, 2.5, 2.0, 0.0), (1, 16, 0.0, 2.0, 1.3), (3, 12, 2.5, 3.0, 1.5)):
-        T = random_tables(rng, spc=spc, tick=tick, sup_pu=sup_pu, il_pu=il_pu, il_rise=il_rise, il_k=1 / (4 * spc))
+            (1, 16, 2.5, 3.0, 0.0), (3, 12, 2.5, 2.0, 0.0), (1, 16, 0.0, 2.0, 1.3), (3, 12, 2.5, 3.0, 1.5))):
+        T = random_tables(rng, spc=spc, tick=tick, sup_pu=sup_pu, il_pu=il_pu, il_rise=il_rise, il_k=1 / (4 * spc),
+                          mc_on=i % 2)   # every other one with the monotone countdown
         # centre the output layer so that several actions compete
         acc = _ref_acc(T, random_obs(rng, T, 2000), "3")
         bonus = np.zeros(rfw.N_ACT)
@@ -1067,3 +1076,47 @@ def test_step_decline_reset_equals_trainer(dr_rel):
         declined.append(fw.last.declined)
     assert any(declined) == (dr_rel > 0)
     assert not any(declined[:130])        # the rise and the load: no fall of 15% over three samples
+
+
+def rearm_tables(rng: np.random.Generator, **kw) -> rfw.Tables:
+    """``arm_reset_tables(rng, **kw)`` whose network sets 5 while the counter is below 1.5 (0 included)
+    and counts down above: it re-arms on its last counter unit for ever unless its count is kept."""
+    T = arm_reset_tables(rng, **kw)
+    w3 = np.zeros((rfw.N_ACT, rfw.H2), int)
+    w3[0, 0], w3[5, 0] = 1, -1            # q[0] = 16 * counter, q[5] = 48 - 16 * counter
+    b3 = np.full(rfw.N_ACT, -100)
+    b3[5], b3[0] = 48, 0
+    return T.replace(w3=w3, b3=b3)
+
+
+@pytest.mark.parametrize("tick", [1, 4])
+@pytest.mark.parametrize("mc_on", [0, 1])
+def test_step_monotone_countdown_equals_trainer(tick, mc_on):
+    """The monotone countdown (section 4a): with ``mc_on`` a counting relay's "set k" above the units
+    still to run becomes countdown, first, before the decline reset and the supervision. ``rearm_tables``
+    re-arms on its last unit: off it never trips; on it trips 5 units after arming, each re-arm kept.
+    C == the written-out reference (``run_composed``) == trainer.relay.monotone_countdown + supervise +
+    CounterMachine at every step."""
+    relay = pytest.importorskip("trainer.relay")
+    rng = np.random.default_rng(47)
+    steps = 8 * tick + 8
+    T = rearm_tables(rng, tick=tick, mc_on=mc_on)
+    codes = waveform_codes(rng, 16, steps)
+    actions, _held, _sealed = run_composed(T, rfw.Firmware(T), codes, open_at=steps)
+    fw, front, hist, cm, lock, _bs = trainer_relay(relay, T, codes)
+    kept, trips = [], []
+    for n in range(steps):
+        mag = front.step(n, codes[None, 16 + n])
+        hist.push(mag)
+        obs = relay.build_observation(hist, np.array([True]), cm.remaining())
+        _q, a = rfw.policy(T, obs)
+        a = relay.monotone_countdown(a, cm.counter, cm.phase, cm.active, cm.tick, bool(T["mc_on"]))
+        a = relay.supervise(a, mag, T["sup_pu"], held=lock.step(mag, hist.values[:, 0]))
+        trip = cm.step(a)
+        action, counter, fw_trip = fw.step(codes[16 + n], True)
+        assert (action, counter, fw_trip) == (int(a[0]), int(cm.counter[0]), bool(trip[0]))
+        kept.append(fw.last.kept)
+        trips.append(fw_trip)
+    assert actions[0] == 5 and any(kept) == bool(mc_on) and any(trips) == bool(mc_on)
+    if mc_on:   # armed at step 0, kept from there on: the trip 5 units later, as a plain countdown
+        assert trips.index(True) == 5 * tick

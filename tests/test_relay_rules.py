@@ -385,8 +385,8 @@ def test_configs_match_paper_toml():
     beyond = {k: cfg["agent"][k] for k in ("tick", "input_levels", "through_fault_clip_frac",
                                                "supervision_mult", "reset_interlock_mult", "reset_interlock_rise",
                                                "backstop_rise", "decline_reset_rel")}
-    beyond["backstop_relays"] = tuple(cfg["agent"]["backstop_relays"])
-    beyond["decline_reset_relays"] = tuple(cfg["agent"]["decline_reset_relays"])
+    for key in ("backstop_relays", "decline_reset_relays", "monotone_countdown_relays"):
+        beyond[key] = tuple(cfg["agent"][key])
     assert AgentConfig.from_mapping(cfg["agent"]) == AgentConfig(**beyond)
     a = AgentConfig()
     assert a.n_obs == 26 and a.n_magnitudes == 24 and a.n_actions == 11 and a.op_steps(16) == 0
@@ -441,7 +441,10 @@ def test_configs_match_paper_toml():
     ({"backstop_level_mult": -0.1}, "backstop_level_mult"), ({"backstop_memory_cycles": 0}, "backstop_memory_cycles"),
     ({"backstop_delay_cycles": float("inf")}, "backstop_delay_cycles"),
     ({"backstop_grade_cycles": -1}, "backstop_grade_cycles"),
-    ({"decline_reset_relays": "R2"}, "decline_reset_relays"), ({"decline_reset_rel": 1.0}, "decline_reset_rel"),
+    ({"decline_reset_relays": "R2"}, "decline_reset_relays"),
+    ({"monotone_countdown_relays": "R2"}, "monotone_countdown_relays"),
+    ({"monotone_countdown_relays": [1]}, "monotone_countdown_relays"),
+    ({"decline_reset_rel": 1.0}, "decline_reset_rel"),
     ({"decline_reset_rel": -0.1}, "decline_reset_rel"), ({"decline_reset_rel": True}, "decline_reset_rel"),
     ({"current_from_zero": 1}, "current_from_zero"), ({"current_from_zero": "true"}, "current_from_zero"),
     ({"current_zero_input": 1}, "current_zero_input"), ({"current_zero_input": True}, "needs current_from_zero"),

@@ -389,3 +389,47 @@ def test_decline_reset_resets_a_counting_relay_on_a_fall(quick_plant):
     assert np.all(r2_trips(replace(plant, calibration=replace(cal, sup_pu=np.zeros_like(cal.sup_pu),
                                                               il_pu=np.zeros_like(cal.il_pu),
                                                               bs_pu=np.zeros_like(cal.bs_pu)))) < 0)
+
+
+def test_monotone_countdown_keeps_an_armed_count(quick_plant):
+    """Section 4a's monotone countdown: a counting relay's "set k" at or above the units still to run
+    (``k * tick >= counter * tick - phase``: a set to the count itself would hold it) becomes
+    countdown; a set below them, a reset, an idle relay and a relay without it are left alone. The
+    simulator applies it from the calibration at the ``monotone_countdown_relays`` (the presets:
+    every relay), and ``without_supervision`` turns it off."""
+    from dataclasses import replace
+
+    from trainer.plant import supervision_calibration, without_supervision
+    from trainer.relay import monotone_countdown
+
+    a = np.array([5, 3, 3, 2, 10, 5, 5])
+    counter, phase = np.array([3, 3, 3, 3, 3, 0, 3]), np.array([1, 0, 1, 2, 1, 0, 1])
+    active = np.array([True, True, True, True, True, False, True])
+    on = np.array([True] * 6 + [False])
+    assert monotone_countdown(a, counter, phase, active, 4, on).tolist() == [0, 0, 0, 2, 10, 5, 5]
+    assert monotone_countdown(a, counter, 0 * phase, active, 1, on).tolist() == [0, 0, 0, 2, 10, 5, 5]  # tick 1
+    names = quick_plant.section.names
+    assert quick_plant.calibration.mc_on.all()                           # the presets: every relay
+    assert not without_supervision(quick_plant).calibration.mc_on.any()
+    some = replace(quick_plant.agent, monotone_countdown_relays=("R4",))
+    assert supervision_calibration(replace(quick_plant, agent=some)).mc_on.tolist() == [r == "R4" for r in names]
+    with pytest.raises(ValueError, match="monotone_countdown_relays names 'R9'"):
+        supervision_calibration(replace(quick_plant, agent=replace(some, monotone_countdown_relays=("R9",))))
+    # in the simulator: R4 under a bolted fault in its zone sets its counter to 2 at every step from
+    # sample 24: kept, it trips 2 counter units later; without the rule it re-arms for ever
+    r4, tick = names.index("R4"), quick_plant.agent.tick
+    scen = quick_plant.sampler.sample(np.random.default_rng(9), 4, cls=EvalClass.LOCAL_FAULT, relay="R4")
+    scen.faults.rf_ohm[:] = 0.0
+    scen.fault_step[:] = 20
+
+    def r4_trips(p):
+        sim = FeederSim(p, 80, np.random.default_rng(0))
+        sim.reset(scen)
+        for n in range(80):
+            acts = np.zeros((4, len(names)), np.int64)
+            acts[:, r4] = 2 if n >= 24 else 0
+            sim.step(acts)
+        return sim.trip_step[:, r4]
+
+    assert np.all(r4_trips(quick_plant) == 24 + 2 * tick)
+    assert np.all(r4_trips(without_supervision(quick_plant)) < 0)

@@ -38,6 +38,7 @@ class Calibration:
     bs_pu: np.ndarray          # (R,) float32 step backstop level backstop_level_mult * i_peak_pu (0: off)
     bs_delay_steps: np.ndarray  # (R,) int64 step backstop delay (samples, graded by height)
     dr_rel: np.ndarray         # (R,) float32 decline reset ratio decline_reset_rel at its relays (0: off)
+    mc_on: np.ndarray          # (R,) bool monotone countdown at the monotone_countdown_relays
 
     def as_dict(self) -> dict:
         return {k: np.asarray(getattr(self, k)).tolist() for k in self.__dataclass_fields__}
@@ -68,7 +69,8 @@ class Plant:
                 "full_scale": c.full_scale[r].tolist(), "k_ch": c.k_ch[r].tolist(),
                 "present": c.present[r].tolist(), "i_peak_pu": float(c.i_peak_pu[r]),
                 "sup_pu": float(c.sup_pu[r]), "il_pu": float(c.il_pu[r]), "bs_pu": float(c.bs_pu[r]),
-                "bs_delay_steps": int(c.bs_delay_steps[r]), "dr_rel": float(c.dr_rel[r])}
+                "bs_delay_steps": int(c.bs_delay_steps[r]), "dr_rel": float(c.dr_rel[r]),
+                "mc_on": bool(c.mc_on[r])}
 
     @property
     def observation_spec(self) -> dict:
@@ -133,7 +135,8 @@ def calibrate(feeder: Feeder, solver: PlantSolver, section: RelaySection, scenar
     k = np.where(present, k_channel(np.where(present, fs, 1.0), np.where(present, nominal, 1.0),
                                     waveform.samples_per_cycle), 0.0)
     return Calibration(v_nom, i_nom, i_max, present, fs, nominal, k, np.zeros(R), np.zeros(R, np.float32),
-                       np.zeros(R, np.float32), np.zeros(R, np.float32), np.ones(R, np.int64), np.zeros(R, np.float32))
+                       np.zeros(R, np.float32), np.zeros(R, np.float32), np.ones(R, np.int64), np.zeros(R, np.float32),
+                       np.zeros(R, bool))
 
 
 def supervision_calibration(plant: Plant) -> Calibration:
@@ -143,15 +146,16 @@ def supervision_calibration(plant: Plant) -> Calibration:
     ``float32(reset_interlock_mult * i_peak_pu)``, and the step backstop's
     ``float32(backstop_level_mult * i_peak_pu)`` at the ``backstop_relays`` (0 elsewhere, and everywhere
     while ``backstop_rise`` is 0) with its delay by the relay's height, and the decline reset's ratio
-    ``decline_reset_rel`` at the ``decline_reset_relays`` (doc section 4a). The null action those
-    episodes run is the same with or without any of them. ValueError names a backstop or decline reset
-    relay that is not in the section."""
+    ``decline_reset_rel`` at the ``decline_reset_relays`` and the monotone countdown at the
+    ``monotone_countdown_relays`` (doc section 4a). The null action those episodes run is the same with
+    or without any of them. ValueError names a backstop, decline reset or monotone countdown relay that
+    is not in the section."""
     from dataclasses import replace
 
     from trainer.graded import normal_currents_pu, normal_peak_pu
 
     agent, names = plant.agent, plant.section.names
-    for key in ("backstop_relays", "decline_reset_relays"):
+    for key in ("backstop_relays", "decline_reset_relays", "monotone_countdown_relays"):
         unknown = sorted(set(getattr(agent, key)) - set(names))
         if unknown:
             raise ValueError(f"[agent] {key} names {unknown[0]!r}, not a relay of the section ({', '.join(names)})")
@@ -164,17 +168,19 @@ def supervision_calibration(plant: Plant) -> Calibration:
                    bs_pu=np.where(on, agent.backstop_level_mult * peak, 0.0).astype(np.float32),
                    bs_delay_steps=delay.astype(np.int64),
                    dr_rel=np.array([agent.decline_reset_rel if r in agent.decline_reset_relays else 0.0
-                                    for r in names], np.float32))
+                                    for r in names], np.float32),
+                   mc_on=np.array([r in agent.monotone_countdown_relays for r in names], bool))
 
 
 def without_supervision(plant: Plant) -> Plant:
-    """``plant`` with its supervision, reset interlock and step backstop levels and its decline reset
-    ratio at 0 (off; doc section 4a), everything else shared."""
+    """``plant`` with its supervision, reset interlock and step backstop levels, its decline reset
+    ratio and its monotone countdown at 0 (off; doc section 4a), everything else shared."""
     from dataclasses import replace
 
     cal = plant.calibration
     return replace(plant, calibration=replace(cal, sup_pu=np.zeros_like(cal.sup_pu), il_pu=np.zeros_like(cal.il_pu),
-                                              bs_pu=np.zeros_like(cal.bs_pu), dr_rel=np.zeros_like(cal.dr_rel)))
+                                              bs_pu=np.zeros_like(cal.bs_pu), dr_rel=np.zeros_like(cal.dr_rel),
+                                              mc_on=np.zeros_like(cal.mc_on)))
 
 
 def build_plant(config) -> Plant:

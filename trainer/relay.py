@@ -350,6 +350,20 @@ def decline_reset(actions, mag_pu, mag_old_pu, armed, dr_rel, reset_action: int 
     return np.where(fall, reset_action, np.asarray(actions))
 
 
+def monotone_countdown(actions, counter, phase, active, tick: int, on, counter_max: int = 9) -> np.ndarray:
+    """Section 4a's monotone countdown (beyond the paper): ``actions`` (...) int with 0 (countdown)
+    wherever the relay is ``on`` (broadcast, bool), its counter is ``active`` and the action sets the
+    counter to k at or above the units still to run, ``k * tick >= counter * tick - phase`` (integers;
+    the observation's ``counter - phase / tick``; a set to the count itself would restart its unit and
+    so hold it): an armed count may be shortened or reset, never held or extended. Applied first, on
+    the policy's action. A new array; ``actions`` is not changed."""
+    a = np.asarray(actions)
+    left = np.asarray(counter, np.int64) * int(tick) - np.asarray(phase, np.int64)
+    extend = (np.asarray(on, dtype=bool) & np.asarray(active, dtype=bool) & (a >= 1) & (a <= counter_max)
+              & (a.astype(np.int64) * int(tick) >= left))
+    return np.where(extend, 0, a)
+
+
 def _per_relay(x, dtype, shape: tuple) -> np.ndarray:
     """``x`` (a scalar or one value per row) as a read-only ``shape`` array of ``dtype``."""
     return np.broadcast_to(np.asarray(x, dtype=dtype), shape)
@@ -614,7 +628,10 @@ class AgentConfig:
     ``backstop_level_mult`` times the normal-operation peak (``Calibration.bs_pu``); and the decline
     reset (beyond the paper; ``decline_reset``) at the ``decline_reset_relays``, on with
     ``decline_reset_rel`` > 0: a counting relay's action is reset where its largest phase current has
-    fallen below that ratio times its value over the history (``Calibration.dr_rel``)."""
+    fallen below that ratio times its value over the history (``Calibration.dr_rel``); and the
+    monotone countdown (beyond the paper; ``monotone_countdown``) at the ``monotone_countdown_relays``:
+    a counting relay's "set k" at or above the units still to run becomes countdown, so an armed count
+    is never held or extended (``Calibration.mc_on``)."""
 
     history: int = 4
     counter_max: int = 9
@@ -644,6 +661,7 @@ class AgentConfig:
     backstop_grade_cycles: float = 4.0
     decline_reset_relays: tuple = ()
     decline_reset_rel: float = 0.0
+    monotone_countdown_relays: tuple = ()
 
     def __post_init__(self):
         for key in ("history", "counter_max", "tick"):
@@ -698,10 +716,11 @@ class AgentConfig:
         if self.backstop_rise and self.backstop_drop > self.backstop_rise:
             raise ValueError(f"[agent] backstop_drop ({self.backstop_drop!r}) must not exceed backstop_rise "
                              f"({self.backstop_rise!r})")
-        v = self.decline_reset_relays
-        if isinstance(v, str) or not isinstance(v, list | tuple) or not all(isinstance(r, str) for r in v):
-            raise ValueError(f"[agent] decline_reset_relays must be a list of relay names, got {v!r}")
-        object.__setattr__(self, "decline_reset_relays", tuple(v))
+        for key in ("decline_reset_relays", "monotone_countdown_relays"):
+            v = getattr(self, key)
+            if isinstance(v, str) or not isinstance(v, list | tuple) or not all(isinstance(r, str) for r in v):
+                raise ValueError(f"[agent] {key} must be a list of relay names, got {v!r}")
+            object.__setattr__(self, key, tuple(v))
         v = self.decline_reset_rel
         if isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v < 1:
             raise ValueError(f"[agent] decline_reset_rel must be a number in [0, 1) (0: off), got {v!r}")

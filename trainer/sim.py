@@ -32,6 +32,7 @@ from trainer.relay import (
     StepBackstop,
     build_observation,
     decline_reset,
+    monotone_countdown,
     reward,
     supervise,
 )
@@ -203,7 +204,12 @@ class FeederSim:
         if actions is None:
             actions = np.zeros((B, R), dtype=np.int64)
         else:
-            dr_rel = self.plant.calibration.dr_rel
+            cal = self.plant.calibration
+            if cal.mc_on.any():   # section 4a's monotone countdown, first, on the policy's action
+                c = self.counter
+                actions = monotone_countdown(actions, c.counter.reshape(B, R), c.phase.reshape(B, R),
+                                             c.active.reshape(B, R), c.tick, cal.mc_on[None, :], c.counter_max)
+            dr_rel = cal.dr_rel
             if dr_rel.any():   # section 4a's decline reset, before the supervision
                 actions = decline_reset(actions, self.mag, self.hist.values[:, 0].reshape(B, R, -1),
                                         self.counter.active.reshape(B, R), dr_rel[None, :], self.counter.reset_action)

@@ -22,10 +22,10 @@
 extern "C" {
 #endif
 
-#define RFW_VERSION_MAJOR 8 /* 2: float Q-values (tables version 3); 3: overcurrent supervision (tables 4);
+#define RFW_VERSION_MAJOR 9 /* 2: float Q-values (tables version 3); 3: overcurrent supervision (tables 4);
                                4: reset interlock (tables 6); 5: its pick-up on a rise (tables 7);
                                6: its voltage hold (tables 8); 7: the step backstop (tables 9);
-                               8: the decline reset (tables 10) */
+                               8: the decline reset (tables 10); 9: the monotone countdown (tables 11) */
 #define RFW_VERSION_MINOR 0
 #define RFW_VERSION_PATCH 0
 /* (major << 16) | (minor << 8) | patch */
@@ -85,8 +85,10 @@ typedef struct {
 
 typedef struct {
     int32_t action;           /* the action the counter machine got: argmax of q (first max wins),
-                                 0..10, or reset (10) where declined or supervised, or countdown (0)
-                                 where interlocked */
+                                 0..10, or countdown (0) where kept or interlocked, or reset (10)
+                                 where declined or supervised */
+    int32_t kept;             /* 1 if the monotone countdown made the policy's "set k" a countdown (the
+                                 counter active and k at or above the units still to run, with mc_on) */
     int32_t declined;         /* 1 if the decline reset made the action a reset (the counter active
                                  and the largest phase current below dr_rel times its value
                                  RFW_HISTORY - 1 samples back) */
@@ -119,7 +121,7 @@ uint32_t rfw_checksum(const rfw_tables_t *t);
  * zero points in int8, finite positive in_scale and obs_clip, finite k_ch >= 0 and sup_pu >= 0,
  * finite il_pu >= 0, il_rel in (0, 1], finite il_rise >= 0, il_k in [0, 1], finite il_v_hold >= 0
  * and il_v_rise >= 0, finite bs_pu >= 0, finite bs_rise and bs_drop, bs_k in [0, 1] and, where
- * bs_pu > 0, bs_rise > 0, 0 < bs_drop <= bs_rise and bs_delay >= 1, dr_rel in [0, 1),
+ * bs_pu > 0, bs_rise > 0, 0 < bs_drop <= bs_rise and bs_delay >= 1, dr_rel in [0, 1), mc_on 0 or 1,
  * finite normalisation, multipliers and output scales m3) and reset *st. On failure *st is left
  * with magic 0. */
 rfw_status_t rfw_init(rfw_state_t *st, const rfw_tables_t *t);
@@ -133,7 +135,9 @@ rfw_status_t rfw_init(rfw_state_t *st, const rfw_tables_t *t);
 rfw_status_t rfw_prefill(rfw_state_t *st, const rfw_tables_t *t, const int16_t codes[][RFW_N_CH],
                          uint32_t n_samples, int64_t n0);
 
-/* One sample: front end, observation, policy, the decline reset (docs/relay_agent.md section 4a: the
+/* One sample: front end, observation, policy, the monotone countdown (docs/relay_agent.md section 4a:
+ * with t->mc_on, a "set k" (1..9) while the counter is active and k * tick >= counter * tick - phase is a
+ * countdown, out->kept), the decline reset (section 4a: the
  * action is reset where the counter is active and the largest phase-current magnitude is below
  * t->dr_rel times its value RFW_HISTORY - 1 samples back, out->declined), overcurrent supervision
  * (section 4a: the action is reset while every phase-current magnitude is below t->sup_pu; the reset

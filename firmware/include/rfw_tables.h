@@ -11,14 +11,15 @@
 
 #include <stdint.h>
 
-#define RFW_TABLES_VERSION 10u /* 2: obs_clip added; 3: float output layer (zp3, out_scale removed);
+#define RFW_TABLES_VERSION 11u /* 2: obs_clip added; 3: float output layer (zp3, out_scale removed);
                                   4: sup_pu (the overcurrent supervision, doc section 4a);
                                   5: reset_interlock (one commit's layout, superseded);
                                   6: il_pu and il_rel (the reset interlock, section 4a);
                                   7: il_rise and il_k (the interlock's pick-up on a rise);
                                   8: il_v_hold and il_v_rise (no clearing seen under a held voltage);
                                   9: bs_pu, bs_rise, bs_drop, bs_k, bs_delay (the step backstop);
-                                  10: dr_rel (the decline reset) */
+                                  10: dr_rel (the decline reset);
+                                  11: mc_on (the monotone countdown) */
 #define RFW_N_CH 6          /* i_a i_b i_c v_a v_b v_c */
 #define RFW_HISTORY 4       /* m past steps in the observation */
 #define RFW_N_OBS 26        /* RFW_HISTORY * RFW_N_CH + breaker + counter */
@@ -62,6 +63,10 @@ typedef struct {
     float dr_rel;                   /* the decline reset (section 4a): a counting relay's action is reset
                                        where that magnitude is below dr_rel times its value RFW_HISTORY - 1
                                        samples back; 0 = off; in [0, 1) */
+    uint32_t mc_on;                 /* the monotone countdown (section 4a): 1 = a counting relay's "set k"
+                                       at or above the units still to run (k * tick >= counter * tick -
+                                       phase) is a countdown (0): an armed count is never held or
+                                       extended; 0 = off */
     float obs_mean[RFW_N_OBS];      /* input normalization: xn = (obs - mean) * inv_std, */
     float obs_inv_std[RFW_N_OBS];
     float obs_clip;                 /* then xn = min(max(xn, -clip), clip); finite, > 0 (doc 3a) */

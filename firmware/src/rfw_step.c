@@ -167,6 +167,12 @@ rfw_status_t rfw_step(rfw_state_t *st, const rfw_tables_t *t, const int16_t code
     out->obs[RFW_HISTORY * RFW_N_CH + 1] = (float)st->cm.counter - (float)st->cm.phase / (float)t->tick;
 
     rfw_policy_core(t, out->obs, out->q, &action);
+    /* section 4a, the monotone countdown, first: a counting relay never holds or extends its count */
+    out->kept = t->mc_on && st->cm.active && action >= 1 && action <= 9 &&
+                (int64_t)action * (int64_t)t->tick >= (int64_t)st->cm.counter * (int64_t)t->tick - st->cm.phase;
+    if (out->kept) {
+        action = RFW_ACT_COUNTDOWN;
+    }
     /* section 4a, the decline reset, before the supervision: a counting relay whose current falls */
     out->declined = st->cm.active && rfw_i_max(pu) < t->dr_rel * rfw_i_max(st->hist[0]);
     if (out->declined) {

@@ -93,6 +93,7 @@ uint32_t rfw_checksum(const rfw_tables_t *t)
     c = rfw_crc_f32s(c, &t->bs_k, 1u);
     c = rfw_crc_u32(c, t->bs_delay);
     c = rfw_crc_f32s(c, &t->dr_rel, 1u);
+    c = rfw_crc_u32(c, t->mc_on);
     c = rfw_crc_f32s(c, t->obs_mean, RFW_N_OBS);
     c = rfw_crc_f32s(c, t->obs_inv_std, RFW_N_OBS);
     c = rfw_crc_f32s(c, &t->obs_clip, 1u);
@@ -168,7 +169,8 @@ rfw_status_t rfw_check_tables_light(const rfw_tables_t *t)
         !isfinite(t->il_v_rise) || t->il_v_rise < 0.0f) {
         return RFW_E_PARAM;
     }
-    if (!rfw_backstop_ok(t) || !isfinite(t->dr_rel) || t->dr_rel < 0.0f || t->dr_rel >= 1.0f) {
+    if (!rfw_backstop_ok(t) || !isfinite(t->dr_rel) || t->dr_rel < 0.0f || t->dr_rel >= 1.0f ||
+        t->mc_on > 1u) {
         return RFW_E_PARAM;
     }
     return RFW_OK;
