@@ -3,8 +3,9 @@
 Each step ``n``: the plant's phasors of the current network state give one sample per channel (waveform
 synthesis with DC offset, noise and ADC codes), every relay's front end turns them into per-unit
 magnitudes and an observation, the relays choose actions (or, for the conventional baselines, trip
-decisions), the overcurrent supervision holds the relays whose currents are below their level
-(docs/relay_agent.md section 4a; actions only), the counter machines issue trips (and the step
+decisions), section 4a's rules act on the actions (docs/relay_agent.md: the monotone countdown, the
+decline reset, the overcurrent supervision holding the relays whose currents are below their level,
+the reset interlock; actions only), the counter machines issue trips (and the step
 backstop of section 4a, for the relays deciding by actions: its definite-time trip), breakers open
 after their operating time unless stuck, and the network state changes (fault inception, breaker
 opening) are solved event-driven for just the episodes that changed. Rewards follow
@@ -196,9 +197,10 @@ class FeederSim:
 
     def step(self, actions: np.ndarray | None = None, trips: np.ndarray | None = None) -> StepResult:
         """Advance one sample. ``actions`` (B, R) int, chosen on the current observation, feed the counter
-        machines through the overcurrent supervision (``trainer.relay.supervise``; the caller's array is
-        not changed); ``trips`` (B, R) bool, where given, are direct trip decisions (conventional relays)
-        and bypass both."""
+        machines through section 4a's rules where the calibration has them on: the monotone countdown,
+        the decline reset, the overcurrent supervision and the reset interlock (``trainer.relay``; the
+        caller's array is not changed), the step backstop tripping beside them; ``trips`` (B, R) bool,
+        where given, are direct trip decisions (conventional relays) and bypass them all."""
         B, R, n = self.B, self.R, self.n
         live = ~self.counter.tripped.reshape(B, R)
         if actions is None:
