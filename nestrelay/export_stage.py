@@ -89,7 +89,7 @@ _RULES_SAID = {"sup_pu": ("supervision level", " pu", "supervision_mult"),
                "bs_k": ("step backstop reference step", "", "backstop_memory_cycles"),
                "bs_delay": ("step backstop delay", " samples", "backstop_delay_cycles / backstop_grade_cycles"),
                "dr_rel": ("decline reset ratio", "", "decline_reset_rel / decline_reset_relays"),
-               "mc_on": ("monotone countdown", " (1: on)", "monotone_countdown_relays")}
+               "mc_on": ("monotone countdown flag (1: on)", "", "monotone_countdown_relays")}
 
 
 def _tables_from_qdq(qdq: bytes, summary: dict):

@@ -132,7 +132,7 @@ def test_export_parity_on_recorded_observations(quick_plant, preset_r5):
     with pytest.raises(UserError, match=r"decline reset ratio 0.85, the config's is 0 \(\[agent\] decline_reset_rel"):
         check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(dr_rel=np.float32(0.85)))})
     assert summary["mc_on"] == 1   # the preset: the monotone countdown at every relay
-    with pytest.raises(UserError, match=r"monotone countdown 0 \(1: on\), the config's is 1 .*monotone_countdown_rel"):
+    with pytest.raises(UserError, match=r"countdown flag \(1: on\) 0, the config's is 1 .*monotone_countdown_rel"):
         check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(mc_on=0))})
 
 
