@@ -338,6 +338,26 @@ def test_step_backstop_trips_relays_deciding_by_actions(quick_plant):
     assert not supervision_calibration(replace(quick_plant, agent=off)).bs_pu.any()
 
 
+def _bolted_in_r4_zone(plant, seed: int):
+    """4 local-fault episodes of R4's zone (seed ``seed``), made bolted (0 ohm) and incepted at sample 20."""
+    scen = plant.sampler.sample(np.random.default_rng(seed), 4, cls=EvalClass.LOCAL_FAULT, relay="R4")
+    scen.faults.rf_ohm[:] = 0.0
+    scen.fault_step[:] = 20
+    return scen
+
+
+def _scripted_trips(plant, scen, steps: int, acts, trips=lambda n: None) -> np.ndarray:
+    """``FeederSim.trip_step`` (B, R) of ``scen`` over ``steps`` samples, the relays acting ``acts(n)``
+    ((R,) int, every episode alike) with direct trips ``trips(n)`` ((R,) bool; None: none) at sample n."""
+    sim = FeederSim(plant, steps, np.random.default_rng(0))
+    sim.reset(scen)
+    shape = (sim.B, sim.R)
+    for n in range(steps):
+        a, t = np.broadcast_to(acts(n), shape).copy(), trips(n)
+        sim.step(a) if t is None else sim.step(a, np.broadcast_to(t, shape))
+    return sim.trip_step
+
+
 def test_decline_reset_resets_a_counting_relay_on_a_fall(quick_plant):
     """Section 4a's decline reset: a counting relay's action becomes reset where its largest phase
     current has fallen below ``dr_rel`` times its value three samples back (float32 product), not at a
@@ -370,20 +390,11 @@ def test_decline_reset_resets_a_counting_relay_on_a_fall(quick_plant):
     # in the simulator: R2 set counting (counter 9) by a bolted fault in R4's zone that R4 clears at
     # sample 40: with the decline reset R2 resets on its current's fall, without it it trips
     r2, r4 = names.index("R2"), names.index("R4")
-    scen = quick_plant.sampler.sample(np.random.default_rng(8), 4, cls=EvalClass.LOCAL_FAULT, relay="R4")
-    scen.faults.rf_ohm[:] = 0.0
-    scen.fault_step[:] = 20
+    scen = _bolted_in_r4_zone(quick_plant, 8)
 
     def r2_trips(p):
-        sim = FeederSim(p, 120, np.random.default_rng(0))
-        sim.reset(scen)
-        for n in range(120):
-            acts = np.zeros((4, len(names)), np.int64)
-            acts[:, r2] = 9 if n == 24 else 0
-            trips = np.zeros((4, len(names)), bool)
-            trips[:, r4] = n == 40
-            sim.step(acts) if n != 40 else sim.step(acts, trips)
-        return sim.trip_step[:, r2]
+        return _scripted_trips(p, scen, 120, lambda n: np.eye(len(names), dtype=np.int64)[r2] * (9 if n == 24 else 0),
+                               lambda n: np.eye(len(names), dtype=bool)[r4] if n == 40 else None)[:, r2]
 
     assert np.all(r2_trips(without_supervision(plant)) >= 0)
     assert np.all(r2_trips(replace(plant, calibration=replace(cal, sup_pu=np.zeros_like(cal.sup_pu),
@@ -418,18 +429,10 @@ def test_monotone_countdown_keeps_an_armed_count(quick_plant):
     # in the simulator: R4 under a bolted fault in its zone sets its counter to 2 at every step from
     # sample 24: kept, it trips 2 counter units later; without the rule it re-arms for ever
     r4, tick = names.index("R4"), quick_plant.agent.tick
-    scen = quick_plant.sampler.sample(np.random.default_rng(9), 4, cls=EvalClass.LOCAL_FAULT, relay="R4")
-    scen.faults.rf_ohm[:] = 0.0
-    scen.fault_step[:] = 20
+    scen = _bolted_in_r4_zone(quick_plant, 9)
 
     def r4_trips(p):
-        sim = FeederSim(p, 80, np.random.default_rng(0))
-        sim.reset(scen)
-        for n in range(80):
-            acts = np.zeros((4, len(names)), np.int64)
-            acts[:, r4] = 2 if n >= 24 else 0
-            sim.step(acts)
-        return sim.trip_step[:, r4]
+        return _scripted_trips(p, scen, 80, lambda n: np.eye(len(names), dtype=np.int64)[r4] * 2 * (n >= 24))[:, r4]
 
     assert np.all(r4_trips(quick_plant) == 24 + 2 * tick)
     assert np.all(r4_trips(without_supervision(quick_plant)) < 0)
