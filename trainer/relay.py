@@ -701,10 +701,11 @@ class AgentConfig:
         v = self.reset_interlock_memory_cycles
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
             raise ValueError(f"[agent] reset_interlock_memory_cycles must be a finite number > 0, got {v!r}")
-        v = self.backstop_relays
-        if isinstance(v, str) or not isinstance(v, list | tuple) or not all(isinstance(r, str) for r in v):
-            raise ValueError(f"[agent] backstop_relays must be a list of relay names, got {v!r}")
-        object.__setattr__(self, "backstop_relays", tuple(v))
+        for key in ("backstop_relays", "decline_reset_relays", "monotone_countdown_relays"):
+            v = getattr(self, key)
+            if isinstance(v, str) or not isinstance(v, list | tuple) or not all(isinstance(r, str) for r in v):
+                raise ValueError(f"[agent] {key} must be a list of relay names, got {v!r}")
+            object.__setattr__(self, key, tuple(v))
         for key in ("backstop_rise", "backstop_level_mult", "backstop_delay_cycles", "backstop_grade_cycles"):
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
@@ -716,11 +717,6 @@ class AgentConfig:
         if self.backstop_rise and self.backstop_drop > self.backstop_rise:
             raise ValueError(f"[agent] backstop_drop ({self.backstop_drop!r}) must not exceed backstop_rise "
                              f"({self.backstop_rise!r})")
-        for key in ("decline_reset_relays", "monotone_countdown_relays"):
-            v = getattr(self, key)
-            if isinstance(v, str) or not isinstance(v, list | tuple) or not all(isinstance(r, str) for r in v):
-                raise ValueError(f"[agent] {key} must be a list of relay names, got {v!r}")
-            object.__setattr__(self, key, tuple(v))
         v = self.decline_reset_rel
         if isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v < 1:
             raise ValueError(f"[agent] decline_reset_rel must be a number in [0, 1) (0: off), got {v!r}")
