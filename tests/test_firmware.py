@@ -812,6 +812,28 @@ def trainer_relay(relay, T: rfw.Tables, codes: np.ndarray):
     return fw, front, hist, cm, lock, bs
 
 
+def trainer_steps(relay, T: rfw.Tables, codes: np.ndarray, steps: int):
+    """The firmware and ``relay`` (trainer.relay)'s relay of ``trainer_relay`` stepped side by side over
+    ``steps`` samples of ``codes``, the breaker closed: the policy's action through the monotone
+    countdown, the decline reset and the supervision with the reset interlock (section 4a, in the
+    simulator's order), then the counter machine. Asserts they agree on the action, the counter and
+    the trip at every step; yields the firmware's ``StepOutput`` of each."""
+    fw, front, hist, cm, lock, _bs = trainer_relay(relay, T, codes)
+    spc = int(T["samples_per_cycle"])
+    for n in range(steps):
+        mag = front.step(n, codes[None, spc + n])
+        hist.push(mag)
+        obs = relay.build_observation(hist, np.array([True]), cm.remaining())
+        _q, a = rfw.policy(T, obs)
+        a = relay.monotone_countdown(a, cm.counter, cm.phase, cm.active, cm.tick, bool(T["mc_on"]))
+        a = relay.decline_reset(a, mag, hist.values[:, 0], cm.active, T["dr_rel"])
+        a = relay.supervise(a, mag, T["sup_pu"], held=lock.step(mag, hist.values[:, 0]))
+        trip = cm.step(a)
+        action, counter, fw_trip = fw.step(codes[spc + n], True)
+        assert (action, counter, fw_trip) == (int(a[0]), int(cm.counter[0]), bool(trip[0]))
+        yield fw.last
+
+
 def test_step_interlock_voltage_hold():
     """The reset interlock's voltage hold (``il_v_hold``): a fall of the current under a voltage held
     below it and not recovering is no clearing, so the pick-up outlasts it; a fall with the voltage
@@ -1048,8 +1070,8 @@ def arm_count_tables(rng: np.random.Generator, **kw) -> rfw.Tables:
 def test_step_decline_reset_equals_trainer(dr_rel):
     """The decline reset (section 4a): a counting relay's action becomes reset where its current falls
     below ``dr_rel`` times its value three samples back (a fall to a quarter at sample 130), before the
-    supervision and the interlock. C == the written-out reference (``run_composed``) ==
-    trainer.relay.decline_reset + supervise + CounterMachine at every step; off (0) it never acts."""
+    supervision and the interlock. C == the written-out reference (``run_composed``) == trainer.relay
+    (``trainer_steps``) at every step; off (0) it never acts."""
     relay = pytest.importorskip("trainer.relay")
     rng = np.random.default_rng(45)
     spc, tick, steps = 16, 16, 300
@@ -1061,19 +1083,7 @@ def test_step_decline_reset_equals_trainer(dr_rel):
     wave = np.sin(2 * np.pi * (t / spc)[:, None] + np.arange(6)) * amp + rng.normal(0, 50, amp.shape)
     codes = np.clip(np.rint(wave), -32768, 32767).astype(np.int16)
     run_composed(T, rfw.Firmware(T), codes, open_at=steps)
-    fw, front, hist, cm, lock, _bs = trainer_relay(relay, T, codes)
-    declined = []
-    for n in range(steps):
-        mag = front.step(n, codes[None, spc + n])
-        hist.push(mag)
-        obs = relay.build_observation(hist, np.array([True]), cm.remaining())
-        _q, a = rfw.policy(T, obs)
-        a = relay.decline_reset(a, mag, hist.values[:, 0], cm.active, T["dr_rel"])
-        a = relay.supervise(a, mag, T["sup_pu"], held=lock.step(mag, hist.values[:, 0]))
-        trip = cm.step(a)
-        action, counter, fw_trip = fw.step(codes[spc + n], True)
-        assert (action, counter, fw_trip) == (int(a[0]), int(cm.counter[0]), bool(trip[0]))
-        declined.append(fw.last.declined)
+    declined = [out.declined for out in trainer_steps(relay, T, codes, steps)]
     assert any(declined) == (dr_rel > 0)
     assert not any(declined[:130])        # the rise and the load: no fall of 15% over three samples
 
@@ -1095,28 +1105,15 @@ def test_step_monotone_countdown_equals_trainer(tick, mc_on):
     """The monotone countdown (section 4a): with ``mc_on`` a counting relay's "set k" above the units
     still to run becomes countdown, first, before the decline reset and the supervision. ``rearm_tables``
     re-arms on its last unit: off it never trips; on it trips 5 units after arming, each re-arm kept.
-    C == the written-out reference (``run_composed``) == trainer.relay.monotone_countdown + supervise +
-    CounterMachine at every step."""
+    C == the written-out reference (``run_composed``) == trainer.relay (``trainer_steps``) at every step."""
     relay = pytest.importorskip("trainer.relay")
     rng = np.random.default_rng(47)
     steps = 8 * tick + 8
     T = rearm_tables(rng, tick=tick, mc_on=mc_on)
     codes = waveform_codes(rng, 16, steps)
     actions, _held, _sealed = run_composed(T, rfw.Firmware(T), codes, open_at=steps)
-    fw, front, hist, cm, lock, _bs = trainer_relay(relay, T, codes)
-    kept, trips = [], []
-    for n in range(steps):
-        mag = front.step(n, codes[None, 16 + n])
-        hist.push(mag)
-        obs = relay.build_observation(hist, np.array([True]), cm.remaining())
-        _q, a = rfw.policy(T, obs)
-        a = relay.monotone_countdown(a, cm.counter, cm.phase, cm.active, cm.tick, bool(T["mc_on"]))
-        a = relay.supervise(a, mag, T["sup_pu"], held=lock.step(mag, hist.values[:, 0]))
-        trip = cm.step(a)
-        action, counter, fw_trip = fw.step(codes[16 + n], True)
-        assert (action, counter, fw_trip) == (int(a[0]), int(cm.counter[0]), bool(trip[0]))
-        kept.append(fw.last.kept)
-        trips.append(fw_trip)
+    outs = list(trainer_steps(relay, T, codes, steps))
+    kept, trips = [out.kept for out in outs], [out.trip for out in outs]
     assert actions[0] == 5 and any(kept) == bool(mc_on) and any(trips) == bool(mc_on)
     if mc_on:   # armed at step 0, kept from there on: the trip 5 units later, as a plain countdown
         assert trips.index(True) == 5 * tick
