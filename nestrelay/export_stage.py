@@ -76,7 +76,7 @@ def relay_rules(plant, relay: str):
 
 
 # what each rule is and the [agent] config keys that set it, for check_supervision's error line
-_RULES_SAID = {"sup_pu": ("supervision level", " pu", "supervision_mult"),
+_RULES_SAID = {"sup_pu": ("supervision level", " pu", "supervision_mult / supervision_mult_relay"),
                "il_pu": ("reset interlock level", " pu", "reset_interlock_mult"),
                "il_rel": ("reset interlock ratio", "", "reset_interlock_rel"),
                "il_rise": ("reset interlock rise", "", "reset_interlock_rise"),

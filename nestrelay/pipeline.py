@@ -212,6 +212,7 @@ def run_evaluation(config, policies_dir: Path, out: Path, episodes: int | None =
                                  "time_dial": dict(zip(names, np.round(it_td, 4).tolist(), strict=True))},
                 # the RL relays' overcurrent supervision (docs/relay_agent.md section 4a; 0: off)
                 "rl": {"supervision_mult": plant.agent.supervision_mult,
+                       "supervision_mult_relay": dict(plant.agent.supervision_mult_relay),
                        "reset_interlock_mult": plant.agent.reset_interlock_mult,
                        "reset_interlock_rel": plant.agent.reset_interlock_rel,
                        "reset_interlock_rise": plant.agent.reset_interlock_rise,

@@ -170,6 +170,12 @@ def markdown(report: dict) -> str:
                 lines.append(f"| {METHOD_LABELS.get(m, m)} | {role} | {s['median']} | {s['p95']} | {s['max']} | "
                              f"{s['n']} | {s['to_breaker_open']['median']} |")
         lines.append("")
+        per = [(m, role, s["per_relay"]) for m, roles in rt.items() for role, s in roles.items() if s.get("per_relay")]
+        if per:
+            lines += ["Median (p95) by the relay due to trip, ms:", ""]
+            lines += [f"- {METHOD_LABELS.get(m, m)}, {role}: "
+                      + ", ".join(f"{r} {d['median']} ({d['p95']})" for r, d in rel.items()) for m, role, rel in per]
+            lines.append("")
     rob = report.get("robustness")
     if rob:
         lines += ["## Robustness to load growth (R5 scenarios)", ""]
@@ -227,8 +233,10 @@ def markdown(report: dict) -> str:
         sup = st.get("rl", {})
         if sup.get("supervision_mult"):
             levels = ", ".join(f"{r} {a} A" for r, a in sup["supervision_a"].items())
+            per = "".join(f", {r} {m} times" for r, m in sup.get("supervision_mult_relay", {}).items())
             lines += ["", f"RL overcurrent supervision ({sup['supervision_mult']} times the normal-operation "
-                          f"peak; below it the counter is held reset, `docs/relay_agent.md` section 4a): {levels}."]
+                          f"peak{per}; below it the counter is held reset, `docs/relay_agent.md` section 4a): "
+                          f"{levels}."]
             if sup.get("reset_interlock_mult"):
                 rise = (f"once the current has risen to {sup['reset_interlock_rise']} times its average over "
                         f"{sup['reset_interlock_memory_cycles']} cycles (a step, not a load's drift), "

@@ -78,6 +78,13 @@ def test_baselines_run_through_the_same_episodes(quick_plant, settings):
     stats, _ = ev.response_times(quick_plant, kept, list(banks))
     assert stats["inverse_time"]["primary"]["median"] >= 100.0     # inverse time is 0.1 s or more
     assert stats["threshold"]["primary"]["median"] < stats["inverse_time"]["primary"]["median"]
+    # per relay: the relay due to trip (the zone's owner, or the backup); the counts add up to the role's
+    for method in banks:
+        for role, cname in (("primary", "local_fault"), ("backup", "backup")):
+            who = kept[(cname, method)][1]
+            per = stats[method][role]["per_relay"]
+            assert set(per) == {quick_plant.section.names[r] for r in np.unique(who)}
+            assert sum(d["n"] for d in per.values()) == stats[method][role]["n"]
 
 
 def test_rl_bank_null_policy_fails_every_local_fault(quick_plant):

@@ -387,6 +387,7 @@ def test_configs_match_paper_toml():
                                                "backstop_rise", "decline_reset_rel")}
     for key in ("backstop_relays", "decline_reset_relays", "monotone_countdown_relays"):
         beyond[key] = tuple(cfg["agent"][key])
+    beyond["supervision_mult_relay"] = cfg["agent"]["supervision_mult_relay"]
     assert AgentConfig.from_mapping(cfg["agent"]) == AgentConfig(**beyond)
     a = AgentConfig()
     assert a.n_obs == 26 and a.n_magnitudes == 24 and a.n_actions == 11 and a.op_steps(16) == 0
@@ -418,6 +419,10 @@ def test_configs_match_paper_toml():
     ({"through_fault_clip_frac": "x"}, "through_fault_clip_frac"),
     ({"supervision_mult": -0.1}, "supervision_mult"), ({"supervision_mult": float("inf")}, "supervision_mult"),
     ({"supervision_mult": True}, "supervision_mult"),
+    ({"supervision_mult_relay": {"R3": -1.0}}, "supervision_mult_relay"),
+    ({"supervision_mult_relay": {"R3": float("nan")}}, "supervision_mult_relay"),
+    ({"supervision_mult_relay": {"R3": True}}, "supervision_mult_relay"),
+    ({"supervision_mult_relay": ["R3"]}, "supervision_mult_relay"),
     ({"reset_interlock_mult": True}, "reset_interlock_mult"), ({"reset_interlock_mult": -1.0}, "reset_interlock_mult"),
     ({"reset_interlock_mult": float("inf")}, "reset_interlock_mult"),
     ({"reset_interlock_rel": 0.0}, "reset_interlock_rel"), ({"reset_interlock_rel": 1.5}, "reset_interlock_rel"),

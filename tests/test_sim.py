@@ -110,17 +110,28 @@ def _always_arm(sim: FeederSim, scen, steps: int) -> FeederSim:
 
 def test_supervision_holds_relays_below_their_level(quick_plant):
     """docs/relay_agent.md section 4a: below ``sup_pu`` (supervision_mult times the normal-operation
-    peak) every action is reset, so a relay that arms at every step never trips in normal operation;
-    a bolted fault lifts the hold; ``sup_pu = 0`` is off. The caller's actions are not changed."""
+    peak, supervision_mult_relay's multiple at the relays it names) every action is reset, so a relay
+    that arms at every step never trips in normal operation; a bolted fault lifts the hold; ``sup_pu =
+    0`` is off. The caller's actions are not changed."""
+    from dataclasses import replace
+
     from trainer.graded import normal_currents_pu, normal_peak_pu
-    from trainer.plant import without_supervision
+    from trainer.plant import supervision_calibration, without_supervision
     from trainer.relay import supervise
 
     cal = quick_plant.calibration
     peak = normal_peak_pu(normal_currents_pu(quick_plant), quick_plant.samples_per_cycle)
     np.testing.assert_array_equal(cal.i_peak_pu, peak)
     assert quick_plant.agent.supervision_mult == 1.15 and cal.sup_pu.dtype == np.float32
-    np.testing.assert_array_equal(cal.sup_pu, (1.15 * peak).astype(np.float32))
+    names = quick_plant.section.names
+    assert quick_plant.agent.supervision_mult_relay == {"R3": 1.25}     # the presets: R3 graded above R2
+    mult = np.array([1.25 if r == "R3" else 1.15 for r in names])
+    np.testing.assert_array_equal(cal.sup_pu, (mult * peak).astype(np.float32))
+    flat = supervision_calibration(replace(quick_plant, agent=replace(quick_plant.agent, supervision_mult_relay={})))
+    np.testing.assert_array_equal(flat.sup_pu, (1.15 * peak).astype(np.float32))
+    with pytest.raises(ValueError, match="supervision_mult_relay names 'R9'"):
+        supervision_calibration(replace(quick_plant, agent=replace(quick_plant.agent,
+                                                                   supervision_mult_relay={"R9": 1.2})))
     normal = quick_plant.sampler.sample(np.random.default_rng(7), 16, cls=EvalClass.NO_FAULT)
     held = _always_arm(FeederSim(quick_plant, 40, np.random.default_rng(0)), normal, 40)
     assert np.all(held.trip_step < 0)

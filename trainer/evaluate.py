@@ -332,8 +332,10 @@ def level_floor(plant: Plant, kept: dict, over: float, peak_pu: np.ndarray) -> d
 
 def response_times(plant: Plant, kept: dict, methods: list[str]) -> tuple[dict, dict]:
     """Inception -> trip command and -> breaker open (ms), by role, from the local-fault (primary)
-    and backup-class episodes. Returns (statistics, the trip-time samples for histograms)."""
+    and backup-class episodes, overall and ``per_relay`` (the relay due to trip: the zone's owner,
+    or the backup). Returns (statistics, the trip-time samples for histograms)."""
     dt_ms = 1000.0 / (plant.samples_per_cycle * plant.f_hz)
+    names = plant.section.names
     out, samples = {}, {}
     for method in methods:
         out[method], samples[method] = {}, {}
@@ -347,7 +349,8 @@ def response_times(plant: Plant, kept: dict, methods: list[str]) -> tuple[dict, 
             t_trip = (trip[ok] - f[ok] + 1) * dt_ms
             ok_open = ok & (opened >= 0)
             t_open = (opened[ok_open] - f[ok_open] + 1) * dt_ms
-            out[method][role] = {**_stats(t_trip), "to_breaker_open": _stats(t_open)}
+            out[method][role] = {**_stats(t_trip), "to_breaker_open": _stats(t_open),
+                                 "per_relay": {names[r]: _stats(t_trip[who[ok] == r]) for r in np.unique(who)}}
             samples[method][role] = t_trip
     return out, samples
 

@@ -142,20 +142,21 @@ def calibrate(feeder: Feeder, solver: PlantSolver, section: RelaySection, scenar
 def supervision_calibration(plant: Plant) -> Calibration:
     """``plant.calibration`` with the normal-operation peak current (``trainer.graded.normal_peak_pu``
     of ``normal_currents_pu``: 200 no-fault episodes over the scenario's load range, noise on, a fixed
-    seed), the supervision level ``float32(supervision_mult * i_peak_pu)`` and the reset interlock's
+    seed), the supervision level ``float32(supervision_mult * i_peak_pu)`` (the multiple per relay from
+    ``supervision_mult_relay`` where it names the relay) and the reset interlock's
     ``float32(reset_interlock_mult * i_peak_pu)``, and the step backstop's
     ``float32(backstop_level_mult * i_peak_pu)`` at the ``backstop_relays`` (0 elsewhere, and everywhere
     while ``backstop_rise`` is 0) with its delay by the relay's height, and the decline reset's ratio
     ``decline_reset_rel`` at the ``decline_reset_relays`` and the monotone countdown at the
     ``monotone_countdown_relays`` (doc section 4a). The null action those episodes run is the same with
-    or without any of them. ValueError names a backstop, decline reset or monotone countdown relay that
-    is not in the section."""
+    or without any of them. ValueError names a supervision, backstop, decline reset or monotone countdown
+    relay that is not in the section."""
     from dataclasses import replace
 
     from trainer.graded import normal_currents_pu, normal_peak_pu
 
     agent, names = plant.agent, plant.section.names
-    for key in ("backstop_relays", "decline_reset_relays", "monotone_countdown_relays"):
+    for key in ("supervision_mult_relay", "backstop_relays", "decline_reset_relays", "monotone_countdown_relays"):
         unknown = sorted(set(getattr(agent, key)) - set(names))
         if unknown:
             raise ValueError(f"[agent] {key} names {unknown[0]!r}, not a relay of the section ({', '.join(names)})")
@@ -163,7 +164,8 @@ def supervision_calibration(plant: Plant) -> Calibration:
     on = np.array([agent.backstop_rise > 0 and r in agent.backstop_relays for r in names])
     delay = np.array([agent.bs_delay_steps(plant.section.relays[r].height, plant.samples_per_cycle) for r in names])
     return replace(plant.calibration, i_peak_pu=peak,
-                   sup_pu=(agent.supervision_mult * peak).astype(np.float32),
+                   sup_pu=(np.array([agent.supervision_mult_relay.get(r, agent.supervision_mult) for r in names])
+                           * peak).astype(np.float32),
                    il_pu=(agent.reset_interlock_mult * peak).astype(np.float32),
                    bs_pu=np.where(on, agent.backstop_level_mult * peak, 0.0).astype(np.float32),
                    bs_delay_steps=delay.astype(np.int64),

@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -610,10 +610,12 @@ class AgentConfig:
     ``primary_deadline_cycles``, the time after inception by which a primary relay that has not
     tripped counts as failed (its backup is then due); and ``supervision_mult`` (beyond the paper; 0:
     off), the overcurrent supervision's level in multiples of the relay's normal-operation peak current
-    (section 4a; ``Calibration.sup_pu``); and the reset interlock's (beyond the paper) level
-    ``reset_interlock_mult`` in the same multiples (0: off; ``Calibration.il_pu``) and ratio
-    ``reset_interlock_rel``, below which the largest phase current must have fallen over the
-    observation's history for a reset at or above that level to be honoured (a clearing seen), and
+    (section 4a; ``Calibration.sup_pu``), per relay over it ``supervision_mult_relay`` ({relay:
+    multiple}; an upstream relay's level graded above its downstream relay's pickup); and the reset
+    interlock's (beyond the paper) level ``reset_interlock_mult`` in the same multiples (0: off;
+    ``Calibration.il_pu``) and ratio ``reset_interlock_rel``, below which the largest phase current
+    must have fallen over the observation's history for a reset at or above that level to be honoured
+    (a clearing seen), and
     ``reset_interlock_rise`` (0: off), the rise over a slow reference of the current (an exponential
     average over ``reset_interlock_memory_cycles``, frozen while the interlock holds) without which the
     interlock does not pick up: a fault's step, not a load's drift (``ResetInterlock``); and
@@ -646,6 +648,7 @@ class AgentConfig:
     current_zero_input: bool = False
     primary_deadline_cycles: float = 2.0
     supervision_mult: float = 0.0
+    supervision_mult_relay: dict = field(default_factory=dict)
     reset_interlock_mult: float = 0.0
     reset_interlock_rel: float = 0.9
     reset_interlock_rise: float = 0.0
@@ -689,6 +692,13 @@ class AgentConfig:
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"[agent] {key} must be a finite number >= 0 (0: off), got {v!r}")
+        v = self.supervision_mult_relay
+        if not isinstance(v, Mapping) or not all(
+                isinstance(r, str) and not isinstance(m, bool) and isinstance(m, int | float)
+                and math.isfinite(m) and m >= 0 for r, m in v.items()):
+            raise ValueError(f"[agent] supervision_mult_relay must be a table of relay names to finite numbers "
+                             f">= 0, got {v!r}")
+        object.__setattr__(self, "supervision_mult_relay", dict(v))
         v = self.reset_interlock_rel
         if isinstance(v, bool) or not isinstance(v, int | float) or not 0 < v <= 1:
             raise ValueError(f"[agent] reset_interlock_rel must be a number in (0, 1], got {v!r}")
