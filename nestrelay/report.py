@@ -174,7 +174,8 @@ def markdown(report: dict) -> str:
         if per:
             lines += ["Median (p95) by the relay due to trip, ms:", ""]
             lines += [f"- {METHOD_LABELS.get(m, m)}, {role}: "
-                      + ", ".join(f"{r} {d['median']} ({d['p95']})" for r, d in rel.items()) for m, role, rel in per]
+                      + ", ".join(f"{r} {d['median']} ({d['p95']})" if d["n"] else f"{r} no trip"
+                                  for r, d in rel.items()) for m, role, rel in per]
             lines.append("")
     rob = report.get("robustness")
     if rob:

@@ -8,3 +8,25 @@ def quick_plant():
     from trainer.plant import build_plant
 
     return build_plant(load_config())
+
+
+@pytest.fixture(scope="session")
+def untrained_r5(quick_plant, tmp_path_factory):
+    """An R5 network that always holds (action 0: it never arms; the other relays hold too): it fails
+    where its teacher clears. (A random network is no longer sure to fail: one that keeps choosing
+    "set k" is, under the supervision and the monotone countdown, a definite-time relay.)"""
+    import torch
+
+    from trainer.networks import ObsNormalizer, QNetwork, save_checkpoint
+
+    folder = tmp_path_factory.mktemp("pol")
+    torch.manual_seed(0)
+    net = QNetwork()
+    last = [m for m in net.modules() if isinstance(m, torch.nn.Linear)][-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.zero_()
+        last.bias[0] = 1.0
+    save_checkpoint(folder / "policy_R5", net, ObsNormalizer.identity(26),
+                    {"relay": "R5", "feeder_sha256": quick_plant.feeder_hash})
+    return folder

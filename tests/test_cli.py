@@ -1,7 +1,10 @@
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def run_cli(*args):
@@ -43,6 +46,41 @@ def test_train_config_against_the_section(tmp_path, text, needle):
     bad.write_text(text)
     _one_line_status_2(run_cli("train", "--config", str(bad), "--out", str(tmp_path / "o")), needle)
     assert not (tmp_path / "o").exists()
+
+
+def test_evaluate_writes_table_v_and_the_report(tmp_path, untrained_r5):
+    """`nestrelay evaluate` end to end on a small evaluation (configs/quick.toml with fewer episodes,
+    two robustness points, a short security run): status 0, the JSON sections on stdout, and in --out
+    evaluation.json, evaluation.md (the report of that JSON) and the plots. R5 always holds, so it
+    fails every one of its local faults and trips in no episode."""
+    import json
+    import re
+
+    from nestrelay.report import markdown
+
+    text = (ROOT / "configs" / "quick.toml").read_text()
+    for key, value in (("robustness_pct", "[0, 15]"), ("security_hours", "0.002"), ("pdf_episodes", "20")):
+        text, n = re.subn(rf"^{key} = .*$", f"{key} = {value}", text, flags=re.M)
+        assert n == 1, key
+    cfg = tmp_path / "small.toml"
+    cfg.write_text(text)
+    out = tmp_path / "ev"
+    r = run_cli("evaluate", "--config", str(cfg), "--policies", str(untrained_r5), "--episodes", "12",
+                "--no-int8", "--no-progress", "--json", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    printed = json.loads(r.stdout)
+    assert list(printed) == ["failure_rates", "response_time_ms", "robustness", "security"]
+    report = json.loads((out / "evaluation.json").read_text())
+    assert {k: report[k] for k in printed} == printed
+    assert (out / "evaluation.md").read_text() == markdown(report)
+    assert "## Failure rates (the paper's Table V)" in markdown(report)
+    assert report["meta"]["horizon_cycles"] == 120 and report["meta"]["episodes_per_class"] == 12
+    assert set(report["failure_rates"]["local_fault"]) == {"rl", "threshold", "inverse_time"}
+    assert report["failure_rates"]["local_fault"]["rl"]["per_relay"]["R5"] == 1.0
+    assert report["response_time_ms"]["rl"]["primary"]["per_relay"].get("R5", {"n": 0})["n"] == 0
+    assert report["robustness"]["peak_load"]["increase_pct"] == [0, 15]
+    for name in report["plots"]:
+        assert (out / name).stat().st_size > 0
 
 
 def test_evaluate_missing_policies_folder(tmp_path):

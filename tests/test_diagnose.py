@@ -12,28 +12,6 @@ def run_cli(*args):
     return subprocess.run([sys.executable, "-m", "nestrelay.cli", "diagnose", *args], capture_output=True, text=True)
 
 
-@pytest.fixture(scope="module")
-def untrained_r5(quick_plant, tmp_path_factory):
-    """An R5 network that always holds (action 0: it never arms; the other relays hold too): it fails
-    where its teacher clears. (A random network is no longer sure to fail: one that keeps choosing
-    "set k" is, under the supervision and the monotone countdown, a definite-time relay.)"""
-    import torch
-
-    from trainer.networks import ObsNormalizer, QNetwork, save_checkpoint
-
-    folder = tmp_path_factory.mktemp("pol")
-    torch.manual_seed(0)
-    net = QNetwork()
-    last = [m for m in net.modules() if isinstance(m, torch.nn.Linear)][-1]
-    with torch.no_grad():
-        last.weight.zero_()
-        last.bias.zero_()
-        last.bias[0] = 1.0
-    save_checkpoint(folder / "policy_R5", net, ObsNormalizer.identity(26),
-                    {"relay": "R5", "feeder_sha256": quick_plant.feeder_hash})
-    return folder
-
-
 def test_versus_counts_both_and_the_trace_reproduces_a_listed_episode(untrained_r5, tmp_path):
     r = run_cli("--policies", str(untrained_r5), "--relay", "R5", "--episodes", "12", "--json", "--out", str(tmp_path))
     assert r.returncode == 0, r.stderr

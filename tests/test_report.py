@@ -10,7 +10,8 @@ REPORT = {
              "freeze_trained": True, "horizon_cycles": 120, "horizon_ms": 2000.0},
     "failure_rates": {c: {"rl": ROW, "threshold": ROW} for c in ("local_fault", "backup", "remote_fault", "no_fault")},
     "level_floor": {"over_pct": 15.0, "local_fault": {**ROW, "rate": 0.0032}, "backup": {**ROW, "rate": 0.007}},
-    "response_time_ms": {"rl": {"primary": {**STAT, "per_relay": {"R1": STAT, "R5": {**STAT, "median": 5.2}}},
+    "response_time_ms": {"rl": {"primary": {**STAT, "per_relay": {"R1": STAT, "R5": {**STAT, "median": 5.2},
+                                                                  "R4": {**STAT, "n": 0}}},
                                 "backup": STAT}},
     "robustness": {s: {"increase_pct": [0, 15], "rl": [0.0, 0.01], "threshold": [0.1, 0.5],
                        "ci": {"rl": [[0, 0.1], [0, 0.1]], "threshold": [[0, 0.2], [0.3, 0.7]]},
@@ -38,7 +39,7 @@ def test_markdown_has_every_section():
     assert ("Level floor: in 0.32% [0.10%, 5.00%] of the local fault episodes and 0.70% [0.10%, 5.00%] "
             "of the backup") in md
     assert "below 1.15 times its normal-operation peak" in md
-    assert "- RL (float), primary: R1 4.2 (7.3), R5 5.2 (7.3)" in md and "RL (float), backup:" not in md
+    assert "- RL (float), primary: R1 4.2 (7.3), R5 5.2 (7.3), R4 no trip" in md and "RL (float), backup:" not in md
     assert "Failures at +15% by relay and kind:" in md and "- RL (float): R1 FP_NO_FAULT 1" in md
     assert "- Threshold: none" in md
     assert "RL overcurrent supervision (1.15 times the normal-operation peak;" in md and "R5 2.4 A" in md

@@ -1,4 +1,7 @@
-"""`nestrelay evaluate --policies runs/x --episodes 5000 --json`: Table V, response times, robustness."""
+"""`nestrelay evaluate --policies runs/x --episodes 5000 --json`: Table V, response times, robustness.
+
+Writes ``evaluation.json``, the report as Markdown (``evaluation.md``, also printed without ``--json``)
+and the plots into ``--out`` (default: ``<policies>/evaluation``)."""
 
 from __future__ import annotations
 
@@ -27,12 +30,15 @@ def run(args):
     out = Path(args.out or policies / "evaluation")
     int8 = None if args.no_int8 else int8_policies_for(policies)
     result = run_evaluation(config, policies, out, args.episodes, not args.no_progress, int8, args.security_hours)
+    from export.common import write_atomic
+    from nestrelay.report import markdown
+
+    md = markdown(result)
     write_json(out / "evaluation.json", result)
+    write_atomic(out / "evaluation.md", md)
     if args.json:
         print(json.dumps({k: result[k] for k in ("failure_rates", "response_time_ms", "robustness", "security")},
                          indent=2))
     else:
-        from nestrelay.report import markdown
-
-        print(markdown(result))
+        print(md)
     return 0
