@@ -21,7 +21,9 @@ def add_arguments(parser):
 
 
 def run(args):
+    from export.common import write_atomic
     from nestrelay.pipeline import int8_policies_for, run_evaluation, write_json
+    from nestrelay.report import markdown
 
     config = load_config(args.config, args.seed)
     policies = Path(args.policies)
@@ -30,9 +32,6 @@ def run(args):
     out = Path(args.out or policies / "evaluation")
     int8 = None if args.no_int8 else int8_policies_for(policies)
     result = run_evaluation(config, policies, out, args.episodes, not args.no_progress, int8, args.security_hours)
-    from export.common import write_atomic
-    from nestrelay.report import markdown
-
     md = markdown(result)
     write_json(out / "evaluation.json", result)
     write_atomic(out / "evaluation.md", md)
