@@ -119,6 +119,28 @@ def _pct(x) -> str:
     return "n/a" if x is None else f"{100 * x:.2f}%"
 
 
+def episode_line(r: dict) -> str:
+    """One listed episode (``trainer.evaluate.episode_row``) in a line."""
+    due = f" (due: {r['relay']})" if "relay" in r else ""
+    return (f"episode {r['episode']}{due}: {r['failures']}, {r['fault_type']} at {r['fault_at']}, "
+            f"rf {r['rf_ohm']} ohm, fault at {r['fault_step']}, trips {r['trip_step']}")
+
+
+def _failed_episodes(fr: dict, methods: list[str]) -> list[str]:
+    """The learned relays' failed episodes that the evaluation listed, class by class."""
+    lines = []
+    for m in (m for m in ("rl", "rl_int8") if m in methods):
+        rows = [(c, r) for c, row in fr.items() for r in row[m].get("listed", [])]
+        if m == "rl_int8" and "rl" in methods and all(row[m].get("listed") == row["rl"].get("listed")
+                                                      for row in fr.values()):
+            lines += ["", f"{METHOD_LABELS[m]}: the same failed episodes, with the same trips."]
+        elif rows:
+            lines += ["", f"{METHOD_LABELS[m]}: the failed episodes listed (trips in samples, -1 none, relays in "
+                      "section order; `nestrelay diagnose --table --class C --trace E --watch R` replays one):", ""]
+            lines += [f"- {c.replace('_', ' ')} {episode_line(r)}" for c, r in rows]
+    return lines
+
+
 def markdown(report: dict) -> str:
     lines = ["# nestrelay report", ""]
     meta = report.get("meta", {})
@@ -151,6 +173,7 @@ def markdown(report: dict) -> str:
             lines += ["", "Episodes in which a relay's trip was its step backstop's (not its learned policy's): "
                       + "; ".join(f"{c.replace('_', ' ')} " + ", ".join(f"{METHOD_LABELS[m]} {n}" for m, n in d.items())
                                   for c, d in by_backstop.items() if d) + "."]
+        lines += _failed_episodes(fr, methods)
         lines.append("")
     lf = report.get("level_floor")
     if lf and len(lf) > 1:

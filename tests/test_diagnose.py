@@ -54,8 +54,30 @@ def test_table_is_table_v_of_the_learned_policies_alone(quick_plant, untrained_r
     assert np.isclose(out["failure_rates"]["local_fault"]["rl"]["per_relay"]["R5"], 1.0)
 
 
+def test_table_lists_its_failed_episodes_and_traces_one_of_them(untrained_r5):
+    """--table lists each class's failed episodes (the untrained R5's local fault among them, with its
+    fault's place), and --table --trace replays a listed episode of Table V's draw: its inception and
+    its trips as listed."""
+    r = run_cli("--policies", str(untrained_r5), "--table", "--episodes", "5", "--json")
+    assert r.returncode == 0, r.stderr
+    local = json.loads(r.stdout)["failure_rates"]["local_fault"]["rl"]
+    assert len(local["listed"]) == local["failures"] >= 1
+    row = next(x for x in local["listed"] if x["relay"] == "R5")
+    assert "R5" in row["failures"] and row["fault_at"].split()[0] in ("bus", "line") and row["fault_step"] >= 0
+    hi = 300
+    r = run_cli("--policies", str(untrained_r5), "--table", "--class", "local_fault", "--episodes", "5", "--json",
+                "--trace", str(row["episode"]), "--watch", "R5", "--to", str(hi))
+    assert r.returncode == 0, r.stderr
+    tr = json.loads(r.stdout)
+    assert tr["relay"] is None and tr["fault_step"] == row["fault_step"]
+    early = lambda trips: [t if t < hi else -1 for t in trips]  # noqa: E731
+    assert early(tr["trip_step"].values()) == early(row["trip_step"])
+
+
 @pytest.mark.parametrize("args, needle", [
     (["--table", "--relay", "R5"], "not both"),
+    (["--table", "--trace", "0", "--episodes", "4"], "--watch"),
+    (["--table", "--trace", "99", "--episodes", "4", "--watch", "R5"], "episode 99"),
     ([], "--relay"),
     (["--relay", "R9"], "R9"),
     (["--relay", "R5", "--trace", "99", "--episodes", "4"], "episode 99"),

@@ -78,3 +78,20 @@ def test_markdown_counts_backstop_trips():
     md = markdown({**REPORT, "failure_rates": fr})
     assert ("Episodes in which a relay's trip was its step backstop's (not its learned policy's): local fault "
             "RL (float) 3; remote fault RL (float) 1.") in md
+
+
+def test_markdown_lists_the_learned_relays_failed_episodes():
+    """The failure-rate section lists the RL relays' failed episodes line by line; where the int8
+    firmware failed the same episodes with the same trips it says so in one line; none listed: no list."""
+    assert "failed episodes" not in markdown(REPORT)
+    row = {"episode": 1047, "failures": {"R3": "FP_NO_FAULT"}, "fault_at": "line L24 at 0.31", "fault_type": "BG",
+           "rf_ohm": 318.4, "fault_step": 60, "trip_step": [-1, 95, 99, -1, -1], "relay": "R4"}
+    fr = {c: {m: {**ROW, "listed": [row] if c == "backup" else []} for m in ("rl", "rl_int8", "threshold")}
+          for c in ("local_fault", "backup", "remote_fault", "no_fault")}
+    md = markdown({**REPORT, "failure_rates": fr})
+    assert ("- backup episode 1047 (due: R4): {'R3': 'FP_NO_FAULT'}, BG at line L24 at 0.31, rf 318.4 ohm, "
+            "fault at 60, trips [-1, 95, 99, -1, -1]") in md
+    assert "RL (int8 firmware): the same failed episodes, with the same trips." in md
+    fr["backup"]["rl_int8"]["listed"] = [{**row, "trip_step": [-1, 95, -1, -1, -1]}]
+    md = markdown({**REPORT, "failure_rates": fr})
+    assert md.count("- backup episode 1047") == 2 and "the same failed episodes" not in md

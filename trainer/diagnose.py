@@ -22,8 +22,8 @@ from collections.abc import Callable
 import numpy as np
 
 from emulator.plant.scenarios import EvalClass, Scenarios
-from trainer.evaluate import EvalConfig, _batched, batches, kind_counts
-from trainer.failures import Failure, episode_failed
+from trainer.evaluate import EvalConfig, _batched, batches, episode_row, kind_counts
+from trainer.failures import episode_failed
 from trainer.plant import Plant
 from trainer.sim import FeederSim
 
@@ -45,15 +45,9 @@ def versus(plant: Plant, banks: dict, scen: Scenarios, cfg: EvalConfig, seed: in
     only = failed[first].copy()
     for m in others:
         only &= ~failed[m]
-    rec = res[first].record
-    rows = []
-    for b in np.flatnonzero(only)[:listed]:
-        rows.append({"episode": int(b),
-                     "failures": {names[r]: Failure(int(res[first].kinds[b, r])).name
-                                  for r in range(len(names)) if res[first].kinds[b, r]},
-                     "rf_ohm": round(float(scen.faults.rf_ohm[b]), 2), "fault_type": int(scen.faults.ftype[b]),
-                     "fault_step": int(rec.fault_step[b]),
-                     "trip_step": {m: res[m].record.trip_step[b].tolist() for m in banks}})
+    rows = [{**episode_row(plant, scen, res[first], b), "trip_step": {m: res[m].record.trip_step[b].tolist()
+                                                                        for m in banks}}
+            for b in np.flatnonzero(only)[:listed]]
     return {"episodes": len(scen), "seed": seed,
             "failed": {m: int(f.sum()) for m, f in failed.items()},
             "kinds": {m: kind_counts(r.kinds, names) for m, r in res.items()},

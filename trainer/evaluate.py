@@ -26,6 +26,7 @@ import torch
 from tqdm.auto import tqdm
 
 from emulator.plant.scenarios import EvalClass, Scenarios, mean_trend_range, peak_trend_range
+from emulator.plant.types import FaultType
 from trainer import baselines as bl
 from trainer.failures import EpisodeRecord, Failure, classify, episode_failed, wilson_interval
 from trainer.plant import Plant
@@ -286,22 +287,59 @@ def kind_counts(kinds: np.ndarray, names: list[str] | None = None) -> dict:
     return {f"{relay} {name}": n for q, relay in enumerate(names) for name, n in kind_counts(kinds[:, q]).items()}
 
 
+def fault_at(plant: Plant, scen: Scenarios, b: int) -> str:
+    """Where episode ``b``'s fault sits: ``"bus 838"``, ``"line L30 at 0.42"`` or ``"none"``."""
+    f = scen.faults
+    kind = int(f.kind[b])
+    if kind == 0:
+        return "none"
+    if kind == 1:
+        return f"bus {plant.sampler.bus_names[int(f.where[b])]}"
+    if kind == 2:
+        return f"line {plant.sampler.line_names[int(f.where[b])]} at {float(f.fraction[b]):.2f}"
+    raise ValueError(f"fault kind {kind} of episode {b} is none of 0 (none), 1 (bus), 2 (line)")
+
+
+def episode_row(plant: Plant, scen: Scenarios, res: RunResult, b: int) -> dict:
+    """Episode ``b`` of a run: its failures by relay, its fault and every relay's trip step (-1: none)."""
+    names = plant.section.names
+    return {"episode": int(b),
+            "failures": {names[r]: Failure(int(res.kinds[b, r])).name for r in range(len(names)) if res.kinds[b, r]},
+            "fault_at": fault_at(plant, scen, b), "fault_type": FaultType(int(scen.faults.ftype[b])).name,
+            "rf_ohm": round(float(scen.faults.rf_ohm[b]), 2), "fault_step": int(res.record.fault_step[b]),
+            "trip_step": res.record.trip_step[b].tolist()}
+
+
+def table_draw(plant: Plant, cname: str, n: int, seed: int) -> tuple[Scenarios, np.ndarray, int]:
+    """Table V's ``n`` episodes of class ``cname`` drawn and run with evaluation seed ``seed``:
+    (scenarios, relay due to trip, the class's seed: ``seed`` + 1000 per class in ``CLASSES`` order)."""
+    if cname not in CLASSES:
+        raise ValueError(f"unknown class {cname!r} (expected one of {', '.join(CLASSES)})")
+    s = seed + 1000 * list(CLASSES).index(cname)
+    scen, who = class_scenarios(plant, CLASSES[cname], n, s)
+    return scen, who, s
+
+
 def failure_rates(plant: Plant, banks: dict, cfg: EvalConfig, seed: int, progress: bool = True,
-                  keep: dict | None = None) -> dict:
-    """Table V: ``{class: {method: {rate, ci, n, per_relay, kinds}}}`` on identical episodes."""
+                  keep: dict | None = None, listed: int = 20) -> dict:
+    """Table V: ``{class: {method: {rate, ci, n, per_relay, kinds, backstop_trips, listed}}}`` on
+    identical episodes; ``listed``: the first ``listed`` failed episodes (``episode_row``, with the
+    relay due to trip), whose index ``nestrelay diagnose --table --trace`` replays."""
     names = plant.section.names
     out = {}
-    for c, (cname, cls) in enumerate(CLASSES.items()):
-        scen, who = class_scenarios(plant, cls, cfg.episodes_per_class, seed + 1000 * c)
+    for cname in CLASSES:
+        scen, who, s = table_draw(plant, cname, cfg.episodes_per_class, seed)
         out[cname] = {}
         for method, bank in tqdm(banks.items(), desc=f"evaluate {cname}", disable=not progress, leave=False):
-            res = _batched(plant, bank, scen, cfg, seed + 1000 * c)
+            res = _batched(plant, bank, scen, cfg, s)
             failed = episode_failed(res.kinds)
             entry = _rate(failed)
             entry["per_relay"] = {names[r]: round(float(failed[who == r].mean()), 6)
                                   for r in range(len(names)) if (who == r).any()}
             entry["kinds"] = kind_counts(res.kinds)
             entry["backstop_trips"] = int(res.backstop_tripped.any(axis=1).sum())   # episodes (section 4a)
+            entry["listed"] = [{**episode_row(plant, scen, res, b), "relay": names[who[b]]}
+                               for b in np.flatnonzero(failed)[:listed]]
             out[cname][method] = entry
             if keep is not None:
                 keep[(cname, method)] = (scen, who, res)

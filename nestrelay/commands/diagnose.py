@@ -5,9 +5,10 @@ their graded teacher (trainer/graded.py, the config's ``[nested] guide_*`` setti
 failures of each and the episodes only the learners fail. With ``--trace E --watch R3`` it prints
 episode E of the same draw sample by sample instead (trainer/diagnose.py). ``--table`` (without
 ``--relay``) prints Table V of the learned policies and their int8 firmware alone, on the evaluation's
-episodes (``nestrelay evaluate`` without the baselines, robustness and security). Episodes are drawn and run
-with seed 100 + the config's seed. ``--out`` also writes the result as JSON there (diagnose.json,
-trace_<E>.json, table.json).
+episodes (``nestrelay evaluate`` without the baselines, robustness and security), and lists their failed
+episodes; ``--table --class backup --trace E --watch R3`` traces episode E of that class's draw (the
+index the table and evaluation.json list). Episodes are drawn and run with seed 100 + the config's
+seed. ``--out`` also writes the result as JSON there (diagnose.json, trace_<E>.json, table.json).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from pathlib import Path
 
 from nestrelay.config import load_config
 from nestrelay.errors import UserError
+from nestrelay.report import episode_line
 
 
 def add_arguments(parser):
@@ -27,7 +29,7 @@ def add_arguments(parser):
     parser.add_argument("--class", dest="cls", choices=list(CLASSES), default="local_fault", help="episode class")
     parser.add_argument("--episodes", type=int, default=300, help="episodes drawn")
     parser.add_argument("--trace", type=int, default=None, metavar="E", help="trace episode E of the draw")
-    parser.add_argument("--watch", default=None, help="the relay traced (default: --relay)")
+    parser.add_argument("--watch", default=None, help="the relay traced (default: --relay; needed with --table)")
     parser.add_argument("--from", dest="lo", type=int, default=0, help="first sample traced")
     parser.add_argument("--to", dest="hi", type=int, default=100, help="sample after the last one traced")
     parser.add_argument("--table", action="store_true",
@@ -41,7 +43,7 @@ def run(args):
 
     from nestrelay.pipeline import build_plant_or_fail, eval_config, load_policies, nested_config, write_json
     from trainer import diagnose
-    from trainer.evaluate import CLASSES, CallableBank, RLBank
+    from trainer.evaluate import CLASSES, CallableBank, RLBank, table_draw
     from trainer.graded import graded_policies
 
     torch.set_num_threads(1)
@@ -58,12 +60,17 @@ def run(args):
     plant = build_plant_or_fail(config)
     seed = 100 + int(config.data["nested"]["seed"])
     learned = RLBank(plant, {r: (net, norm) for r, (net, norm, _) in load_policies(policies, plant).items()})
-    if args.table:
+    if args.table and args.trace is None:
         return _table(args, config, plant, learned, policies, seed)
     ecfg = eval_config(config)
     teachers = graded_policies(plant, **nested_config(config, plant).guide_settings())
     try:
-        scen = diagnose.zone_scenarios(plant, args.relay, CLASSES[args.cls], args.episodes, seed)
+        if args.table:
+            if args.watch is None:
+                raise ValueError("--table --trace needs --watch (the relay traced)")
+            scen, _, seed = table_draw(plant, args.cls, args.episodes, seed)
+        else:
+            scen = diagnose.zone_scenarios(plant, args.relay, CLASSES[args.cls], args.episodes, seed)
         if args.trace is None:
             out = diagnose.versus(plant, {"rl": learned, "teacher": CallableBank(plant, teachers)}, scen, ecfg, seed)
         else:
@@ -109,12 +116,15 @@ def _table(args, config, plant, learned, policies: Path, seed: int) -> int:
         print(m, " / ".join(f"{100 * rates[c][m]['rate']:.2f}" for c in rates), "% (local / backup / remote / none)")
         for c in rates:
             print(f"    {c} {rates[c][m]['per_relay']} {rates[c][m]['kinds']}")
+            for r in rates[c][m]["listed"]:
+                print(f"      {episode_line(r)}")
     return 0
 
 
 def _text(out: dict) -> str:
     if "samples" in out:
-        lines = [f"{out['relay']} {out['class']} episode {out['episode']} (seed {out['seed']}), {out['watch']}: "
+        lines = [f"{out['relay'] or 'Table V'} {out['class']} episode {out['episode']} (seed {out['seed']}), "
+                 f"{out['watch']}: "
                  f"fault at {out['fault_step']}, cleared at {out['cleared_step']} by {out['cleared_by']}, "
                  f"trips {out['trip_step']}"]
         lines += [f"{s['n']:4d} act {s['action']:2d} teacher {s['teacher']:2d} i {s['i_pu']} v {s['v_pu']}"
@@ -123,6 +133,5 @@ def _text(out: dict) -> str:
     lines = [f"{out['relay']} {out['class']}: {out['episodes']} episodes (seed {out['seed']}), failed {out['failed']}"]
     lines += [f"  {m}: {k}" for m, k in out["kinds"].items()]
     lines.append(f"failed by rl only: {out['only_rl']}")
-    lines += [f"  episode {r['episode']}: {r['failures']}, rf {r['rf_ohm']} ohm, type {r['fault_type']}, "
-              f"fault at {r['fault_step']}, trips {r['trip_step']}" for r in out["listed"]]
+    lines += [f"  {episode_line(r)}" for r in out["listed"]]
     return "\n".join(lines)
