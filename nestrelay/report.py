@@ -135,8 +135,10 @@ def _failed_episodes(fr: dict, methods: list[str]) -> list[str]:
                                                       for row in fr.values()):
             lines += ["", f"{METHOD_LABELS[m]}: the same failed episodes, with the same trips."]
         elif rows:
+            n = next(iter(fr.values()))[m]["n"]
             lines += ["", f"{METHOD_LABELS[m]}: the failed episodes listed (trips in samples, -1 none, relays in "
-                      "section order; `nestrelay diagnose --table --class C --trace E --watch R` replays one):", ""]
+                      f"section order; `nestrelay diagnose --table --class C --episodes {n} --trace E --watch R` "
+                      "replays one):", ""]
             lines += [f"- {c.replace('_', ' ')} {episode_line(r)}" for c, r in rows]
     return lines
 

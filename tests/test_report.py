@@ -92,6 +92,7 @@ def test_markdown_lists_the_learned_relays_failed_episodes():
     assert ("- backup episode 1047 (due: R4): {'R3': 'FP_NO_FAULT'}, BG at line L24 at 0.31, rf 318.4 ohm, "
             "fault at 60, trips [-1, 95, 99, -1, -1]") in md
     assert "RL (int8 firmware): the same failed episodes, with the same trips." in md
+    assert f"--episodes {ROW['n']} --trace E" in md
     fr["backup"]["rl_int8"]["listed"] = [{**row, "trip_step": [-1, 95, -1, -1, -1]}]
     md = markdown({**REPORT, "failure_rates": fr})
     assert md.count("- backup episode 1047") == 2 and "the same failed episodes" not in md
