@@ -131,10 +131,12 @@ def _failed_episodes(fr: dict, methods: list[str]) -> list[str]:
     lines = []
     for m in (m for m in ("rl", "rl_int8") if m in methods):
         rows = [(c, r) for c, row in fr.items() for r in row[m].get("listed", [])]
+        if not rows:
+            continue
         if m == "rl_int8" and "rl" in methods and all(row[m].get("listed") == row["rl"].get("listed")
                                                       for row in fr.values()):
             lines += ["", f"{METHOD_LABELS[m]}: the same failed episodes, with the same trips."]
-        elif rows:
+        else:
             n = next(iter(fr.values()))[m]["n"]
             lines += ["", f"{METHOD_LABELS[m]}: the failed episodes listed (trips in samples, -1 none, relays in "
                       f"section order; `nestrelay diagnose --table --class C --episodes {n} --trace E --watch R` "

@@ -84,6 +84,8 @@ def test_markdown_lists_the_learned_relays_failed_episodes():
     """The failure-rate section lists the RL relays' failed episodes line by line; where the int8
     firmware failed the same episodes with the same trips it says so in one line; none listed: no list."""
     assert "failed episodes" not in markdown(REPORT)
+    none = {c: {m: {**ROW, "listed": []} for m in ("rl", "rl_int8")} for c in ("local_fault", "backup")}
+    assert "failed episodes" not in markdown({**REPORT, "failure_rates": none})
     row = {"episode": 1047, "failures": {"R3": "FP_NO_FAULT"}, "fault_at": "line L24 at 0.31", "fault_type": "BG",
            "rf_ohm": 318.4, "fault_step": 60, "trip_step": [-1, 95, 99, -1, -1], "relay": "R4"}
     fr = {c: {m: {**ROW, "listed": [row] if c == "backup" else []} for m in ("rl", "rl_int8", "threshold")}
