@@ -12,6 +12,11 @@ def run_cli(*args):
     return subprocess.run([sys.executable, "-m", "nestrelay.cli", "diagnose", *args], capture_output=True, text=True)
 
 
+def _before(trips, hi: int) -> list[int]:
+    """Trip steps as a trace to sample ``hi`` sees them (a later trip: -1, none)."""
+    return [t if t < hi else -1 for t in trips]
+
+
 def test_versus_counts_both_and_the_trace_reproduces_a_listed_episode(untrained_r5, tmp_path):
     r = run_cli("--policies", str(untrained_r5), "--relay", "R5", "--episodes", "12", "--json", "--out", str(tmp_path))
     assert r.returncode == 0, r.stderr
@@ -28,8 +33,7 @@ def test_versus_counts_both_and_the_trace_reproduces_a_listed_episode(untrained_
     assert r.returncode == 0, r.stderr
     tr = json.loads(r.stdout)
     assert tr["fault_step"] == row["fault_step"] and [s["n"] for s in tr["samples"]] == list(range(hi))
-    early = lambda trips: [t if t < hi else -1 for t in trips]  # noqa: E731
-    assert early(tr["trip_step"].values()) == early(row["trip_step"]["rl"])
+    assert _before(tr["trip_step"].values(), hi) == _before(row["trip_step"]["rl"], hi)
     r5 = list(tr["trip_step"]).index("R5")
     assert all(s["actions"][r5] == s["action"] for s in tr["samples"])
 
@@ -70,8 +74,7 @@ def test_table_lists_its_failed_episodes_and_traces_one_of_them(untrained_r5):
     assert r.returncode == 0, r.stderr
     tr = json.loads(r.stdout)
     assert tr["relay"] is None and tr["fault_step"] == row["fault_step"]
-    early = lambda trips: [t if t < hi else -1 for t in trips]  # noqa: E731
-    assert early(tr["trip_step"].values()) == early(row["trip_step"])
+    assert _before(tr["trip_step"].values(), hi) == _before(row["trip_step"], hi)
 
 
 @pytest.mark.parametrize("args, needle", [
