@@ -6,13 +6,17 @@ half-written artifact under its final name.
 
 from __future__ import annotations
 
+import hashlib
 import json
+import pickle
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from export.common import write_atomic
 from nestrelay.errors import UserError
+from trainer.distributed import ray_session
 
 
 def write_json(path: Path, obj) -> None:
@@ -182,10 +186,95 @@ def baseline_config(config):
     return typed_section(config, "baselines", BaselineConfig.from_dict)
 
 
+@dataclass(frozen=True)
+class BankSpec:
+    """What an evaluation's banks are built from, in this process or in a Ray worker: the config, the
+    float policies' folder, whether its int8 export runs too (``rl_int8``), the baselines' settings."""
+    config: object
+    policies_dir: str
+    int8: bool
+    threshold: tuple          # (pickup_a (R,), delay_steps (R,))
+    inverse_time: tuple       # (pickup_a (R,), time_dial (R,))
+
+
+def build_banks(spec: BankSpec, plant, loaded: dict | None = None) -> dict:
+    """``{method: bank}`` for ``spec`` on ``plant``, in the report's order (``loaded``: the float
+    policies if already loaded)."""
+    from trainer import evaluate as ev
+
+    loaded = loaded or load_policies(Path(spec.policies_dir), plant)
+    banks = {"rl": ev.RLBank(plant, {r: (net, norm) for r, (net, norm, _) in loaded.items()})}
+    if spec.int8:
+        from nestrelay.export_stage import firmware_bank, load_firmware_policies
+
+        banks["rl_int8"] = firmware_bank(plant, load_firmware_policies(Path(spec.policies_dir) / "export"))
+    banks["threshold"] = ev.ThresholdBank(plant, *spec.threshold)
+    banks["inverse_time"] = ev.InverseTimeRelays(plant, *spec.inverse_time, baseline_config(spec.config))
+    return banks
+
+
+_WORKER_STATE: dict = {}   # per Ray worker process: the plant and banks of the last spec seen
+
+
+def _worker_banks(spec: BankSpec):
+    key = hashlib.sha256(pickle.dumps(spec)).hexdigest()
+    if key not in _WORKER_STATE:
+        import torch
+
+        torch.set_num_threads(1)
+        _WORKER_STATE.clear()
+        plant = build_plant_or_fail(spec.config)
+        _WORKER_STATE[key] = (plant, build_banks(spec, plant))
+    return _WORKER_STATE[key]
+
+
+def _ray_batch(spec: BankSpec, method: str, scen, idx, cfg, seed: int):
+    from trainer import evaluate as ev
+
+    plant, banks = _worker_banks(spec)
+    return ev.run_batch(plant, banks[method], scen, idx, cfg, seed)
+
+
+def _ray_security(spec: BankSpec, method: str, cfg, seed: int, hours: float) -> dict:
+    from trainer import evaluate as ev
+
+    plant, banks = _worker_banks(spec)
+    return ev.security_run(plant, banks[method], cfg, seed, hours)
+
+
+class RayRunner:
+    """The evaluation's runs as Ray tasks (``trainer.distributed``), one per lockstep batch of
+    episodes and one per method's security hours: each worker builds the plant and banks of
+    ``spec`` once, and every task returns what ``trainer.evaluate.SerialRunner`` returns for it
+    (episodes carry their own noise streams, so results do not depend on where a batch runs)."""
+
+    def __init__(self, spec: BankSpec, cfg, progress: bool = True):
+        self.spec, self.cfg, self.progress = spec, cfg, progress
+
+    def episodes(self, jobs: list, desc: str) -> list:
+        from trainer import evaluate as ev
+        from trainer.distributed import run_tasks
+
+        pieces = [(j, idx) for j in jobs for idx in ev.batches(len(j.scen), self.cfg)]
+        parts = iter(run_tasks(_ray_batch, [(self.spec, j.method, j.scen, idx, self.cfg, j.seed)
+                                            for j, idx in pieces], desc=desc if self.progress else None))
+        return [ev.concat_results([next(parts) for _ in ev.batches(len(j.scen), self.cfg)]) for j in jobs]
+
+    def security(self, methods: list[str], seed: int, hours: float, desc: str) -> dict:
+        from trainer.distributed import run_tasks
+
+        done = run_tasks(_ray_security, [(self.spec, m, self.cfg, seed, hours) for m in methods],
+                         desc=desc if self.progress else None)
+        return dict(zip(methods, done, strict=True))
+
+
 def run_evaluation(config, policies_dir: Path, out: Path, episodes: int | None = None, progress: bool = True,
-                   int8_policies: dict | None = None, security_hours: float | None = None) -> dict:
+                   int8: bool = False, security_hours: float | None = None, workers: int = 1,
+                   address: str | None = None) -> dict:
     """Table V, response times, robustness and security for every method on identical episodes;
-    writes the plots into ``out`` and returns the report sections."""
+    writes the plots into ``out`` and returns the report sections. ``int8``: the export in
+    ``policies_dir/export`` runs too. ``workers`` > 1 or an ``address``: the runs go to Ray (a local
+    cluster of ``workers`` CPUs, or the cluster at ``address``), with the same results."""
     import torch
 
     from nestrelay import report as rp
@@ -196,25 +285,23 @@ def run_evaluation(config, policies_dir: Path, out: Path, episodes: int | None =
     ecfg = eval_config(config, episodes)
     bcfg = baseline_config(config)
     seed = int(config.data["nested"]["seed"])
-    loaded = load_policies(policies_dir, plant)
     study = ev.current_study(plant, ecfg.pdf_episodes, seed + 7)
-    th_pick, th_delay = ev.threshold_settings(plant, study, bcfg)
-    it_pick, it_td = ev.inverse_time_settings(plant, bcfg)
-    banks = {"rl": ev.RLBank(plant, {r: (net, norm) for r, (net, norm, _) in loaded.items()})}
-    if int8_policies:
-        from nestrelay.export_stage import firmware_bank
-
-        banks["rl_int8"] = firmware_bank(plant, int8_policies)
-    banks["threshold"] = ev.ThresholdBank(plant, th_pick, th_delay)
-    banks["inverse_time"] = ev.InverseTimeRelays(plant, it_pick, it_td, bcfg)
-    kept = {}
-    failure_rates = ev.failure_rates(plant, banks, ecfg, seed + 100, progress, keep=kept)
-    response, samples = ev.response_times(plant, kept, list(banks))
-    peak_pu = plant.calibration.i_peak_pu
-    floor = ev.level_floor(plant, kept, max(ecfg.robustness_pct, default=0) / 100, peak_pu)
-    robustness = ev.robustness(plant, banks, ecfg, seed + 200, progress=progress)
-    hours = ecfg.security_hours if security_hours is None else security_hours
-    security = ev.security(plant, banks, ecfg, seed + 300, hours, progress) if hours > 0 else {}
+    spec = BankSpec(config, str(policies_dir), int8, ev.threshold_settings(plant, study, bcfg),
+                    ev.inverse_time_settings(plant, bcfg))
+    (th_pick, th_delay), (it_pick, it_td) = spec.threshold, spec.inverse_time
+    loaded = load_policies(policies_dir, plant)
+    banks = build_banks(spec, plant, loaded)
+    with ray_session(workers, address):
+        runner = (RayRunner(spec, ecfg, progress) if workers > 1 or address
+                  else ev.SerialRunner(plant, banks, ecfg, progress))
+        kept = {}
+        failure_rates = ev.failure_rates(plant, banks, ecfg, seed + 100, progress, keep=kept, runner=runner)
+        response, samples = ev.response_times(plant, kept, list(banks))
+        peak_pu = plant.calibration.i_peak_pu
+        floor = ev.level_floor(plant, kept, max(ecfg.robustness_pct, default=0) / 100, peak_pu)
+        robustness = ev.robustness(plant, banks, ecfg, seed + 200, progress=progress, runner=runner)
+        hours = ecfg.security_hours if security_hours is None else security_hours
+        security = ev.security(plant, banks, ecfg, seed + 300, hours, progress, runner) if hours > 0 else {}
     names, cal = plant.section.names, plant.calibration
     backstop = np.flatnonzero(cal.bs_pu)   # the relays with a step backstop (section 4a)
     settings = {"threshold": {"pickup_a": dict(zip(names, np.round(th_pick, 3).tolist(), strict=True)),
@@ -260,11 +347,15 @@ def run_evaluation(config, policies_dir: Path, out: Path, episodes: int | None =
             "plots": ["current_pdfs.png", "robustness.png", "response_times.png"]}
 
 
+def has_export(policies_dir: Path) -> bool:
+    """Whether ``policies_dir`` holds an export (``export/manifest.json``)."""
+    return (Path(policies_dir) / "export" / "manifest.json").exists()
+
+
 def int8_policies_for(policies_dir: Path) -> dict | None:
     """The int8 firmware policies of an export (``<policies>/export``) as callables, or None."""
-    folder = Path(policies_dir) / "export"
-    if not (folder / "manifest.json").exists():
+    if not has_export(policies_dir):
         return None
     from nestrelay.export_stage import load_firmware_policies
 
-    return load_firmware_policies(folder)
+    return load_firmware_policies(Path(policies_dir) / "export")

@@ -16,7 +16,8 @@ DATA = Path(__file__).resolve().parent / "data"
 ADDED = {"calibration": {"normal_episodes": 200, "normal_seed": 5, "normal_samples": 64},
          "teacher": {"flat_counters": [1, 5, 9, 9], "flat_delta_mult": 5.0, "decline_counters": [1, 5, 7, 9],
                      "decline_delta_mult": 3.0},
-         "evaluation": {"settle_cycles": 3.0, "batch": 1000, "drift_every_cycles": 30.0, "drift_step": 0.01},
+         "evaluation": {"settle_cycles": 3.0, "batch": 1000, "drift_every_cycles": 30.0, "drift_step": 0.01,
+                        "security_segment_s": 20.0},
          # the emulator's table (it trains nothing)
          "emulator": {"bitrate": 500000, "heartbeat_ms": 250.0, "status_period_ms": 1000.0,
                       "freshness_window_ms": 20.0, "trip_burst": 3, "trip_burst_gap_ms": 1.0, "trip_repeat_ms": 100.0,

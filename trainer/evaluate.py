@@ -51,6 +51,7 @@ class EvalConfig:
     batch: int = 1000
     drift_every_cycles: float = 30.0     # security run: load re-drawn every this many cycles
     drift_step: float = 0.01             # random-walk step of the trend and of each local multiplier
+    security_segment_s: float = 20.0     # security run: parallel segments of this length
 
     @classmethod
     def from_dict(cls, d: dict) -> EvalConfig:
@@ -60,8 +61,8 @@ class EvalConfig:
         cfg = cls(**d)
         if cfg.episodes_per_class < 1 or cfg.horizon_cycles <= 0 or cfg.batch < 1:
             raise ValueError("evaluation: episodes_per_class, horizon_cycles and batch must be > 0")
-        if cfg.security_hours < 0 or cfg.pdf_episodes < 10:
-            raise ValueError("evaluation: security_hours must be >= 0 and pdf_episodes >= 10")
+        if cfg.security_hours < 0 or cfg.pdf_episodes < 10 or cfg.security_segment_s <= 0:
+            raise ValueError("evaluation: security_hours must be >= 0, pdf_episodes >= 10 and security_segment_s > 0")
         return cfg
 
 
@@ -177,17 +178,51 @@ def even_split(n: int, parts: int) -> list[int]:
     return [n // parts + (1 if k < n % parts else 0) for k in range(parts)]
 
 
-def _batched(plant, bank, scen, cfg: EvalConfig, seed: int) -> RunResult:
+def run_batch(plant: Plant, bank, scen: Scenarios, idx: np.ndarray, cfg: EvalConfig, seed: int) -> RunResult:
+    """Episodes ``idx`` of the draw ``scen`` (noise seed ``seed``) in one lockstep batch."""
     spc = plant.samples_per_cycle
     horizon = int(round(cfg.horizon_cycles * spc))
     settle = int(round(cfg.settle_cycles * spc))
-    parts = [run_episodes(plant, bank, scen.subset(idx), horizon, settle, seed, idx)
-             for idx in batches(len(scen), cfg)]
+    return run_episodes(plant, bank, scen.subset(idx), horizon, settle, seed, idx)
+
+
+def concat_results(parts: list[RunResult]) -> RunResult:
+    """The batches of one draw as one result, in order."""
     cat = lambda f: np.concatenate([getattr(p.record, f) for p in parts])  # noqa: E731
     rec = EpisodeRecord(**{f: cat(f) for f in EpisodeRecord.__dataclass_fields__})
     return RunResult(rec, np.concatenate([p.kinds for p in parts]),
                      np.concatenate([p.open_step for p in parts]), max(p.steps for p in parts),
                      np.concatenate([p.backstop_tripped for p in parts]))
+
+
+def _batched(plant, bank, scen, cfg: EvalConfig, seed: int) -> RunResult:
+    return concat_results([run_batch(plant, bank, scen, idx, cfg, seed) for idx in batches(len(scen), cfg)])
+
+
+@dataclass(frozen=True)
+class Job:
+    """One independent run of an evaluation: bank ``method`` on the draw ``scen``, noise seed ``seed``."""
+    method: str
+    scen: Scenarios
+    seed: int
+
+
+class SerialRunner:
+    """Runs an evaluation's jobs one after another in this process. A runner is what the evaluation's
+    functions hand their independent runs to: ``episodes(jobs, desc)`` returns each job's
+    ``RunResult`` in order, ``security(methods, seed, hours, desc)`` each method's ``security_run``.
+    ``nestrelay.pipeline.RayRunner`` is the other one, with the same results."""
+
+    def __init__(self, plant: Plant, banks: dict, cfg: EvalConfig, progress: bool = True):
+        self.plant, self.banks, self.cfg, self.progress = plant, banks, cfg, progress
+
+    def episodes(self, jobs: list[Job], desc: str) -> list[RunResult]:
+        return [_batched(self.plant, self.banks[j.method], j.scen, self.cfg, j.seed)
+                for j in tqdm(jobs, desc=desc, disable=not self.progress, leave=False)]
+
+    def security(self, methods: list[str], seed: int, hours: float, desc: str) -> dict:
+        return {m: security_run(self.plant, self.banks[m], self.cfg, seed, hours)
+                for m in tqdm(methods, desc=desc, disable=not self.progress, leave=False)}
 
 
 def class_scenarios(plant: Plant, cls: EvalClass, n: int, seed: int,
@@ -333,17 +368,20 @@ def table_draw(plant: Plant, cname: str, n: int, seed: int) -> tuple[Scenarios, 
 
 
 def failure_rates(plant: Plant, banks: dict, cfg: EvalConfig, seed: int, progress: bool = True,
-                  keep: dict | None = None, listed: int = 20) -> dict:
+                  keep: dict | None = None, listed: int = 20, runner=None) -> dict:
     """Table V: ``{class: {method: {rate, ci, n, per_relay, kinds, backstop_trips, listed}}}`` on
     identical episodes; ``listed``: the first ``listed`` failed episodes (``episode_row``, with the
-    relay due to trip), whose index ``nestrelay diagnose --table --trace`` replays."""
+    relay due to trip), whose index ``nestrelay diagnose --table --trace`` replays. ``runner``: where
+    the runs go (default: a ``SerialRunner`` over ``banks``)."""
+    runner = runner or SerialRunner(plant, banks, cfg, progress)
     names = plant.section.names
+    draws = {cname: table_draw(plant, cname, cfg.episodes_per_class, seed) for cname in CLASSES}
+    results = iter(runner.episodes([Job(m, scen, s) for scen, _, s in draws.values() for m in banks], "evaluate"))
     out = {}
-    for cname in CLASSES:
-        scen, who, s = table_draw(plant, cname, cfg.episodes_per_class, seed)
+    for cname, (scen, who, _) in draws.items():
         out[cname] = {}
-        for method, bank in tqdm(banks.items(), desc=f"evaluate {cname}", disable=not progress, leave=False):
-            res = _batched(plant, bank, scen, cfg, s)
+        for method in banks:
+            res = next(results)
             failed = episode_failed(res.kinds)
             entry = _rate(failed)
             entry["per_relay"] = {names[r]: round(float(failed[who == r].mean()), 6)
@@ -413,24 +451,31 @@ def _stats(x: np.ndarray) -> dict:
 
 
 def robustness(plant: Plant, banks: dict, cfg: EvalConfig, seed: int, relay: str = "R5",
-               progress: bool = True) -> dict:
+               progress: bool = True, runner=None) -> dict:
     """Failure rate of ``relay``'s scenarios (local fault, remote fault, no fault in equal parts) as
     the load grows past the training range: peak load (trend only at the top, widened by x%) and
     mean load (the whole range shifted up by x%), policies and settings untouched. Per point and
     method also which relay failed how (``kinds``: ``{"R1 FP_NO_FAULT": n}``, see ``kind_counts``)."""
-    out = {}
+    runner = runner or SerialRunner(plant, banks, cfg, progress)
     n = max(30, cfg.episodes_per_class // 5)
     classes = [EvalClass.LOCAL_FAULT, EvalClass.REMOTE_FAULT, EvalClass.NO_FAULT]
-    for sweep, fn in (("peak_load", peak_trend_range), ("mean_load", mean_trend_range)):
-        res = {"increase_pct": list(cfg.robustness_pct), **{m: [] for m in banks}, "ci": {m: [] for m in banks},
-               "kinds": {m: [] for m in banks}, "n": n}
-        for x in tqdm(cfg.robustness_pct, desc=f"robustness {sweep}", disable=not progress, leave=False):
+    sweeps = {"peak_load": peak_trend_range, "mean_load": mean_trend_range}
+    jobs = []
+    for fn in sweeps.values():
+        for x in cfg.robustness_pct:
             tr = fn(plant.scenario, float(x))
             rng = np.random.default_rng(seed + int(x))
             scen = Scenarios.concat([plant.sampler.sample(rng, n // 3, cls=c, relay=relay, trend_range=tr)
                                     for c in classes])
-            for m, bank in banks.items():
-                kinds = _batched(plant, bank, scen, cfg, seed).kinds
+            jobs += [Job(m, scen, seed) for m in banks]
+    results = iter(runner.episodes(jobs, "robustness"))
+    out = {}
+    for sweep in sweeps:
+        res = {"increase_pct": list(cfg.robustness_pct), **{m: [] for m in banks}, "ci": {m: [] for m in banks},
+               "kinds": {m: [] for m in banks}, "n": n}
+        for _ in cfg.robustness_pct:
+            for m in banks:
+                kinds = next(results).kinds
                 r = _rate(episode_failed(kinds))
                 res[m].append(round(r["rate"], 6))
                 res["ci"][m].append(r["ci"])
@@ -440,36 +485,38 @@ def robustness(plant: Plant, banks: dict, cfg: EvalConfig, seed: int, relay: str
 
 
 def security(plant: Plant, banks: dict, cfg: EvalConfig, seed: int, hours: float,
-             progress: bool = True) -> dict:
-    """False trips per hour of normal operation: ``hours`` of simulated time split over parallel
+             progress: bool = True, runner=None) -> dict:
+    """False trips per hour of normal operation, every method on the same hours (``security_run``)."""
+    runner = runner or SerialRunner(plant, banks, cfg, progress)
+    return runner.security(list(banks), seed, hours, "security")
+
+
+def security_run(plant: Plant, bank, cfg: EvalConfig, seed: int, hours: float) -> dict:
+    """False trips of one bank in ``hours`` of simulated normal operation, split over parallel
     segments, load drifting (a bounded random walk of the trend and the local multipliers, re-drawn
     every ``drift_every_cycles``) within the training range, noise on."""
     spc = plant.samples_per_cycle
-    seg_s = 20.0
+    seg_s = cfg.security_segment_s
     n_seg = max(1, int(np.ceil(hours * 3600.0 / seg_s)))
     steps = int(seg_s * plant.f_hz * spc)
     every = int(cfg.drift_every_cycles * spc)
-    out = {}
     lo, hi = plant.scenario.trend_range
     llo, lhi = plant.scenario.local_range
-    for method, bank in banks.items():
-        rng = np.random.default_rng(seed)
-        scen = plant.sampler.sample(rng, n_seg, cls=EvalClass.NO_FAULT)
-        sim = FeederSim(plant, steps, np.random.default_rng(seed + 1))
-        sim.reset(scen, episode_noise(plant, seed + 1, np.arange(n_seg)))
-        bank.reset(n_seg)
-        trend = scen.trend.copy()
-        local = scen.load_mult / trend[:, None]
-        drng = np.random.default_rng(seed + 2)
-        for n in tqdm(range(steps), desc=f"security {method}", disable=not progress, leave=False, miniters=2000):
-            acts, trips = bank.decide(sim)
-            sim.step(acts, trips)
-            if (n + 1) % every == 0:
-                trend = np.clip(trend + cfg.drift_step * drng.standard_normal(n_seg), lo, hi)
-                local = np.clip(local + cfg.drift_step * drng.standard_normal(local.shape), llo, lhi)
-                sim.update_loads(trend[:, None] * local, trend)
-        trips = int((sim.trip_step >= 0).sum())
-        sim_hours = n_seg * seg_s / 3600.0
-        out[method] = {"false_trips_per_hour": round(trips / sim_hours, 4), "false_trips": trips,
-                       "hours": round(sim_hours, 4), "segments": n_seg, "segment_s": seg_s}
-    return out
+    scen = plant.sampler.sample(np.random.default_rng(seed), n_seg, cls=EvalClass.NO_FAULT)
+    sim = FeederSim(plant, steps, np.random.default_rng(seed + 1))
+    sim.reset(scen, episode_noise(plant, seed + 1, np.arange(n_seg)))
+    bank.reset(n_seg)
+    trend = scen.trend.copy()
+    local = scen.load_mult / trend[:, None]
+    drng = np.random.default_rng(seed + 2)
+    for n in range(steps):
+        acts, trips = bank.decide(sim)
+        sim.step(acts, trips)
+        if (n + 1) % every == 0:
+            trend = np.clip(trend + cfg.drift_step * drng.standard_normal(n_seg), lo, hi)
+            local = np.clip(local + cfg.drift_step * drng.standard_normal(local.shape), llo, lhi)
+            sim.update_loads(trend[:, None] * local, trend)
+    trips = int((sim.trip_step >= 0).sum())
+    sim_hours = n_seg * seg_s / 3600.0
+    return {"false_trips_per_hour": round(trips / sim_hours, 4), "false_trips": trips,
+            "hours": round(sim_hours, 4), "segments": n_seg, "segment_s": seg_s}

@@ -9,6 +9,7 @@ on a virtual CAN bus (the emulator, ``[emulator] demo_episodes`` per class), and
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 
@@ -22,7 +23,7 @@ def add_arguments(parser):
 def run(args):
     from nestrelay.commands.emulate import summary_lines
     from nestrelay.emulation import run_emulation
-    from nestrelay.export_stage import load_firmware_policies, run_export
+    from nestrelay.export_stage import run_export
     from nestrelay.pipeline import run_evaluation, run_training, write_atomic, write_json
     from nestrelay.report import markdown
 
@@ -37,8 +38,7 @@ def run(args):
     print("[demo] 2/4 export (ONNX, int8 QDQ, C tables) and firmware build")
     export = run_export(config, out, out / "export", progress=progress)
     print("[demo] 3/4 evaluation against the threshold and inverse-time baselines")
-    int8 = load_firmware_policies(out / "export")
-    evaluation = run_evaluation(config, out, out, progress=progress, int8_policies=int8)
+    evaluation = run_evaluation(config, out, out, progress=progress, int8=True, workers=os.cpu_count() or 1)
     episodes = int(config.data["emulator"]["demo_episodes"])
     print(f"[demo] 4/4 the int8 firmware on a virtual CAN bus ({episodes} episodes per class)")
     emulator = run_emulation(config, out, out, episodes=episodes, log_path=out / "can.log", progress=progress)

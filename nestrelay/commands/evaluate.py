@@ -6,6 +6,7 @@ and the plots into ``--out`` (default: ``<policies>/evaluation``)."""
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 from nestrelay.config import load_config
@@ -17,18 +18,26 @@ def add_arguments(parser):
     parser.add_argument("--security-hours", type=float, default=None, help="simulated hours of normal operation")
     parser.add_argument("--no-int8", action="store_true", help="skip the int8 firmware policies")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                        help="CPUs for a local Ray cluster (default: this machine's; 1: no Ray, this process)")
+    parser.add_argument("--address", default=None,
+                        help="a running Ray cluster for the runs (e.g. auto, ray://host:10001)")
 
 
 def run(args):
     from export.common import write_atomic
-    from nestrelay.pipeline import int8_policies_for, policies_folder, run_evaluation, write_json
+    from nestrelay.errors import UserError
+    from nestrelay.pipeline import has_export, policies_folder, run_evaluation, write_json
     from nestrelay.report import markdown
 
     config = load_config(args.config, args.seed)
     policies = policies_folder(args.policies)
     out = Path(args.out or policies / "evaluation")
-    int8 = None if args.no_int8 else int8_policies_for(policies)
-    result = run_evaluation(config, policies, out, args.episodes, not args.no_progress, int8, args.security_hours)
+    if args.workers < 1:
+        raise UserError(f"--workers must be >= 1, got {args.workers}")
+    int8 = not args.no_int8 and has_export(policies)
+    result = run_evaluation(config, policies, out, args.episodes, not args.no_progress, int8, args.security_hours,
+                            args.workers, args.address)
     md = markdown(result)
     write_json(out / "evaluation.json", result)
     write_atomic(out / "evaluation.md", md)
