@@ -10,13 +10,16 @@ markers, the trip and status frames, with the trip frames' MACs checked), so the
 
 from __future__ import annotations
 
+import io
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from emulator.can.codec import NO_OWNER, BreakerStatus, Codec, FaultMarker, Trip
+from emulator.can.errors import CanConfigError
 from emulator.can.secoc import KeyStore, Verdict, Verifier
 
 ROLES = ("primary", "backup")
@@ -91,3 +94,34 @@ def stats_ms(x) -> dict:
         return {"median": None, "p95": None, "max": None, "n": 0}
     return {"median": round(float(np.median(x)), 3), "p95": round(float(np.percentile(x, 95)), 3),
             "max": round(float(x.max()), 3), "n": int(x.size)}
+
+
+def read_candump(path) -> list:
+    """Every frame (``can.Message``) of a candump ``.log`` file (python-can's CanutilsLogReader, the
+    format the emulator and capture_replay.py write), read whole before any is used, so a bad line is
+    found before a frame is sent. CanConfigError naming the file (and the line) if it is not one."""
+    from can.io.canutils import CanutilsLogReader
+
+    path = Path(path)
+    if path.suffix != ".log":
+        raise CanConfigError(f"candump log {path}: expected a .log file (candump -L format)")
+    try:
+        text = path.read_text(encoding="ascii")
+    except FileNotFoundError:
+        raise CanConfigError(f"candump log {path}: no such file") from None
+    except UnicodeDecodeError:
+        raise CanConfigError(f"candump log {path}: not text (a candump .log is ASCII)") from None
+    except OSError as exc:
+        raise CanConfigError(f"candump log {path}: cannot read it ({exc.strerror})") from None
+    frames = []
+    for n, line in enumerate(text.splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            frames += list(CanutilsLogReader(io.StringIO(line)))
+        except (ValueError, IndexError):
+            shown = line.strip()
+            shown = shown if len(shown) <= 40 else shown[:40] + "..."
+            raise CanConfigError(f"candump log {path}, line {n}: not a frame '(TIME) CHANNEL ID#DATA' "
+                                 f"({shown!r})") from None
+    return frames

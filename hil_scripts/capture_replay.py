@@ -12,8 +12,8 @@ udp_multicast only inside a network namespace of its own (hil_scripts/run_in_net
 
 from __future__ import annotations
 
-import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -25,19 +25,28 @@ def capture(args) -> dict:
     import can
 
     from emulator.can.bus import BusKind, open_bus
+    from emulator.can.errors import CanConfigError
 
+    out = Path(args.out)
+    if not 0 < args.seconds < math.inf:
+        raise CanConfigError(f"--seconds must be a finite number > 0, got {args.seconds}")
+    if out.suffix != ".log" or not out.parent.is_dir():
+        raise CanConfigError(f"--out {out}: a .log file in an existing folder")
     bus = open_bus(BusKind.parse(args.bus), args.channel)
-    partial = Path(args.out).with_name(f".{Path(args.out).stem}.partial.log")
+    partial = out.with_name(f".{out.stem}.partial.log")
     n = 0
-    with can.Logger(str(partial)) as log:
-        end = time.monotonic() + args.seconds
-        while time.monotonic() < end:
-            f = bus.recv(timeout=0.1)
-            if f is not None:
-                log.on_message_received(f)
-                n += 1
-    bus.shutdown()
-    partial.replace(args.out)
+    try:
+        with can.Logger(str(partial)) as log:
+            end = time.monotonic() + args.seconds
+            while time.monotonic() < end:
+                f = bus.recv(timeout=0.1)
+                if f is not None:
+                    log.on_message_received(f)
+                    n += 1
+        partial.replace(out)
+    finally:
+        bus.shutdown()
+        partial.unlink(missing_ok=True)
     return {"captured": n, "log": args.out, "seconds": args.seconds}
 
 
@@ -45,23 +54,26 @@ def replay(args) -> dict:
     import can
 
     from emulator.can.bus import BusKind, open_bus
+    from emulator.recorder import read_candump
 
-    if not Path(args.log).is_file():
-        raise SystemExit(f"capture_replay: no such log {args.log}")
+    frames = read_candump(args.log)     # the whole log first: a bad line sends nothing
     bus = open_bus(BusKind.parse(args.bus), args.channel)
     n = 0
-    with can.LogReader(args.log) as reader:
-        frames = reader if args.fast else can.MessageSync(reader, timestamps=True)
-        for f in frames:
+    try:
+        for f in frames if args.fast else can.MessageSync(frames, timestamps=True):
             bus.send(can.Message(arbitration_id=f.arbitration_id, data=bytes(f.data),
                                  is_extended_id=f.is_extended_id))
             n += 1
-    bus.shutdown()
+    finally:
+        bus.shutdown()
     return {"replayed": n, "log": args.log}
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    from emulator.can.errors import CanConfigError
+    from nestrelay.cli import OneLineParser
+
+    p = OneLineParser(prog="capture_replay", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="what", required=True)
     c = sub.add_parser("capture")
     c.add_argument("--out", required=True)
@@ -73,7 +85,12 @@ def main(argv=None) -> int:
         q.add_argument("--bus", default="socketcan", choices=("socketcan", "udp_multicast", "virtual"))
         q.add_argument("--channel", default=None)
     args = p.parse_args(argv)
-    print(json.dumps(capture(args) if args.what == "capture" else replay(args)))
+    try:
+        result = capture(args) if args.what == "capture" else replay(args)
+    except CanConfigError as exc:        # bad input: one line, status 2 (as nestrelay's errors)
+        print(f"capture_replay {args.what}: error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(result))
     return 0
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -70,6 +71,8 @@ def _read_toml(path: Path) -> dict:
         raise UserError(f"config file not found: {path}") from None
     except tomllib.TOMLDecodeError as exc:
         raise UserError(f"config file {path} is not valid TOML: {exc}") from None
+    except UnicodeDecodeError:
+        raise UserError(f"config file {path} is not valid TOML: not UTF-8 text") from None
     except OSError as exc:
         raise UserError(f"cannot read config file {path}: {exc.strerror}") from None
 
@@ -89,6 +92,15 @@ def _type_ok(value, ref) -> bool:
         if ref and value:
             return all(_type_ok(v, ref[0]) for v in value)
         return True
+    return True
+
+
+def _finite(value) -> bool:
+    """No nan or inf anywhere in a value (TOML has both; no config key means either)."""
+    if isinstance(value, float):
+        return math.isfinite(value)
+    if isinstance(value, list | dict):
+        return all(_finite(v) for v in (value.values() if isinstance(value, dict) else value))
     return True
 
 
@@ -113,6 +125,8 @@ def _check_tree(values: dict, schema: dict, where: str, path: str) -> None:
         elif not _type_ok(value, ref):
             raise UserError(f"{path}: config key '{name}' has the wrong type "
                             f"(got {type(value).__name__} {value!r}, expected {type(ref).__name__})")
+        if not _finite(value):
+            raise UserError(f"{path}: config key '{name}' must be finite, got {value!r}")
 
 
 def _merge(base: dict, values: dict, sources: dict, source: str, where: str = "") -> None:

@@ -155,18 +155,28 @@ def run_emulation(config, policies_dir: Path, out: Path, classes=CLASS_NAMES, ep
     writer = None
     if log_path is not None:
         log_path = Path(log_path)
-        log_path.parent.mkdir(parents=True, exist_ok=True)
+        if not log_path.parent.is_dir():
+            raise UserError(f"--log {log_path}: no such folder {log_path.parent}")
+        if log_path.is_dir():
+            raise UserError(f"--log {log_path}: is a folder")
         partial = log_path.with_name(f".{log_path.stem}.partial{log_path.suffix or '.log'}")
-        writer = can.Logger(str(partial))
+        try:
+            writer = can.Logger(str(partial))
+        except (OSError, ValueError) as exc:
+            raise UserError(f"--log {log_path}: cannot write it ({exc})") from None
     try:
         emulator = FeederEmulator(setup, [int8[r].tables for r in names], emu, keys, bus_kind, channel, clock_kind,
                                   logger=writer.on_message_received if writer is not None else None,
                                   inject=injects, seed=seed)
     except ValueError as exc:           # EmulatorError, the CAN layer's CanConfigError
+        if writer is not None:
+            writer.stop()
+            partial.unlink(missing_ok=True)
         raise UserError(str(exc).splitlines()[0]) from None
     per_class, outcomes_all, agree_n, agree_eq, mismatched = {}, [], 0, 0, []
     wall = 0.0
     sim_s = 0.0
+    done = False
     try:
         for cname in classes:
             scen, _, s = ev.table_draw(plant, cname, ecfg.episodes_per_class, seed)
@@ -192,10 +202,13 @@ def run_emulation(config, policies_dir: Path, out: Path, classes=CLASS_NAMES, ep
             outcomes_all += outs
         if keep is not None:
             keep += outcomes_all
+        done = True
     finally:
         emulator.close()
         if writer is not None:
             writer.stop()
+            if not done:        # a failed run leaves no log behind
+                partial.unlink(missing_ok=True)
     if partial is not None:
         partial.replace(log_path)
     own_times = [EpisodeTimes(o.episode, o.owner, o.t_inception_s, o.trip_frame_s, o.status_open_s)

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from nestrelay.errors import UserError
-from nestrelay.pipeline import build_plant_or_fail, load_policies, write_atomic, write_json
+from nestrelay.pipeline import build_plant_or_fail, load_policies, staged_output, write_atomic, write_json
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -192,13 +192,13 @@ def run_export(config, policies_dir: Path, out: Path, progress: bool = True, par
                           "parity_observations": cp["n"], "calibration_observations": int(len(calib)),
                           "reference_equals_ort": summary["parity"]["reference_eq_ort_rows"] == cp["n"]}
     manifest = build_export_manifest(exports, plant.observation_spec)
-    out.mkdir(parents=True, exist_ok=True)
-    for arts in exports.values():
-        for name, data in arts.items():
-            write_atomic(out / name, data)
-    write_atomic(out / "manifest.json", manifest)
     result = {"relays": section, "folder": str(out), "firmware_library": "firmware/build/librfw.a"}
-    write_json(out / "export.json", result)
+    with staged_output(out) as tmp:
+        for arts in exports.values():
+            for name, data in arts.items():
+                write_atomic(tmp / name, data)
+        write_atomic(tmp / "manifest.json", manifest)
+        write_json(tmp / "export.json", result)
     return result
 
 
@@ -243,32 +243,66 @@ def firmware_bank(plant, policies: Mapping[str, FirmwarePolicy]):
     return CallableBank(plant, policies)
 
 
+def _export_manifest(folder: Path) -> dict:
+    """The export's manifest.json, checked to be one: its artifacts each with a sha256, its relays."""
+    path = folder / "manifest.json"
+    try:
+        doc = json.loads(path.read_bytes())
+    except OSError as exc:
+        raise UserError(f"cannot read {path}: {exc.strerror}") from None
+    except ValueError as exc:
+        raise UserError(f"{path}: not JSON ({str(exc).splitlines()[0]})") from None
+    arts = doc.get("artifacts") if isinstance(doc, dict) else None
+    if not isinstance(arts, dict) or not isinstance(doc.get("parity"), dict) or not doc["parity"] or not all(
+            isinstance(e, dict) and isinstance(e.get("sha256"), str) for e in arts.values()):
+        raise UserError(f"{path}: not an export manifest (an 'artifacts' table of sha256 hashes and the "
+                        "relays under 'parity')")
+    return doc
+
+
 def load_firmware_policies(folder: Path) -> dict[str, FirmwarePolicy]:
-    """``{relay: FirmwarePolicy}`` running the exported int8 tables in the C firmware. Every artifact
-    used is checked against the manifest's hashes first, and its table version against the firmware's."""
-    from export.manifest import verify_artifact
+    """``{relay: FirmwarePolicy}`` running the exported int8 tables in the C firmware. Every artifact of
+    the manifest (the ONNX models and C table sets too: the export is used whole or not at all) is
+    checked against its sha256 first, and each relay's table version against the firmware's."""
+    from export.manifest import sha256
     from firmware.layout import TABLES_VERSION
 
     folder = Path(folder)
-    try:
-        manifest = json.loads((folder / "manifest.json").read_text())
-    except (OSError, ValueError) as exc:
-        raise UserError(f"cannot read {folder / 'manifest.json'}: {exc}") from None
-    out = {}
-    for relay in sorted(manifest.get("parity", {})):
+    manifest = _export_manifest(folder)
+    data = {}
+    for name, entry in sorted(manifest["artifacts"].items()):
+        path = folder / name
+        if Path(name).name != name:
+            raise UserError(f"{folder / 'manifest.json'}: artifact name {name!r} is not a file name")
         try:
-            qdq = (folder / f"policy_{relay}.int8.onnx").read_bytes()
-            summ = (folder / f"summary_{relay}.json").read_bytes()
-            verify_artifact(manifest, f"policy_{relay}.int8.onnx", qdq)
-            verify_artifact(manifest, f"summary_{relay}.json", summ)
+            data[name] = path.read_bytes()
         except OSError as exc:
-            raise UserError(f"export artifact missing: {exc.filename}") from None
-        summary = json.loads(summ)
-        version = summary.get("tables_version")
+            raise UserError(f"export artifact {path}: cannot read it ({exc.strerror})") from None
+        if sha256(data[name]) != entry["sha256"]:
+            raise UserError(f"export artifact {path}: sha256 {sha256(data[name])[:16]}... does not match "
+                            f"the manifest's {entry['sha256'][:16]}... (changed since the export)")
+    out = {}
+    for relay in sorted(manifest["parity"]):
+        qdq_name, summ_name = f"policy_{relay}.int8.onnx", f"summary_{relay}.json"
+        for name in (qdq_name, summ_name):
+            if name not in data:
+                raise UserError(f"{folder / 'manifest.json'}: no artifact {name} for relay {relay}")
+        try:
+            summary = json.loads(data[summ_name])
+        except ValueError as exc:
+            raise UserError(f"{folder / summ_name}: not JSON ({str(exc).splitlines()[0]})") from None
+        version = summary.get("tables_version") if isinstance(summary, dict) else None
         if version != TABLES_VERSION:
             raise UserError(f"{folder}: {relay}'s export has table version {version or '3 or older'}, the "
                             f"firmware's is {TABLES_VERSION} (the supervision level, its reset interlock, the "
                             "step backstop and the decline reset, docs/relay_agent.md section 4a): run nestrelay "
                             "export again")
-        out[relay] = FirmwarePolicy(_tables_from_qdq(qdq, summary)[0])
+        try:
+            tables = _tables_from_qdq(data[qdq_name], summary)[0]
+        except UserError as exc:
+            raise UserError(f"{folder / qdq_name}: {exc}") from None
+        except Exception as exc:  # noqa: BLE001 - onnx, numpy and the table builder: a bad model or summary
+            raise UserError(f"{folder / qdq_name} with {summ_name}: not a table set the firmware takes "
+                            f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from None
+        out[relay] = FirmwarePolicy(tables)
     return out

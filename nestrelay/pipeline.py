@@ -1,12 +1,18 @@
 """The pipeline stages the CLI runs: training (with checkpoints and learning curves) and policy loading.
 
 Files are written atomically (temporary name, then rename), so an interrupted run leaves no
-half-written artifact under its final name.
+half-written artifact under its final name; a command's whole output folder is staged
+(``staged_output``), so a run that fails leaves nothing in it.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +23,39 @@ from nestrelay.errors import UserError
 
 def write_json(path: Path, obj) -> None:
     write_atomic(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+@contextmanager
+def staged_output(out: Path) -> Iterator[Path]:
+    """A fresh hidden folder beside ``out`` for a run to write into: when the run succeeds its entries
+    are moved into ``out`` (renamed: ``out`` itself if it did not exist), when it fails (any
+    exception) the folder is removed, so ``out`` and the folders above it are as they were."""
+    out = Path(out)
+    base = out.parent
+    while not base.is_dir():           # the nearest existing folder above: nothing is created above it
+        if base.exists() or base == base.parent:
+            raise UserError(f"--out: {base} is not a folder")
+        base = base.parent
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out: {out} is not a folder")
+    try:
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=base))
+    except OSError as exc:
+        raise UserError(f"--out: cannot write in {base} ({exc.strerror})") from None
+    try:
+        yield tmp
+        out.parent.mkdir(parents=True, exist_ok=True)
+        if not out.exists():
+            tmp.rename(out)
+            return
+        for entry in tmp.iterdir():
+            target = out / entry.name
+            if entry.is_dir() and target.is_dir():
+                shutil.rmtree(target)
+            os.replace(entry, target)
+        tmp.rmdir()
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def policies_folder(arg: str) -> Path:
@@ -33,8 +72,8 @@ def build_plant_or_fail(config):
 
     try:
         return build_plant(config)
-    except (PlantError, ValueError) as exc:
-        raise UserError(str(exc).splitlines()[0]) from None
+    except (PlantError, ValueError) as exc:   # the feeder file's, or a config section's own check
+        raise UserError(f"{config.path}: {str(exc).splitlines()[0]}") from None
 
 
 def typed_section(config, name: str, build, values: dict | None = None):
@@ -80,7 +119,8 @@ def save_policies(out: Path, plant, result, config) -> None:
 
 
 def load_policies(folder: Path, plant=None) -> dict:
-    """``{relay: (net, normalizer, metadata)}`` from ``policy_*.pt`` checkpoints (hash-checked)."""
+    """``{relay: (net, normalizer, metadata)}`` from ``policy_*.pt`` checkpoints (hash-checked); with
+    ``plant``, each one checked to be a policy of one of its relays, of its shape, on its feeder."""
     from trainer.networks import load_checkpoint
 
     folder = Path(folder)
@@ -89,13 +129,26 @@ def load_policies(folder: Path, plant=None) -> dict:
         raise UserError(f"no policies (policy_<relay>.pt) in {folder}")
     out = {}
     for stem in stems:
+        pt = f"{stem}.pt"
         try:
             net, norm, meta = load_checkpoint(stem)
         except (ValueError, OSError, RuntimeError) as exc:
-            raise UserError(f"cannot load {stem}.pt: {str(exc).splitlines()[0]}") from None
-        if plant is not None and meta.get("feeder_sha256") != plant.feeder_hash:
-            raise UserError(f"{stem}.pt was trained on another feeder (hash mismatch)")
-        out[meta["relay"]] = (net, norm, meta)
+            raise UserError(str(exc).splitlines()[0]) from None
+        relay = meta.get("relay") if isinstance(meta, dict) else None
+        if relay != stem.name.removeprefix("policy_"):
+            raise UserError(f"{pt}: its metadata names relay {relay!r}, its file name "
+                            f"{stem.name.removeprefix('policy_')!r}")
+        if plant is not None:
+            if relay not in plant.section.names:
+                raise UserError(f"{pt}: relay {relay!r} is not a relay of the feeder's section "
+                                f"({', '.join(plant.section.names)})")
+            shape, want = (net.n_obs, net.n_act), (plant.agent.n_obs, plant.agent.n_actions)
+            if shape != want:
+                raise UserError(f"{pt}: a network of {shape[0]} observations and {shape[1]} actions, the "
+                                f"plant's relays have {want[0]} and {want[1]}")
+            if meta.get("feeder_sha256") != plant.feeder_hash:
+                raise UserError(f"{pt} was trained on another feeder (hash mismatch)")
+        out[relay] = (net, norm, meta)
     return out
 
 
@@ -144,13 +197,9 @@ def run_training(config, out: Path, seeds: int | None = None, progress: bool = T
         results = train_seeds(config, seed_list, address)
     else:
         results = [train_nested(plant, dqn, ncfg, seed_list[0], progress=progress)]
-    save_policies(out, plant, results[0], config)
     curves = learning_curves(results, plant.section.names)
-    write_json(out / "learning_curves.json", {"seeds": seed_list, "config_sha256": config.sha256,
-                                               "freeze_trained": ncfg.freeze_trained, "relays": curves})
     from nestrelay.report import plot_learning_curves
 
-    plot_learning_curves(curves, out / "learning_curves.png", seed_list)
     training = {
         "wall_s": round(float(np.mean([r.wall_s for r in results])), 2),
         "wall_s_per_seed": [round(r.wall_s, 2) for r in results],
@@ -161,7 +210,12 @@ def run_training(config, out: Path, seeds: int | None = None, progress: bool = T
                        "final_failure_rate": round(c["final_failure_rate"], 4),
                        "validation_failure_rate": c["validation_failure_rate"][0]} for r, c in curves.items()},
     }
-    write_json(out / "training.json", training)
+    with staged_output(out) as tmp:
+        save_policies(tmp, plant, results[0], config)
+        write_json(tmp / "learning_curves.json", {"seeds": seed_list, "config_sha256": config.sha256,
+                                                   "freeze_trained": ncfg.freeze_trained, "relays": curves})
+        plot_learning_curves(curves, tmp / "learning_curves.png", seed_list)
+        write_json(tmp / "training.json", training)
     return training
 
 
@@ -261,10 +315,13 @@ def run_evaluation(config, policies_dir: Path, out: Path, episodes: int | None =
 
 
 def int8_policies_for(policies_dir: Path) -> dict | None:
-    """The int8 firmware policies of an export (``<policies>/export``) as callables, or None."""
+    """The int8 firmware policies of an export (``<policies>/export``) as callables, or None if there
+    is no export folder (one without its manifest is refused)."""
     folder = Path(policies_dir) / "export"
-    if not (folder / "manifest.json").exists():
+    if not folder.is_dir():
         return None
+    if not (folder / "manifest.json").is_file():
+        raise UserError(f"{folder}: an export folder without manifest.json (run nestrelay export again)")
     from nestrelay.export_stage import load_firmware_policies
 
     return load_firmware_policies(folder)

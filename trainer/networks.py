@@ -461,7 +461,9 @@ def load_checkpoint(path_stem) -> tuple[QNetwork, ObsNormalizer, dict]:
             raise ValueError(f"unknown format {doc.get('format')!r}")
         arch = doc["architecture"]
         expected = doc["sha256"]
-    except (OSError, ValueError, KeyError, TypeError) as e:
+    except OSError as e:
+        raise ValueError(f"checkpoint {js}: unreadable metadata ({e.strerror})") from None
+    except (ValueError, KeyError, TypeError) as e:
         raise ValueError(f"checkpoint {js}: unreadable metadata ({e})") from None
     try:
         actual = _sha256(pt)
@@ -492,7 +494,7 @@ def load_checkpoint(path_stem) -> tuple[QNetwork, ObsNormalizer, dict]:
             raise ValueError(f"network input scale {net.in_scale.item()} is not the normalizer's grid step "
                              f"{normalizer.step}")
     except Exception as e:  # noqa: BLE001 - any failure here means a bad file
-        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        msg = str(e).splitlines()[0].split(". ")[0] if str(e) else type(e).__name__   # torch's first sentence
         raise ValueError(f"checkpoint {pt}: cannot load weights ({msg})") from None
     if normalizer.n_obs != net.n_obs:
         raise ValueError(f"checkpoint {pt}: normalizer size {normalizer.n_obs} != n_obs {net.n_obs}")

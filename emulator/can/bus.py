@@ -92,7 +92,8 @@ def open_bus(kind: BusKind, channel: str | None = None, **kw):
         try:
             return can.Bus(interface="socketcan", channel=channel, **kw)
         except (OSError, can.CanError) as exc:
-            raise CanConfigError(f"socketcan channel {channel}: cannot open it ({exc})") from None
+            why = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
+            raise CanConfigError(f"socketcan channel {channel}: cannot open it ({why})") from None
     if kind is BusKind.UDP_MULTICAST:
         require_private_net_ns()
         group = channel or DEFAULT_MULTICAST_GROUP

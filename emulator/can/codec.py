@@ -154,7 +154,9 @@ class Codec:
         self.dbc_path = dbc_path
         try:
             self.db = cantools.database.load_file(dbc_path, strict=True)
-        except (OSError, cantools.database.UnsupportedDatabaseFormatError, ValueError) as exc:
+        except OSError as exc:
+            raise CanConfigError(f"{dbc_path}: cannot read the DBC ({exc.strerror})") from None
+        except (cantools.database.UnsupportedDatabaseFormatError, ValueError) as exc:
             raise CanConfigError(f"{dbc_path}: not a loadable DBC: {str(exc).splitlines()[0]}") from None
         self._by_id: dict[int, _Frame] = {}
         self._by_key: dict[tuple[FrameKind, int], _Frame] = {}

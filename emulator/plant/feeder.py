@@ -227,8 +227,14 @@ def _hash_and_names(master: Path) -> tuple[str, dict[str, str]]:
             data = f.read_bytes()
         except OSError as exc:
             raise PlantError(f"cannot read feeder file {f}: {exc.strerror}") from None
+        try:
+            text = data.decode("utf-8")
+        except UnicodeDecodeError:
+            text = None
+        if text is None or "\0" in text:     # OpenDSS would stop at the first NUL and say little
+            raise PlantError(f"malformed feeder file {f}: not text (OpenDSS scripts are plain text)")
         h.update(f.name.encode() + b"\0" + data + b"\0")
-        for m in _NEW_RE.finditer(data.decode("utf-8", errors="replace")):
+        for m in _NEW_RE.finditer(text):
             names[f"{m.group(1).lower()}.{m.group(2).lower()}"] = m.group(2)
     return h.hexdigest(), names
 

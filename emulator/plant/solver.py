@@ -180,7 +180,13 @@ class PlantSolver:
         if not relay_lines:
             raise PlantError("no relay lines given")
         self.relays = sorted(relay_lines)
-        self.relay_lines = [feeder.line(relay_lines[r]).name for r in self.relays]
+        self.relay_lines = []
+        for r in self.relays:
+            try:
+                self.relay_lines.append(feeder.line(relay_lines[r]).name)
+            except PlantError:
+                raise PlantError(f"feeder.relay_lines: {r}'s line {relay_lines[r]!r} is not a line of "
+                                 f"{feeder.path}") from None
         self.line_names = feeder.line_names
         self.n = feeder.n_nodes
         # tap combinations of the table -> ids, and each combination's load level (fold scale)

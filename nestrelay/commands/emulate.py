@@ -62,7 +62,7 @@ def summary_lines(e: dict) -> list[str]:
 def run(args):
     from nestrelay.config import load_config
     from nestrelay.emulation import run_emulation
-    from nestrelay.pipeline import policies_folder, write_json
+    from nestrelay.pipeline import policies_folder, staged_output, write_json
 
     config = load_config(args.config, args.seed)
     policies = policies_folder(args.policies)
@@ -70,10 +70,15 @@ def run(args):
         raise UserError("--bus socketcan needs --channel (e.g. vcan0)")
     out = Path(args.out or policies / "emulation")
     classes = CLASSES if args.cls == "all" else (args.cls,)
-    result = run_emulation(config, policies, out, classes, args.episodes, args.bus, args.channel, args.clock,
-                           Path(args.log) if args.log else None, Path(args.keys) if args.keys else None,
-                           not args.no_progress, inject=tuple(args.inject))
-    write_json(out / "emulation.json", {"emulator": result})
+    made_keys = out / "keys.toml"       # the key file of an earlier run into --out, else made by this one
+    keys = Path(args.keys) if args.keys else made_keys if made_keys.exists() else None
+    with staged_output(out) as tmp:
+        result = run_emulation(config, policies, tmp, classes, args.episodes, args.bus, args.channel, args.clock,
+                               Path(args.log) if args.log else None, keys, not args.no_progress,
+                               inject=tuple(args.inject))
+        if keys is None:
+            result["keys"] = str(made_keys)
+        write_json(tmp / "emulation.json", {"emulator": result})
     if args.json:
         print(json.dumps({"emulator": result}, indent=2))
     else:

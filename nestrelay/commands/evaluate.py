@@ -6,9 +6,11 @@ and the plots into ``--out`` (default: ``<policies>/evaluation``)."""
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 from nestrelay.config import load_config
+from nestrelay.errors import UserError
 
 
 def add_arguments(parser):
@@ -21,17 +23,21 @@ def add_arguments(parser):
 
 def run(args):
     from export.common import write_atomic
-    from nestrelay.pipeline import int8_policies_for, policies_folder, run_evaluation, write_json
+    from nestrelay.pipeline import int8_policies_for, policies_folder, run_evaluation, staged_output, write_json
     from nestrelay.report import markdown
 
     config = load_config(args.config, args.seed)
     policies = policies_folder(args.policies)
+    if args.security_hours is not None and not 0 <= args.security_hours < math.inf:
+        raise UserError(f"--security-hours must be a finite number >= 0, got {args.security_hours}")
     out = Path(args.out or policies / "evaluation")
     int8 = None if args.no_int8 else int8_policies_for(policies)
-    result = run_evaluation(config, policies, out, args.episodes, not args.no_progress, int8, args.security_hours)
-    md = markdown(result)
-    write_json(out / "evaluation.json", result)
-    write_atomic(out / "evaluation.md", md)
+    with staged_output(out) as tmp:
+        result = run_evaluation(config, policies, tmp, args.episodes, not args.no_progress, int8,
+                                args.security_hours)
+        md = markdown(result)
+        write_json(tmp / "evaluation.json", result)
+        write_atomic(tmp / "evaluation.md", md)
     if args.json:
         print(json.dumps({k: result[k] for k in ("failure_rates", "response_time_ms", "robustness", "security")},
                          indent=2))

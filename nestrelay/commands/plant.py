@@ -77,10 +77,12 @@ def solve_fault(args) -> dict:
         for r in opened:
             if r not in solver.relays:
                 raise UserError(f"--open: unknown relay {r!r} (relays: {', '.join(solver.relays)})")
-        if args.bus is not None:
-            feeder.bus(args.bus)
-        if args.at_line is not None:
-            feeder.line(args.at_line)
+        for flag, value, find in (("--bus", args.bus, feeder.bus), ("--at-line", args.at_line, feeder.line)):
+            if value is not None:
+                try:
+                    find(value)
+                except PlantError as exc:
+                    raise UserError(f"{flag}: {exc} in {feeder.path}") from None
         point = None
         if ftype is not FaultType.NONE:
             point = (FaultPoint(bus=args.bus) if args.bus is not None
