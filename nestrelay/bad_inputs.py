@@ -236,8 +236,8 @@ CASES: tuple[Case, ...] = (
     Case("config key", "out of range ([scenario])", TRAIN,
          "{tmp}/bad.toml: scenario.p_no_fault: probability must be in [0, 1], got 2.0",
          config("[scenario]\np_no_fault = 2.0\n")),
-    Case("config key", "out of range ([evaluation])", ("evaluate", "--config", "{tmp}/bad.toml", "--policies",
-         "{pol}", "--no-progress"),
+    Case("config key", "out of range ([evaluation])",
+         ("evaluate", "--config", "{tmp}/bad.toml", "--policies", "{pol}", "--no-progress"),
          "{tmp}/bad.toml: evaluation: episodes_per_class, horizon_cycles and batch must be > 0",
          lambda ws: (_with_pol(ws), config("[evaluation]\nepisodes_per_class = 0\n")(ws))),
     Case("config key", "out of range ([emulator])", (*EMU, "--config", "{tmp}/bad.toml"),
@@ -368,15 +368,15 @@ CASES: tuple[Case, ...] = (
          "--seeds must be >= 1, got 0"),
     Case("--seed", "negative", ("train", "--seed", "-1", "--out", "{tmp}/o"),
          "--seed must be >= 0, got -1"),
-    Case("--out", "a file", ("evaluate", "--policies", "{pol}", "--out", "{tmp}/f", "--no-progress",
-                             "--episodes", "1"),
+    Case("--out", "a file",
+         ("evaluate", "--policies", "{pol}", "--out", "{tmp}/f", "--no-progress", "--episodes", "1"),
          "--out: {tmp}/f is not a folder",
          lambda ws: (_with_pol(ws), ws.write("f", "x"))),
     Case("--relay", "unknown relay", ("diagnose", "--policies", "{pol}", "--relay", "R9", "--episodes", "2"),
          "unknown relay 'R9' (expected one of R1, R2, R3, R4, R5)",
          _with_pol),
-    Case("--from/--to", "empty range", ("diagnose", "--policies", "{pol}", "--relay", "R5", "--from", "9",
-                                        "--to", "3"),
+    Case("--from/--to", "empty range",
+         ("diagnose", "--policies", "{pol}", "--relay", "R5", "--from", "9", "--to", "3"),
          "--from 9 --to 3: need 0 <= from < to",
          _with_pol),
     Case("--type", "unknown fault type", ("plant", "fault", "--bus", "838", "--type", "XYZ"),
@@ -402,8 +402,8 @@ CASES: tuple[Case, ...] = (
          "'export', 'emulate', 'diagnose', 'bench', 'config') (see nestrelay --help)"),
     # checkpoints (policy_<relay>.pt and .json)
     Case("checkpoint", "truncated", ("export", "--policies", "{pol}", "--no-progress"),
-         "checkpoint {tmp}/pol/policy_R5.pt: sha256 <hash>... does not match the metadata's "
-         "<hash>... (corrupted or replaced weights)",
+         "checkpoint {tmp}/pol/policy_R5.pt: sha256 <hash>... does not match the metadata's <hash>... "
+         "(corrupted or replaced weights)",
          _spoil_pt("cut")),
     Case("checkpoint", "truncated, its hash rewritten to match", ("export", "--policies", "{pol}", "--no-progress"),
          "checkpoint {tmp}/pol/policy_R5.pt: cannot load weights (PytorchStreamReader failed reading zip "
@@ -426,8 +426,8 @@ CASES: tuple[Case, ...] = (
     Case("checkpoint", "the wrong shape", ("export", "--policies", "{tmp}/p", "--no-progress"),
          "{tmp}/p/policy_R5.pt: a network of 20 observations and 11 actions, the plant's relays have 26 and 11",
          _checkpoint(n_obs=20)),
-    Case("checkpoint", "trained on another feeder", ("evaluate", "--policies", "{tmp}/p", "--no-progress",
-                                                     "--no-int8"),
+    Case("checkpoint", "trained on another feeder",
+         ("evaluate", "--policies", "{tmp}/p", "--no-progress", "--no-int8"),
          "{tmp}/p/policy_R5.pt was trained on another feeder (hash mismatch)",
          _checkpoint(feeder="0" * 64)),
     # exports (manifest.json, the ONNX models, the C table sets, the summaries)
@@ -443,27 +443,27 @@ CASES: tuple[Case, ...] = (
          "the relays under 'parity')",
          _export(_put("manifest.json", "[1, 2]"))),
     Case("int8 ONNX", "changed (hash mismatch)", EMU,
-         "export artifact {tmp}/pol/export/policy_R2.int8.onnx: sha256 <hash>... does not match the "
-         "manifest's <hash>... (changed since the export)",
+         "{tmp}/pol/export: artifact policy_R2.int8.onnx: sha256 <hash>... does not match the manifest's "
+         "<hash>... (changed since the export)",
          _export(_append("policy_R2.int8.onnx", "x"))),
     Case("int8 ONNX", "not ONNX, the manifest rewritten to match", EMU,
          "{tmp}/pol/export/policy_R2.int8.onnx: corrupt ONNX model <bytes>: Error parsing message with type "
          "'onnx.ModelProto': Wire format was corrupt",
          _export(_put("policy_R2.int8.onnx", "not an onnx model"), rehash=True)),
     Case("float ONNX", "changed (hash mismatch)", EMU,
-         "export artifact {tmp}/pol/export/policy_R1.onnx: sha256 <hash>... does not match the "
-         "manifest's <hash>... (changed since the export)",
+         "{tmp}/pol/export: artifact policy_R1.onnx: sha256 <hash>... does not match the manifest's <hash>... "
+         "(changed since the export)",
          _export(_append("policy_R1.onnx", "x"))),
     Case("C table set", "rfw_tables_R3.c changed", EMU,
-         "export artifact {tmp}/pol/export/rfw_tables_R3.c: sha256 <hash>... does not match the "
-         "manifest's <hash>... (changed since the export)",
+         "{tmp}/pol/export: artifact rfw_tables_R3.c: sha256 <hash>... does not match the manifest's <hash>... "
+         "(changed since the export)",
          _export(_append("rfw_tables_R3.c", "/* */"))),
     Case("C table set", "rfw_tables_R4.h missing", EMU,
          "export artifact {tmp}/pol/export/rfw_tables_R4.h: cannot read it (No such file or directory)",
          _export(lambda f: (f / "rfw_tables_R4.h").unlink())),
     Case("export summary", "changed (hash mismatch)", ("evaluate", "--policies", "{pol}", "--no-progress"),
-         "export artifact {tmp}/pol/export/summary_R3.json: sha256 <hash>... does not match the "
-         "manifest's <hash>... (changed since the export)",
+         "{tmp}/pol/export: artifact summary_R3.json: sha256 <hash>... does not match the manifest's <hash>... "
+         "(changed since the export)",
          _export(_append("summary_R3.json", " "))),
     Case("export summary", "its normalization removed, the manifest rewritten to match", EMU,
          "{tmp}/pol/export/policy_R3.int8.onnx with summary_R3.json: not a table set the firmware takes "
@@ -536,12 +536,12 @@ CASES: tuple[Case, ...] = (
          "{tmp}/bad.dbc: TRIP_9: not a frame name the emulator knows (TRIP_<k>, BRK_STATUS_<k>, HB_<k>, "
          "FAULT_MARKER, MONITOR)",
          _dbc("TRIP_3:", "TRIP_9:"), script="cgen"),
-    Case("capture --seconds", "negative", ("capture", "--out", "{tmp}/c.log", "--bus", "virtual",
-                                           "--seconds", "-1"),
+    Case("capture --seconds", "negative",
+         ("capture", "--out", "{tmp}/c.log", "--bus", "virtual", "--seconds", "-1"),
          "--seconds must be a finite number > 0, got -1.0",
          script="capture_replay"),
-    Case("capture --out", "in a missing folder", ("capture", "--out", "{tmp}/x/c.log", "--bus", "virtual",
-                                                  "--seconds", "0.1"),
+    Case("capture --out", "in a missing folder",
+         ("capture", "--out", "{tmp}/x/c.log", "--bus", "virtual", "--seconds", "0.1"),
          "--out {tmp}/x/c.log: a .log file in an existing folder",
          script="capture_replay"),
 )

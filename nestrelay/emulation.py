@@ -120,10 +120,10 @@ def run_emulation(config, policies_dir: Path, out: Path, classes=CLASS_NAMES, ep
     from trainer import evaluate as ev
     from trainer.failures import episode_failed
 
-    plant = build_plant_or_fail(config)
+    # the flags, the export and the key file first, before the plant is built (seconds)
     ecfg = eval_config(config, episodes)
     emu = emulator_config(config)
-    names = plant.section.names
+    names = sorted(config.data["feeder"]["relay_lines"])   # the section's relays (plant.section.names)
     for cname in classes:
         if cname not in CLASS_NAMES:
             raise UserError(f"--class: unknown class {cname!r} (expected one of {', '.join(CLASS_NAMES)}, all)")
@@ -146,19 +146,23 @@ def run_emulation(config, policies_dir: Path, out: Path, classes=CLASS_NAMES, ep
     missing = [r for r in names if r not in int8]
     if missing:
         raise UserError(f"{Path(policies_dir) / 'export'}: no firmware tables for {', '.join(missing)}")
-    bank = firmware_bank(plant, int8)     # checks the tables hold the plant's section 4a rules
-    out.mkdir(parents=True, exist_ok=True)
-    keys, keys_file = load_keys(keys_path, names, out)
-    setup = feeder_setup(plant, ecfg, kinds.get(InjectKind.NOISE))
-    seed = int(config.data["nested"]["seed"]) + 100       # the evaluation's seed (nestrelay evaluate)
-    partial = None
-    writer = None
     if log_path is not None:
         log_path = Path(log_path)
         if not log_path.parent.is_dir():
             raise UserError(f"--log {log_path}: no such folder {log_path.parent}")
         if log_path.is_dir():
             raise UserError(f"--log {log_path}: is a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    keys, keys_file = load_keys(keys_path, names, out)
+    plant = build_plant_or_fail(config)
+    if plant.section.names != names:
+        raise RuntimeError(f"the section's relays {plant.section.names} are not the config's {names}")
+    bank = firmware_bank(plant, int8)     # checks the tables hold the plant's section 4a rules
+    setup = feeder_setup(plant, ecfg, kinds.get(InjectKind.NOISE))
+    seed = int(config.data["nested"]["seed"]) + 100       # the evaluation's seed (nestrelay evaluate)
+    partial = None
+    writer = None
+    if log_path is not None:
         partial = log_path.with_name(f".{log_path.stem}.partial{log_path.suffix or '.log'}")
         try:
             writer = can.Logger(str(partial))

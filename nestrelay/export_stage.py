@@ -264,13 +264,13 @@ def load_firmware_policies(folder: Path) -> dict[str, FirmwarePolicy]:
     """``{relay: FirmwarePolicy}`` running the exported int8 tables in the C firmware. Every artifact of
     the manifest (the ONNX models and C table sets too: the export is used whole or not at all) is
     checked against its sha256 first, and each relay's table version against the firmware's."""
-    from export.manifest import sha256
+    from export.manifest import verify_artifact
     from firmware.layout import TABLES_VERSION
 
     folder = Path(folder)
     manifest = _export_manifest(folder)
     data = {}
-    for name, entry in sorted(manifest["artifacts"].items()):
+    for name in sorted(manifest["artifacts"]):
         path = folder / name
         if Path(name).name != name:
             raise UserError(f"{folder / 'manifest.json'}: artifact name {name!r} is not a file name")
@@ -278,9 +278,10 @@ def load_firmware_policies(folder: Path) -> dict[str, FirmwarePolicy]:
             data[name] = path.read_bytes()
         except OSError as exc:
             raise UserError(f"export artifact {path}: cannot read it ({exc.strerror})") from None
-        if sha256(data[name]) != entry["sha256"]:
-            raise UserError(f"export artifact {path}: sha256 {sha256(data[name])[:16]}... does not match "
-                            f"the manifest's {entry['sha256'][:16]}... (changed since the export)")
+        try:
+            verify_artifact(manifest, name, data[name])
+        except UserError as exc:          # ExportError: the hash differs
+            raise UserError(f"{folder}: {exc} (changed since the export)") from None
     out = {}
     for relay in sorted(manifest["parity"]):
         qdq_name, summ_name = f"policy_{relay}.int8.onnx", f"summary_{relay}.json"

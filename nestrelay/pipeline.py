@@ -188,9 +188,10 @@ def run_training(config, out: Path, seeds: int | None = None, progress: bool = T
     from trainer.nested import train_nested, train_seeds
 
     torch.set_num_threads(1)
+    dqn = dqn_config(config)        # the sections' ranges before the plant is built (seconds) ...
+    nested_config(config)
     plant = build_plant_or_fail(config)
-    ncfg = nested_config(config, plant)
-    dqn = dqn_config(config)
+    ncfg = nested_config(config, plant)   # ... then their relay names against it
     n_seeds = seeds or ncfg.seeds
     seed_list = [ncfg.seed + k for k in range(n_seeds)]
     if len(seed_list) > 1 or address is not None:
@@ -246,9 +247,9 @@ def run_evaluation(config, policies_dir: Path, out: Path, episodes: int | None =
     from trainer import evaluate as ev
 
     torch.set_num_threads(1)
-    plant = build_plant_or_fail(config)
-    ecfg = eval_config(config, episodes)
+    ecfg = eval_config(config, episodes)     # the sections' ranges before the plant is built (seconds)
     bcfg = baseline_config(config)
+    plant = build_plant_or_fail(config)
     seed = int(config.data["nested"]["seed"])
     loaded = load_policies(policies_dir, plant)
     study = ev.current_study(plant, ecfg.pdf_episodes, seed + 7)

@@ -105,7 +105,7 @@ def test_unknown_bus_and_line(solver):
         solver.fault_batch([FaultPoint(bus="999")], ["AG"], [1.0])
     with pytest.raises(PlantError, match="unknown line 'L99'"):
         solver.fault_batch([FaultPoint(line="L99", fraction=0.5)], ["AG"], [1.0])
-    with pytest.raises(PlantError, match="unknown line"):
+    with pytest.raises(PlantError, match="R1.s line .L77. is not a line of"):
         PlantSolver(solver.feeder, {"R1": "L77"})
 
 
@@ -182,7 +182,7 @@ def test_cli_bad_config_values(capsys, tmp_path):
     cfg = tmp_path / "bad.toml"
     cfg.write_text('[feeder]\ndss = "ieee34"\nrelay_lines = { R1 = "L77" }\n')
     rc, _, err = _cli(capsys, "--type", "none", "--config", str(cfg))
-    assert rc == 2 and "unknown line 'L77'" in err
+    assert rc == 2 and "R1's line 'L77' is not a line of" in err
     cfg.write_text('[feeder]\ndss = 5\n')
     rc, _, err = _cli(capsys, "--type", "none", "--config", str(cfg))
     assert rc == 2 and "feeder.dss" in err
