@@ -19,7 +19,6 @@ max) and deadline misses (a sample handled more than one sample period late; the
 
 from __future__ import annotations
 
-import argparse
 import heapq
 import json
 import multiprocessing as mp
@@ -33,6 +32,10 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
+
+from export.common import write_atomic  # noqa: E402 - after the repository is on the path
+from nestrelay.cli import OneLineParser  # noqa: E402
+from nestrelay.errors import UserError  # noqa: E402
 
 
 class ProcRuntime:
@@ -170,7 +173,7 @@ def run(args) -> dict:
     cfg = emulator_config(config)
     int8 = int8_policies_for(Path(args.policies))
     if int8 is None:
-        raise SystemExit(f"hil_run: no export in {Path(args.policies) / 'export'}")
+        raise UserError(f"--policies: no export in {Path(args.policies) / 'export'} (run nestrelay export first)")
     firmware_bank(plant, int8)                     # the tables hold the plant's section 4a rules
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -310,7 +313,7 @@ def in_private_netns() -> bool:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = OneLineParser(prog="hil_run", description=__doc__.splitlines()[0])
     p.add_argument("--policies", required=True)
     p.add_argument("--config", default=None)
     p.add_argument("--bus", default="udp_multicast", choices=("socketcan", "udp_multicast"))
@@ -329,9 +332,13 @@ def main(argv=None) -> int:
         cmd = " ".join(shlex.quote(a) for a in [sys.executable, str(Path(__file__).resolve()),
                                                  *(argv if argv is not None else sys.argv[1:])])
         return subprocess.run(netns_argv(cmd), cwd=os.getcwd()).returncode
-    res = run(args)
+    try:
+        res = run(args)
+    except UserError as exc:                  # bad input: one line, status 2 (as nestrelay's errors)
+        print(f"hil_run: error: {exc}", file=sys.stderr)
+        return 2
     text = json.dumps(res, indent=2)
-    (Path(args.out) / "hil.json").write_text(text + "\n")
+    write_atomic(Path(args.out) / "hil.json", text + "\n")
     print(text)
     return 0
 

@@ -25,7 +25,8 @@ DOC = REPO / "docs" / "bad_inputs.md"
 QUICK = "{repo}/configs/quick.toml"
 # a case's program -> how a user runs it
 PROGRAMS = {"nestrelay": "nestrelay", "capture_replay": "hil_scripts/capture_replay.py",
-            "cgen": "python -m emulator.can.cgen"}
+            "hil_run": "hil_scripts/hil_run.py", "cgen": "python -m emulator.can.cgen"}
+WITH_SUBCOMMANDS = ("nestrelay", "capture_replay")   # their error line names the subcommand
 
 
 @dataclass
@@ -536,6 +537,10 @@ CASES: tuple[Case, ...] = (
          "{tmp}/bad.dbc: TRIP_9: not a frame name the emulator knows (TRIP_<k>, BRK_STATUS_<k>, HB_<k>, "
          "FAULT_MARKER, MONITOR)",
          _dbc("TRIP_3:", "TRIP_9:"), script="cgen"),
+    Case("hil_run --policies", "no export",
+         ("--policies", "{tmp}/p", "--bus", "socketcan", "--channel", "vcan0", "--out", "{tmp}/hil"),
+         "--policies: no export in {tmp}/p/export (run nestrelay export first)",
+         _checkpoint(), script="hil_run"),
     Case("capture --seconds", "negative",
          ("capture", "--out", "{tmp}/c.log", "--bus", "virtual", "--seconds", "-1"),
          "--seconds must be a finite number > 0, got -1.0",
@@ -554,7 +559,7 @@ def argv(case: Case, ws: Workspace) -> list[str]:
 def expected_line(case: Case, ws: Workspace) -> str:
     """The whole stderr line the case must print."""
     words = argv(case, ws)
-    sub = case.script != "cgen" and words[0] != "frobnicate"    # programs with subcommands name it
+    sub = case.script in WITH_SUBCOMMANDS and words[0] != "frobnicate"
     cmd = f"{case.script} {words[0]}" if sub else case.script
     return f"{cmd}: error: {case.message.format(**ws.places())}"
 

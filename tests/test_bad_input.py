@@ -15,8 +15,9 @@ from nestrelay.bad_inputs import CASES, Workspace, argv, expected_line, matches
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _capture_replay():
-    spec = importlib.util.spec_from_file_location("capture_replay", ROOT / "hil_scripts" / "capture_replay.py")
+def _hil_script(name: str):
+    """A script of hil_scripts/ (not a package) as a module."""
+    spec = importlib.util.spec_from_file_location(name, ROOT / "hil_scripts" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -24,9 +25,9 @@ def _capture_replay():
 
 def run_case(case, ws) -> int:
     """The case's command line through its program's ``main``; its exit status."""
-    if case.script == "capture_replay":
-        return _capture_replay().main(argv(case, ws))
-    if case.script == "cgen":
+    if case.script in ("capture_replay", "hil_run"):
+        main = _hil_script(case.script).main
+    elif case.script == "cgen":
         from emulator.can.cgen import main
     elif case.script == "nestrelay":
         from nestrelay.cli import main
