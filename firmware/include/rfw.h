@@ -117,7 +117,7 @@ const char *rfw_status_str(rfw_status_t s);
  * Returns 0 if t is NULL. */
 uint32_t rfw_checksum(const rfw_tables_t *t);
 
-/* Validate t (version, shapes, samples_per_cycle supported and <= RFW_MAX_SPC, checksum, tick >= 1,
+/* Validate t (version, shapes, samples_per_cycle supported and <= RFW_MAX_SPC, checksum, tick in 1..INT32_MAX,
  * zero points in int8, finite positive in_scale and obs_clip, finite k_ch >= 0 and sup_pu >= 0,
  * finite il_pu >= 0, il_rel in (0, 1], finite il_rise >= 0, il_k in [0, 1], finite il_v_hold >= 0
  * and il_v_rise >= 0, finite bs_pu >= 0, finite bs_rise and bs_drop, bs_k in [0, 1] and, where

@@ -32,7 +32,7 @@ typedef struct {
     uint32_t version;               /* RFW_TABLES_VERSION */
     uint32_t n_obs, h1, h2, n_act;  /* shapes: RFW_N_OBS, RFW_H1, RFW_H2, RFW_N_ACT */
     uint32_t samples_per_cycle;     /* N of the DFT, <= RFW_MAX_SPC */
-    uint32_t tick;                  /* samples per counter unit, >= 1 */
+    uint32_t tick;                  /* samples per counter unit, 1 .. INT32_MAX */
     double k_ch[RFW_N_CH];          /* DFT magnitude -> per unit, per channel (0 = absent) */
     float sup_pu;                   /* overcurrent supervision (doc section 4a): while the largest phase-
                                        current magnitude (pu) is below it, the action is reset (10);

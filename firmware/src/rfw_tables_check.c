@@ -199,7 +199,7 @@ static rfw_status_t rfw_check_tables_full(const rfw_tables_t *t)
     if (s != RFW_OK) {
         return s;
     }
-    if (t->tick < 1u) {
+    if (t->tick < 1u || t->tick > (uint32_t)INT32_MAX) { /* the counter machine's range (rfw_counter_step) */
         return RFW_E_PARAM;
     }
     for (i = 0; i < RFW_N_CH; ++i) {
