@@ -108,11 +108,18 @@ def build_manifest(
 
 
 def verify_artifact(manifest: str | dict, name: str, data: bytes | str) -> None:
-    """Raise ExportError unless `data` is the artifact `name` the manifest records (by sha256)."""
-    doc = json.loads(manifest) if isinstance(manifest, str | bytes) else manifest
-    entry = doc.get("artifacts", {}).get(name)
+    """Raise ExportError unless `data` is the artifact `name` the manifest records (by sha256); also
+    where the manifest is not JSON or not of the form build_manifest writes."""
+    try:
+        doc = json.loads(manifest) if isinstance(manifest, str | bytes) else manifest
+    except ValueError as exc:
+        raise ExportError(f"manifest is not JSON: {exc}") from None
+    arts = doc.get("artifacts") if isinstance(doc, dict) else None
+    entry = arts.get(name) if isinstance(arts, dict) else None
     if entry is None:
         raise ExportError(f"manifest has no artifact named {name!r}")
+    if not isinstance(entry, dict) or not isinstance(entry.get("sha256"), str):
+        raise ExportError(f"manifest entry of artifact {name!r} has no sha256 string")
     got = sha256(data)
     if got != entry["sha256"]:
         raise ExportError(

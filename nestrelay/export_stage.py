@@ -254,6 +254,8 @@ def load_firmware_policies(folder: Path) -> dict[str, FirmwarePolicy]:
         manifest = json.loads((folder / "manifest.json").read_text())
     except (OSError, ValueError) as exc:
         raise UserError(f"cannot read {folder / 'manifest.json'}: {exc}") from None
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("parity", {}), dict):
+        raise UserError(f"{folder / 'manifest.json'}: not an export manifest (a JSON object whose parity is a table)")
     out = {}
     for relay in sorted(manifest.get("parity", {})):
         try:

@@ -8,13 +8,15 @@ number of executions from its seeds: real table sets of an export (an untrained 
 config unless ``--export`` names one) for fuzz_init and fuzz_step, which also steps them. A crash, a
 sanitizer report or a broken invariant stops the run with the input's path. The summary gives each
 target's executions and libFuzzer's coverage: ``cov`` (instrumented edges reached) and ``ft``
-(features: edges with hit counts).
+(features: edges with hit counts); libFuzzer's own lines go to firmware/build/fuzz/fuzz_<target>.log
+as it runs.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import re
 import shutil
 import struct
@@ -180,8 +182,6 @@ def write_inputs(sets: list, work: Path) -> dict[str, str]:
 
 
 def _run(target: str, args: list[str], env: dict[str, str]) -> subprocess.CompletedProcess:
-    import os
-
     return subprocess.run([str(BUILD / f"fuzz_{target}"), *args], capture_output=True, text=True,
                           env={**os.environ, **env})
 
@@ -207,14 +207,19 @@ def fuzz(target: str, runs: int, work: Path, env: dict[str, str]) -> FuzzResult:
     corpus.mkdir(parents=True)
     crashes = work / "crashes"
     crashes.mkdir(exist_ok=True)
+    log = work / f"fuzz_{target}.log"   # libFuzzer's progress lines, as they come (tail -f)
     t0 = time.monotonic()
-    done = _run(target, [f"-runs={runs}", f"-seed={SEED}", f"-artifact_prefix={crashes}/{target}-",
-                         *TARGET_FLAGS[target], str(corpus), str(work / "seeds" / target)], env)
+    with log.open("w") as f:
+        done = subprocess.run([str(BUILD / f"fuzz_{target}"), f"-runs={runs}", f"-seed={SEED}",
+                               f"-artifact_prefix={crashes}/{target}-", *TARGET_FLAGS[target], str(corpus),
+                               str(work / "seeds" / target)], stdout=f, stderr=subprocess.STDOUT,
+                              env={**os.environ, **env})
     wall_s = time.monotonic() - t0
-    final = _DONE.findall(done.stderr)
+    text = log.read_text(errors="replace")
+    final = _DONE.findall(text)
     if done.returncode != 0 or not final:
         raise FuzzError(f"fuzz_{target} failed (exit {done.returncode}); the input is in {crashes} "
-                        f"(keep it in {REGRESSIONS / target}):\n{_tail(done.stderr)}")
+                        f"(keep it in {REGRESSIONS / target}):\n{_tail(text)}")
     n, cov, ft, corp = (int(x) for x in final[-1])
     return FuzzResult(target, n, cov, ft, corp, wall_s)
 
