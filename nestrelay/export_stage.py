@@ -258,6 +258,8 @@ def load_firmware_policies(folder: Path) -> dict[str, FirmwarePolicy]:
         raise UserError(f"{folder / 'manifest.json'}: not an export manifest (a JSON object whose parity is a table)")
     out = {}
     for relay in sorted(manifest.get("parity", {})):
+        if not relay.isascii() or not relay.isalnum():   # it names files: no separators, no controls
+            raise UserError(f"{folder / 'manifest.json'}: parity entry {relay!r} is not a relay name")
         try:
             qdq = (folder / f"policy_{relay}.int8.onnx").read_bytes()
             summ = (folder / f"summary_{relay}.json").read_bytes()

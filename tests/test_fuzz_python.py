@@ -10,7 +10,7 @@ from pathlib import Path
 
 import can
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from emulator.can.codec import Codec
@@ -95,6 +95,7 @@ def test_config_loader_loads_or_says_what_is_wrong(doc):
 
 @FUZZ
 @given(text=st.text(max_size=200) | st.binary(max_size=200))
+@example(text=b"\x80")   # found: not UTF-8 (tomllib's UnicodeDecodeError escaped the loader)
 def test_config_loader_refuses_any_text_in_one_line(text):
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "fuzz.toml"
@@ -158,6 +159,9 @@ manifests = (json_values.map(json.dumps)
 
 @FUZZ
 @given(manifest=manifests, name=st.sampled_from(["a.bin", "b.bin"]))
+@example(manifest="", name="a.bin")        # found: not JSON (JSONDecodeError escaped)
+@example(manifest="null", name="a.bin")    # found: not an object (AttributeError)
+@example(manifest='{"artifacts": {"a.bin": 1}}', name="a.bin")   # an entry that is not a table
 def test_manifest_check_verifies_or_says_what_is_wrong(manifest, name):
     try:
         verify_artifact(manifest, name, ARTIFACT)
@@ -175,6 +179,10 @@ def test_manifest_check_accepts_its_own_manifest_and_refuses_other_bytes():
 @FUZZ
 @given(manifest=manifests | st.fixed_dictionaries({"parity": st.dictionaries(
     st.sampled_from(RELAYS) | st.text(max_size=4), json_values, max_size=2)}).map(json.dumps))
+@example(manifest="null")                   # found: not an object (AttributeError)
+@example(manifest='{"parity": [1]}')        # parity not a table
+@example(manifest='{"parity": {"\\u0000": 1}}')   # found: a relay name with a NUL (ValueError)
+@example(manifest='{"parity": {"\\n": 1}}')       # found: a relay name with a newline (two-line error)
 def test_export_folder_reader_loads_or_says_what_is_wrong(manifest):
     from nestrelay.export_stage import load_firmware_policies
 
