@@ -103,22 +103,23 @@ static int16_t fuzz_wave(const uint8_t amp[RFW_N_CH], uint8_t lag, int ch, int64
     return (int16_t)lrint(FUZZ_CODE_PER_AMP * amp[ch] * cos(2.0 * FUZZ_PI * (cycle - shift)));
 }
 
-/* The sliding sums equal the full sums of the ring (a prefill of the same cycle at the same n). */
+/* The sliding sums equal the full sums of the ring: those of a prefill of the same cycle at a sample
+ * number with the same ring slots (n mod N: the stream may have run past rfw_prefill's range). */
 static void fuzz_check_dft(const rfw_state_t *st, const rfw_tables_t *t)
 {
     int16_t cycle[RFW_MAX_SPC][RFW_N_CH];
     rfw_frontend_t fe = st->fe;
-    const uint32_t spc = st->fe.spc;
-    uint32_t j;
+    const int64_t spc = (int64_t)st->fe.spc;
+    const int64_t n_slot = ((st->fe.n % spc) + spc) % spc;
+    int64_t j;
     int ch;
     for (j = 0; j < spc; ++j) {
-        const int64_t n = st->fe.n - (int64_t)spc + (int64_t)j;
-        const uint32_t idx = (uint32_t)(((n % (int64_t)spc) + (int64_t)spc) % (int64_t)spc);
+        const int64_t idx = (n_slot + j) % spc; /* sample n - N + j */
         for (ch = 0; ch < RFW_N_CH; ++ch) {
             cycle[j][ch] = st->fe.ring[ch][idx];
         }
     }
-    FUZZ_REQUIRE(rfw_frontend_prefill(&fe, t->k_ch, cycle, spc, st->fe.n, NULL) == RFW_OK);
+    FUZZ_REQUIRE(rfw_frontend_prefill(&fe, t->k_ch, cycle, (uint32_t)spc, n_slot, NULL) == RFW_OK);
     FUZZ_REQUIRE(memcmp(fe.re, st->fe.re, sizeof fe.re) == 0);
     FUZZ_REQUIRE(memcmp(fe.im, st->fe.im, sizeof fe.im) == 0);
 }
