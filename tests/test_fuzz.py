@@ -6,7 +6,7 @@ import pytest
 from firmware.fuzz import run
 
 # executions per target in the default run: about a minute in all on this machine's two cores
-SHORT_RUNS = {"unpack": 50_000, "init": 4_000, "step": 4_000}
+SHORT_RUNS = {"unpack": 100_000, "init": 10_000, "step": 10_000}
 
 _missing = run.missing_toolchain()
 pytestmark = pytest.mark.skipif(_missing is not None, reason=f"fuzz targets cannot be built: {_missing}")
