@@ -284,6 +284,8 @@ def load_firmware_policies(folder: Path) -> dict[str, FirmwarePolicy]:
             raise UserError(f"{folder}: {exc} (changed since the export)") from None
     out = {}
     for relay in sorted(manifest["parity"]):
+        if not relay.isascii() or not relay.isalnum():   # it names files: no separators, no controls
+            raise UserError(f"{folder / 'manifest.json'}: parity entry {relay!r} is not a relay name")
         qdq_name, summ_name = f"policy_{relay}.int8.onnx", f"summary_{relay}.json"
         for name in (qdq_name, summ_name):
             if name not in data:
