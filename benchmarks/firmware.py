@@ -307,7 +307,10 @@ def callgrind_step_cost(exe: Path, tmp: Path) -> tuple[dict, list[str]]:
     total = self_ir.get("rfw_step", 0) + sum(ir for _, ir in step_edges.values())
 
     def part(callee: str) -> int:
-        c, ir = step_edges.get(callee, (0, 0))
+        """The inclusive cost of ``callee`` and of its GCC clones (``callee.avx2``, ``callee.default``:
+        a function compiled for several targets, one chosen at load time)."""
+        hits = [v for name, v in step_edges.items() if name == callee or name.startswith(callee + ".")]
+        c, ir = sum(h[0] for h in hits), sum(h[1] for h in hits)
         if c != calls:
             raise RuntimeError(f"rfw_step called {callee} {c} times in {calls} steps (inlined or renamed?)")
         return ir

@@ -112,7 +112,6 @@ class FeederEmulator:
         check_relay_count(R)
         self.codec = Codec.default()
         self.firmwares = [Firmware(t) for t in tables]
-        self.block = RelayBlock(self.firmwares)
         self.inject = {i.kind: i.value for i in inject}
         hooks = {k: bernoulli(self.inject[k]) for k in (InjectKind.LOSS, InjectKind.CORRUPT) if k in self.inject}
         self.timeline = timeline or BusTimeline(cfg.bitrate, loss=hooks.get(InjectKind.LOSS),
@@ -128,6 +127,12 @@ class FeederEmulator:
         self.breakers = [BreakerNode(r, f"breaker_{name}", self.codec, Sealer(r, keys), Verifier(keys, self.window_s),
                                      setup.op_steps * setup.dt_s, cfg, self) for r, name in enumerate(setup.names)]
         self.plant_node = PlantNode(self.codec, self)
+        # each frame goes to the nodes whose acceptance filter takes it
+        self._listeners: dict[int, list] = {}
+        for node in self.breakers + self.relays:
+            for i in node.rx_ids:
+                self._listeners.setdefault(i, []).append(node.on_frame)
+        self._kind_of = {m.frame_id: self.codec.frame_kind(m.frame_id).value for m in self.codec.db.messages}
         self._trip_ids = {self.codec.frame_id(FrameKind.TRIP, r) for r in range(R)}
         self._secured_ids = self._trip_ids | {self.codec.frame_id(FrameKind.BRK_STATUS, r) for r in range(R)}
         self._trips_in_flight = 0
@@ -146,6 +151,7 @@ class FeederEmulator:
         self._seq = itertools.count()
         self._opening: list[int] = []
         self.t_s = 0.0                # the bus clock at the start of the next episode
+        self._outputs = (RelayBlock(self.firmwares), 0)   # the block that last ran the relays, their offset
         self.deadline_misses = 0
 
     def close(self) -> None:
@@ -198,7 +204,9 @@ class FeederEmulator:
         frame.timestamp = tx.t_end_s
         if frame.arbitration_id in self._trip_ids:
             self._trips_in_flight -= 1
-        kind = self.codec.frame_kind(frame.arbitration_id).value
+        kind = self._kind_of.get(frame.arbitration_id)
+        if kind is None:
+            kind = self.codec.frame_kind(frame.arbitration_id).value   # MalformedFrame: not in the DBC
         self.stats.add(kind, tx)
         if tx.lost:
             self.stats.lost += 1
@@ -214,10 +222,8 @@ class FeederEmulator:
         if self.logger is not None:
             self.logger(got)
         self._observe(got, tx.t_end_s)
-        for b in self.breakers:
-            b.on_frame(got, tx.t_end_s)
-        for r in self.relays:
-            r.on_frame(got, tx.t_end_s)
+        for on_frame in self._listeners.get(got.arbitration_id, ()):
+            on_frame(got, tx.t_end_s)
 
     def _observe(self, frame, t_s: float) -> None:
         """The monitor: trip frames it finds valid (the authority a breaker may act on), the first trip
@@ -245,26 +251,27 @@ class FeederEmulator:
         ids = list(ids)
         self.setup.stepper.presolve(scen.subset(np.array(ids)), ids)
         for b in ids:
-            out.append(self.run_episode(scen.subset(np.array([b])), noise(b), int(b)))
+            out.append(_lockstep([self], scen.subset(np.array([b])), noise(b), [int(b)])[0])
             if progress is not None:
                 progress(1)
         return out
 
     def run_episode(self, scen1, noise, episode: int) -> EpisodeOutcome:
+        """The one episode of ``scen1`` (a Scenarios of one) with ``noise`` (an EpisodeNoise of one)."""
+        return _lockstep([self], scen1, noise, [int(episode)])[0]
+
+    def _start(self, src: PlantStepper, i: int, scen1, episode: int) -> _Episode:
+        """Episode ``episode`` on this feeder, as episode ``i`` of the stepper ``src`` (just reset):
+        the relays prefilled, the nodes reset, the episode's markers, injections and heartbeats due."""
         st, R, dt = self.setup, len(self.setup.names), self.setup.dt_s
-        N = st.samples_per_cycle
-        src = st.stepper
-        pre = src.reset(scen1, noise, [episode])
-        t0 = self.t_s + N * dt                      # sample 0; the pre-fault cycle before it
-        t = lambda n: t0 + n * dt                   # noqa: E731
-        for r, fw in enumerate(self.firmwares):
-            fw.prefill(pre[0, r], 0)
+        t0 = self.t_s + st.samples_per_cycle * dt    # sample 0; the pre-fault cycle before it
+        t = lambda n: t0 + n * dt                    # noqa: E731
         stuck = np.asarray(scen1.breaker_fail[0], dtype=bool)
         if InjectKind.BREAKER_FAIL in self.inject:
             stuck = stuck | (self.rng.random(R) < self.inject[InjectKind.BREAKER_FAIL])
         owner = int(scen1.owner[0])
-        has_fault = bool(src.has_fault[0])
-        f = int(src.fault_step[0])
+        has_fault = bool(src.has_fault[i])
+        f = int(src.fault_step[i])
         ep = EpisodeOutcome(
             episode=episode, owner=owner if has_fault else -1, fault_step=f if has_fault else -1, t0_s=t0,
             t_inception_s=t(f - 1) if has_fault else math.nan, trip_step=np.full(R, -1, dtype=np.int64),
@@ -288,58 +295,22 @@ class FeederEmulator:
                 self.at(t(inj.step), lambda tt, inj=inj: self._inject(inj, tt, ep))
         hb = self.cfg.heartbeat_ms / 1e3
         self.at(t0 + hb, lambda tt: self._heartbeats(tt, hb, ep))
-        closed = np.ones(R, dtype=bool)
-        full = not has_fault or owner < 0           # nothing to clear: run to the horizon
-        last = st.horizon_steps - 1
-        realtime = self.clock is Clock.REALTIME
-        wall0 = time.perf_counter() - t0 if realtime else 0.0
-        n = 0
-        while True:
-            self._process_until(t(n))
-            if self._opening:
-                opening = np.zeros((1, R), dtype=bool)
-                opening[0, self._opening] = True
-                src.end_step(n - 1, opening)
-                closed &= ~opening[0]
-                self._opening.clear()
-            if not full and src.cleared_step[0] >= 0:
-                last = min(last, int(src.cleared_step[0]) + st.settle_steps)
-            if n > last:
-                break
-            t_ev = self._next_event_s()
-            m = last + 1 if math.isinf(t_ev) else min(last + 1, max(n + 1, math.ceil((t_ev - t0) / dt - 1e-9)))
-            if realtime:
-                m = n + 1
-                lag = time.perf_counter() - (wall0 + t(n))
-                if lag < 0:
-                    time.sleep(-lag)
-                elif lag > dt:
-                    self.deadline_misses += 1
-            codes = src.codes(n, m)[:, 0]
-            if InjectKind.SATURATION in self.inject:
-                codes = clip_codes(codes, self.inject[InjectKind.SATURATION])
-            k = self.block.run(codes, closed)
-            s = n + k - 1
-            tripped = self.block.trips()
-            if tripped.any():
-                for r in np.flatnonzero(tripped):
-                    if ep.trip_step[r] < 0:
-                        ep.trip_step[r] = s
-                        ep.backstop[r] = self.block.output(r).backstop
-                        self.relays[r].trip(t(s), ep.backstop[r])
-                if s + 1 < m:
-                    src.rewind(s + 1)
-            n = s + 1
+        full = not has_fault or owner < 0            # nothing to clear: run to the horizon
+        return _Episode(self, i, ep, t0, st.horizon_steps - 1, full, np.ones(R, dtype=bool))
+
+    def _finish(self, run: _Episode, src: PlantStepper, n: int) -> None:
+        """The episode ended after ``n`` samples: frames still in flight reach the log; the next episode
+        starts on an idle bus."""
+        ep = run.ep
         ep.steps = n
-        ep.cleared_step, ep.cleared_by = int(src.cleared_step[0]), int(src.cleared_by[0])
-        # frames still in flight reach the log; the next episode starts on an idle bus
-        t_end = t(n) + self.cfg.episode_gap_ms / 1e3
+        ep.cleared_step, ep.cleared_by = int(src.cleared_step[run.i]), int(src.cleared_by[run.i])
+        t_end = run.t(n) + self.cfg.episode_gap_ms / 1e3
         self._heap.clear()
         self._process_until(t_end)
         while self.timeline.next_end() is not None:
             self._process_until(self.timeline.next_end())
         self.t_s = max(t_end, self.timeline.now_s)
-        return ep
+        run.done = True
 
     def _inject(self, inj: Injection, t_s: float, ep: EpisodeOutcome) -> None:
         if ep is not self._ep:
@@ -350,11 +321,131 @@ class FeederEmulator:
         if inj.every_s:
             self.at(t_s + inj.every_s, lambda tt: self._inject(inj, tt, ep))
 
+    def _block_output(self, r: int):
+        """Relay ``r``'s firmware output of the last sample it ran (firmware.rfw.StepOutput)."""
+        block, offset = self._outputs
+        return block.output(offset + r)
+
     def _heartbeats(self, t_s: float, period_s: float, ep: EpisodeOutcome) -> None:
         if ep is not self._ep:
             return
         for r, node in enumerate(self.relays):
-            node.heartbeat(t_s, self.block.output(r))
+            node.heartbeat(t_s, self._block_output(r))
         for w in [b.watch for b in self.breakers] + [w for node in self.relays for w in node.watches]:
             w.check(t_s)
         self.at(t_s + period_s, lambda tt: self._heartbeats(tt, period_s, ep))
+
+
+@dataclass(eq=False)
+class _Episode:
+    """One feeder's episode in a lockstep run: episode ``i`` of the plant stepper."""
+
+    feeder: FeederEmulator
+    i: int
+    ep: EpisodeOutcome
+    t0_s: float                     # the feeder's bus clock at sample 0
+    last: int                       # the last sample to run (lowered once the fault is cleared)
+    full: bool                      # nothing to clear: run to the horizon
+    closed: np.ndarray              # (R,) the breakers as the relays read them
+    done: bool = False
+
+    def t(self, n: int) -> float:
+        return self.t0_s + n * self.feeder.setup.dt_s
+
+
+def run_lockstep(feeders: Sequence[FeederEmulator], scen, noise, ids: Sequence[int]) -> list[EpisodeOutcome]:
+    """Episode ``ids[i]`` of ``scen`` (a Scenarios) on ``feeders[i]``, all stepped side by side with
+    ``noise`` (an EpisodeNoise of the episodes ``ids``): one plant stepper for the batch, every feeder's
+    relays in one C block, each feeder's frames on its own bus (python-can channel) and bus clock. Each
+    episode runs as ``feeders[i].run(scen, one-stream noise, [ids[i]])`` would run it; the feeders
+    share their FeederSetup (and so the stepper)."""
+    ids = [int(b) for b in ids]
+    if len(ids) != len(feeders):
+        raise EmulatorError(f"run_lockstep: {len(ids)} episodes for {len(feeders)} feeders")
+    sub = scen.subset(np.array(ids))
+    feeders[0].setup.stepper.presolve(sub, ids)
+    return _lockstep(list(feeders), sub, noise, ids)
+
+
+def _lockstep(feeders: list[FeederEmulator], scen, noise, ids: list[int]) -> list[EpisodeOutcome]:
+    """The sample loop of run_lockstep and FeederEmulator.run: between node and bus events every relay
+    of the feeders still running steps in C over a block of samples, stopping where one trips."""
+    st = feeders[0].setup
+    if any(fe.setup is not st for fe in feeders):
+        raise EmulatorError("lockstep feeders must share one FeederSetup")
+    realtime = any(fe.clock is Clock.REALTIME for fe in feeders)
+    if realtime and len(feeders) > 1:
+        raise EmulatorError("the real-time clock paces one feeder, not a lockstep batch")
+    src, R, dt = st.stepper, len(st.names), st.dt_s
+    pre = src.reset(scen, noise, ids)
+    for i, fe in enumerate(feeders):
+        for r, fw in enumerate(fe.firmwares):
+            fw.prefill(pre[i, r], 0)
+    runs = [fe._start(src, i, scen.subset(np.array([i])), ids[i]) for i, fe in enumerate(feeders)]
+    wall0 = time.perf_counter() - runs[0].t0_s if realtime else 0.0
+    live, block = None, None
+    n = 0
+    while True:
+        opening = np.zeros((len(runs), R), dtype=bool)
+        for run in runs:
+            if not run.done:
+                fe = run.feeder
+                fe._process_until(run.t(n))
+                if fe._opening:
+                    opening[run.i, fe._opening] = True
+                    run.closed &= ~opening[run.i]
+                    fe._opening.clear()
+        if opening.any():
+            src.end_step(n - 1, opening)
+        m = None
+        for run in runs:
+            if run.done:
+                continue
+            if not run.full and src.cleared_step[run.i] >= 0:
+                run.last = min(run.last, int(src.cleared_step[run.i]) + st.settle_steps)
+            if n > run.last:
+                run.feeder._finish(run, src, n)
+                continue
+            t_ev = run.feeder._next_event_s()     # the samples stop at the first sample at or after it
+            m_run = run.last + 1 if math.isinf(t_ev) else min(
+                run.last + 1, max(n + 1, math.ceil((t_ev - run.t0_s) / dt - 1e-9)))
+            m = m_run if m is None else min(m, m_run)
+        if m is None:
+            break
+        if realtime:
+            m = n + 1
+            lag = time.perf_counter() - (wall0 + runs[0].t(n))
+            if lag < 0:
+                time.sleep(-lag)
+            elif lag > dt:
+                runs[0].feeder.deadline_misses += 1
+        now = [run for run in runs if not run.done]
+        if live != now:                  # the relays of the feeders still running, in one block
+            live = now
+            block = RelayBlock([fw for run in live for fw in run.feeder.firmwares])
+            for j, run in enumerate(live):
+                run.feeder._outputs = (block, j * R)
+        codes = src.codes(n, m)
+        parts = []
+        for run in live:
+            c = codes[:, run.i]
+            inject = run.feeder.inject
+            if InjectKind.SATURATION in inject:
+                c = clip_codes(c, inject[InjectKind.SATURATION])
+            parts.append(c)
+        k = block.run(parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1),
+                      np.concatenate([run.closed for run in live]))
+        s = n + k - 1
+        tripped = block.trips()
+        if tripped.any():
+            for j in np.flatnonzero(tripped):
+                run, r = live[j // R], int(j % R)
+                ep = run.ep
+                if ep.trip_step[r] < 0:
+                    ep.trip_step[r] = s
+                    ep.backstop[r] = block.output(int(j)).backstop
+                    run.feeder.relays[r].trip(run.t(s), ep.backstop[r])
+            if s + 1 < m:
+                src.rewind(s + 1)
+        n = s + 1
+    return [run.ep for run in runs]

@@ -65,6 +65,11 @@ class RelayNode:
         self.watches = [HeartbeatWatch(codec.frame_id(FrameKind.HEARTBEAT, c), cfg.heartbeat_ms / 1e3,
                                        cfg.heartbeat_timeout) for c in children]
 
+    @property
+    def rx_ids(self) -> frozenset[int]:
+        """The identifiers ``on_frame`` acts on (its acceptance filter): its children's heartbeats."""
+        return frozenset(w.hb_id for w in self.watches)
+
     def reset(self, t_s: float = 0.0) -> None:
         self._episode += 1           # timers of the previous episode fall silent
         self.tripped = False
@@ -125,6 +130,11 @@ class BreakerNode:
         self.watch = HeartbeatWatch(codec.frame_id(FrameKind.HEARTBEAT, index), cfg.heartbeat_ms / 1e3,
                                     cfg.heartbeat_timeout)   # its relay, by its heartbeats
         self._episode = 0
+
+    @property
+    def rx_ids(self) -> frozenset[int]:
+        """The identifiers ``on_frame`` acts on (its acceptance filter): its relay's trips and heartbeats."""
+        return frozenset((self.trip_id, self.watch.hb_id))
 
     def reset(self, stuck: bool, t_s: float) -> None:
         """A closed breaker for a new episode starting at ``t_s`` (``stuck``: it will not open)."""

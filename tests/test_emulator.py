@@ -109,14 +109,14 @@ def test_a_replayed_log_gives_fresh_breakers_the_same_operations(emulated, quick
     assert sorted(opened) == want and want
 
 
-def _emulator(plant, export, keys, injections=()):
+def _emulator(plant, export, keys, injections=(), setup=None):
     from nestrelay.config import load_config
     from nestrelay.emulation import emulator_config, feeder_setup
     from nestrelay.pipeline import eval_config, int8_policies_for
 
     cfg = load_config()
     int8 = int8_policies_for(export)
-    return FeederEmulator(feeder_setup(plant, eval_config(cfg)), [int8[r].tables for r in plant.section.names],
+    return FeederEmulator(setup or feeder_setup(plant, eval_config(cfg)), [int8[r].tables for r in plant.section.names],
                           emulator_config(cfg), keys, injections=injections)
 
 
@@ -200,3 +200,39 @@ def test_bad_injection_is_one_line_naming_it(text, says, random_export, tmp_path
     code = main(["emulate", "--policies", str(random_export), "--episodes", "1", "--inject", text,
                  "--out", str(tmp_path)])
     assert code == 2 and not (tmp_path / "emulation.json").exists()
+
+
+def test_a_lockstep_batch_runs_each_episode_as_it_runs_alone(quick_plant, random_export):
+    """Three fault episodes on three feeders stepped side by side (one plant stepper, one C block of
+    fifteen relays, three buses) give each feeder the outcome and the frames (identifier, data, time)
+    of that episode run alone on a fresh feeder."""
+    from emulator.cosim import run_lockstep
+    from nestrelay.config import load_config
+    from nestrelay.emulation import feeder_setup
+    from nestrelay.pipeline import eval_config
+    from trainer import evaluate as ev
+
+    keys = KeyStore.generate(quick_plant.section.names)
+    setup = feeder_setup(quick_plant, eval_config(load_config()))
+    scen, _, s = ev.table_draw(quick_plant, "backup", 4, 100)
+    ids = [3, 1, 2]
+
+    def feeder():
+        frames = []
+        emu = _emulator(quick_plant, random_export, keys, setup=setup)
+        emu.logger = lambda m: frames.append((m.arbitration_id, bytes(m.data), round(m.timestamp, 9)))
+        return emu, frames
+
+    alone = []
+    for b in ids:
+        emu, frames = feeder()
+        alone.append((emu.run(scen, lambda b: ev.episode_noise(quick_plant, s, [b]), [b])[0], frames))
+        emu.close()
+    batch = [feeder() for _ in ids]
+    outs = run_lockstep([emu for emu, _ in batch], scen, ev.episode_noise(quick_plant, s, ids), ids)
+    for (one, frames_one), out, (emu, frames) in zip(alone, outs, batch, strict=True):
+        assert out.episode == one.episode and out.steps == one.steps and out.cleared_by == one.cleared_by
+        assert (out.trip_step == one.trip_step).all() and (out.trip_step >= 0).any()
+        np.testing.assert_array_equal(out.open_s, one.open_s)
+        assert frames == frames_one and frames
+        emu.close()

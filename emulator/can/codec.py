@@ -31,6 +31,10 @@ FV_TX_BITS = 24                     # freshness-value bits carried in a secured 
 MAC_BITS = 32                       # truncated MAC bits carried in a secured frame
 NO_OWNER = 255                      # FaultMarker.owner of a fault outside the section (or none)
 STD_ID_MAX = 0x7FF                  # classic CAN 11-bit identifier
+# Signals that change from one frame to the next of the same sender (the heartbeat's alive counter, a
+# secured frame's freshness value and MAC): byte-aligned in the DBC, so the codec writes and reads them
+# directly around a cached cantools encoding of the frame's other signals (its template).
+VOLATILE_SIGNALS = ("ALIVE", "FV", "MAC")
 
 
 class FrameKind(enum.Enum):
@@ -117,6 +121,16 @@ class Monitor:
     data: int = 0
 
 
+class Payload(bytearray):
+    """A frame's data bytes. python-can's virtual bus deep-copies every message for each receiver; a
+    plain bytearray goes through the copy module's generic reduce path, this copies itself directly."""
+
+    __slots__ = ()
+
+    def __deepcopy__(self, memo) -> Payload:
+        return Payload(self)
+
+
 CanMessage = Trip | BreakerStatus | Heartbeat | FaultMarker | Monitor
 _CLASSES: dict[FrameKind, type] = {c.kind: c for c in (Trip, BreakerStatus, Heartbeat, FaultMarker, Monitor)}
 _CONSTANTS: dict[FrameKind, dict[str, int]] = {FrameKind.TRIP: {"CMD": 1}}
@@ -136,6 +150,9 @@ class _Frame:
     ranges: tuple[tuple[str, int, int], ...]   # (signal, minimum, maximum) of the raw value
     used_mask: int                       # bits any signal occupies (little-endian int of the payload)
     auth_len: int                        # secured frames: authentic bytes before the FV; else 0
+    # the VOLATILE_SIGNALS of the frame: (field, minimum, maximum, first byte, bytes, byte order)
+    volatile: tuple[tuple[str, int, int, int, int, str], ...]
+    stable: tuple[str, ...]              # the fields of the other signals (what a template is made of)
 
 
 def check_relay_count(n_relays: int) -> None:
@@ -158,6 +175,10 @@ class Codec:
             raise CanConfigError(f"{dbc_path}: not a loadable DBC: {str(exc).splitlines()[0]}") from None
         self._by_id: dict[int, _Frame] = {}
         self._by_key: dict[tuple[FrameKind, int], _Frame] = {}
+        # frames with volatile signals: (id, stable values) -> template; (id, template) -> stable fields.
+        # Bounded: the stable signals of those frames are flags and small counters.
+        self._templates: dict[tuple, bytes] = {}
+        self._decoded: dict[tuple, dict] = {}
         for m in self.db.messages:
             f = self._bind(m)
             self._by_id[f.frame_id] = f
@@ -206,7 +227,13 @@ class Codec:
         used = 0
         for v in masks.values():
             used |= v
-        return _Frame(kind, node, m.frame_id, m.name, m.length, m, tuple(bound), tuple(ranges), used, auth_len)
+        field_of = {sig: fld for sig, fld, _ in bound}
+        volatile = tuple((field_of[s.name], int(s.minimum), int(s.maximum), *_byte_placement(m, s, where))
+                         for s in m.signals if s.name in VOLATILE_SIGNALS)
+        vol_fields = {v[0] for v in volatile}
+        stable = tuple(fld for _, fld, _ in bound if fld not in vol_fields)
+        return _Frame(kind, node, m.frame_id, m.name, m.length, m, tuple(bound), tuple(ranges), used, auth_len,
+                      volatile, stable)
 
     # ------------------------------------------------------------------ lookups
 
@@ -243,21 +270,38 @@ class Codec:
 
     def payload(self, msg: CanMessage) -> bytes:
         """The frame's data bytes for ``msg``. ValueError for a value outside its signal's range.
-        Heartbeats repeat their contents (state and a cycling alive counter): theirs are kept."""
-        if type(msg) is Heartbeat:
-            return self._heartbeat_payload(msg)
-        return self._payload(msg)
+        Frames with volatile signals (VOLATILE_SIGNALS) are the cantools encoding of their other
+        signals, kept per value (a template), with the volatile ones written into their bytes."""
+        f = self._message_frame(msg)
+        if not f.volatile:
+            return self._payload(f, msg)
+        stable = tuple([getattr(msg, fld) for fld in f.stable])
+        key = (f.frame_id, stable) if _PLAIN.issuperset(map(type, stable)) else None
+        tmpl = self._templates.get(key)
+        if tmpl is None:
+            data = self._payload(f, msg)
+            if key is not None:
+                self._templates[key] = _zero_volatile(f, data)
+            return data
+        data = bytearray(tmpl)
+        for fld, lo, hi, at, n, order in f.volatile:
+            v = getattr(msg, fld)
+            if type(v) is not int:
+                v = _integer(v, f"{f.name}.{fld}")
+            if not lo <= v <= hi:
+                raise ValueError(f"{f.name}.{fld.upper()} = {v} outside {lo}..{hi}")
+            data[at:at + n] = v.to_bytes(n, order)
+        return bytes(data)
 
-    @functools.lru_cache(maxsize=8192)  # noqa: B019 (one Codec per DBC, kept for the process)
-    def _heartbeat_payload(self, msg: Heartbeat) -> bytes:
-        return self._payload(msg)
-
-    def _payload(self, msg: CanMessage) -> bytes:
+    def _message_frame(self, msg: CanMessage) -> _Frame:
         kind = getattr(msg, "kind", None)
         if kind not in _CLASSES or type(msg) is not _CLASSES[kind]:
             raise TypeError(f"not a CAN message: {msg!r}")
-        f = self._frame(kind, getattr(msg, "node", 0))
-        values = dict(_CONSTANTS.get(kind, {}))
+        return self._frame(kind, getattr(msg, "node", 0))
+
+    def _payload(self, f: _Frame, msg: CanMessage) -> bytes:
+        """cantools' encoding of ``msg`` (every signal checked against its range)."""
+        values = dict(_CONSTANTS.get(f.kind, {}))
         for sig, field, _ in f.fields:
             values[sig] = _integer(getattr(msg, field), f"{f.name}.{field}")
         for sig, lo, hi in f.ranges:
@@ -269,7 +313,7 @@ class Codec:
         """A python-can Message (11-bit id, classic frame) carrying ``msg``."""
         data = self.payload(msg)
         node = getattr(msg, "node", 0)
-        return can.Message(arbitration_id=self._frame(msg.kind, node).frame_id, data=data,
+        return can.Message(arbitration_id=self._frame(msg.kind, node).frame_id, data=Payload(data),
                            is_extended_id=False, dlc=len(data), timestamp=timestamp_s)
 
     def decode(self, frame: can.Message) -> CanMessage:
@@ -288,6 +332,24 @@ class Codec:
             raise MalformedFrame(f"{f.name}: DLC {frame.dlc} with {len(data)} data bytes, expected {f.length}")
         if int.from_bytes(data, "little") & ~f.used_mask:
             raise MalformedFrame(f"{f.name}: reserved bits set")
+        if not f.volatile:
+            return _CLASSES[f.kind](**self._decode(f, data))
+        key = (f.frame_id, _zero_volatile(f, data))
+        kw = self._decoded.get(key)
+        if kw is None:
+            kw = self._decode(f, data)
+            self._decoded[key] = {k: v for k, v in kw.items() if k in f.stable or k == "node"}
+            return _CLASSES[f.kind](**kw)
+        kw = dict(kw)
+        for fld, lo, hi, at, n, order in f.volatile:
+            v = int.from_bytes(data[at:at + n], order)
+            if not lo <= v <= hi:
+                raise MalformedFrame(f"{f.name}.{fld.upper()} = {v} outside {lo}..{hi}")
+            kw[fld] = v
+        return _CLASSES[f.kind](**kw)
+
+    def _decode(self, f: _Frame, data: bytes) -> dict:
+        """The message's fields from cantools' decoding of ``data`` (every signal checked)."""
         raw = f.message.decode(data, decode_choices=False, scaling=False)
         for sig, lo, hi in f.ranges:
             if not lo <= raw[sig] <= hi:
@@ -295,7 +357,7 @@ class Codec:
         kw = {field: (bool(raw[sig]) if is_bool else int(raw[sig])) for sig, field, is_bool in f.fields}
         if f.kind.per_node:
             kw["node"] = f.node
-        return _CLASSES[f.kind](**kw)
+        return kw
 
     def authentic_length(self, kind: FrameKind) -> int:
         """How many leading bytes of a secured frame are its authentic payload (before the FV)."""
@@ -305,8 +367,45 @@ class Codec:
 
     def authentic_bytes(self, msg: Trip | BreakerStatus) -> bytes:
         """The secured frame's authentic payload (the bytes before its freshness value): what the MAC
-        covers besides the identifier and the full freshness value."""
-        return self.payload(msg)[: self.authentic_length(msg.kind)]
+        covers besides the identifier and the full freshness value. Independent of ``msg``'s fv and
+        mac (a message being sealed has none yet)."""
+        f = self._message_frame(msg)
+        if not msg.kind.secured:
+            raise TypeError(f"{msg.kind.value} frames are not secured")
+        if msg.fv != 0 or msg.mac != 0:
+            msg = type(msg)(**{fld: getattr(msg, fld) for fld in ("node", *f.stable)})
+        return self.payload(msg)[: f.auth_len]
+
+
+_PLAIN = frozenset((int, bool))   # the value types a template is kept for (others take cantools' path)
+
+
+def _zero_volatile(f: _Frame, data: bytes) -> bytes:
+    """``data`` with the bytes of ``f``'s volatile signals zeroed."""
+    out = bytearray(data)
+    for _, _, _, at, n, _ in f.volatile:
+        out[at:at + n] = bytes(n)
+    return bytes(out)
+
+
+def _byte_placement(m, s, where: str) -> tuple[int, int, str]:
+    """(first byte, bytes, byte order) of a byte-aligned signal; checked against cantools' encoding of
+    a value with distinct bytes. CanConfigError for a volatile signal that is not byte-aligned."""
+    n = s.length // 8
+    if s.byte_order == "little_endian":
+        at, order, aligned = s.start // 8, "little", s.start % 8 == 0
+    else:
+        at, order, aligned = s.start // 8, "big", s.start % 8 == 7
+    value = int.from_bytes(bytes(range(1, n + 1)), "big") if n else 0
+    want = bytearray(m.length)
+    want[at:at + n] = value.to_bytes(n, order) if n else b""
+    ok = (aligned and s.length % 8 == 0 and n >= 1 and at + n <= m.length
+          and bytes(m.encode({t.name: (value if t is s else 0) for t in m.signals}, scaling=False, strict=False))
+          == bytes(want))
+    if not ok:
+        raise CanConfigError(f"{where}.{s.name}: a volatile signal ({', '.join(VOLATILE_SIGNALS)}) must be "
+                             f"byte-aligned")
+    return at, n, order
 
 
 def _integer(v, where: str) -> int:

@@ -29,7 +29,6 @@ import math
 import os
 import tomllib
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import replace
 
 import can
 from cryptography.hazmat.primitives.ciphers import algorithms
@@ -98,7 +97,8 @@ class KeyStore:
                 out.append(k)
             by_kind[kind] = tuple(out)
         self._keys = by_kind
-        self._aes = {kind: tuple(algorithms.AES(k) for k in ks) for kind, ks in by_kind.items()}
+        # a fresh CMAC context per key, copied for every MAC (cheaper than making one each time)
+        self._cmac = {kind: tuple(CMAC(algorithms.AES(k)) for k in ks) for kind, ks in by_kind.items()}
 
     def key(self, kind: FrameKind, node: int) -> bytes | None:
         """The key of the sender of ``kind`` frames for bay ``node``; None if there is none."""
@@ -112,7 +112,7 @@ class KeyStore:
         the bay has no key."""
         if self.key(kind, node) is None:
             return None
-        c = CMAC(self._aes[kind][node])
+        c = self._cmac[kind][node].copy()
         c.update(frame_id.to_bytes(2, "big") + authentic + (fv & _FV_MASK).to_bytes(4, "big"))
         return int.from_bytes(c.finalize()[: MAC_BITS // 8], "big")
 
@@ -197,8 +197,8 @@ class Sealer:
         fv = max(_clock_ms(t_s) << SEQ_BITS, self._last.get(msg.kind, -1) + 1)
         self._last[msg.kind] = fv
         mac = self.keys.mac(msg.kind, msg.node, self.codec.frame_id(msg.kind, msg.node),
-                            self.codec.authentic_bytes(replace(msg, fv=0, mac=0)), fv)
-        return replace(msg, fv=fv & _TX_MASK, mac=mac)
+                            self.codec.authentic_bytes(msg), fv)
+        return type(msg)(**{**msg.__dict__, "fv": fv & _TX_MASK, "mac": mac})
 
 
 class Verifier:

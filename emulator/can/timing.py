@@ -17,13 +17,13 @@ times, 6 us at 500 kbit/s, earlier).
 
 from __future__ import annotations
 
-import functools
-import re
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import can
 import numpy as np
+
+from emulator.can.codec import Payload
 
 DEFAULT_BITRATE = 500_000  # bit/s
 CRC15_POLY = 0x4599        # x^15 + x^14 + x^10 + x^8 + x^7 + x^4 + x^3 + 1
@@ -66,10 +66,11 @@ def _crc15_int(value: int, n_bits: int) -> int:
     return crc
 
 
-def stuff_bits(bits: list[int]) -> int:
-    """How many stuff bits a transmitter inserts into ``bits`` (after every run of 5 equal bits, a
-    complementary bit that itself starts the next run)."""
-    n, prev, run = 0, -1, 0
+def _stuff_walk(state: tuple[int, int], bits) -> tuple[tuple[int, int], int]:
+    """The transmitter's stuffing over ``bits`` from ``state`` = (last bit on the wire, length of its
+    run; (-1, 0) at the start): after every run of 5 equal bits a complementary bit, which itself starts
+    the next run. Returns the state after them and the stuff bits inserted."""
+    (prev, run), n = state, 0
     for b in bits:
         if b == prev:
             run += 1
@@ -78,25 +79,43 @@ def stuff_bits(bits: list[int]) -> int:
         if run == STUFF_RUN:
             n += 1
             prev, run = 1 - b, 1
-    return n
+    return (prev, run), n
 
 
-_LONG_RUNS = re.compile("0{4,}|1{4,}")
+def stuff_bits(bits: list[int]) -> int:
+    """How many stuff bits a transmitter inserts into ``bits`` (the bit-serial definition)."""
+    return _stuff_walk((-1, 0), bits)[1]
 
 
-def _stuff_bits_str(bits: str) -> int:
-    """stuff_bits of a '0'/'1' string, a run at a time. A run of L equal bits gets a stuff bit after
-    5 - c of them and then after every 5, where c = 1 if it follows a stuff bit of its own value (the
-    run before it ended by completing a group of 5) and else 0; so only runs of 4 or more matter."""
-    n, carry_at = 0, -1
-    for m in _LONG_RUNS.finditer(bits):
-        first = STUFF_RUN - (m.start() == carry_at)
-        length = m.end() - m.start()
-        if length >= first:
-            groups, rest = divmod(length - first, STUFF_RUN)
-            n += 1 + groups
-            if rest == 0:
-                carry_at = m.end()
+# _stuff_walk a byte at a time: states numbered, (state, byte) -> (next state, stuff bits), MSB first
+_STUFF_STATES = [(-1, 0)] + [(b, r) for b in (0, 1) for r in range(1, STUFF_RUN)]
+_STUFF_INDEX = {st: i for i, st in enumerate(_STUFF_STATES)}
+
+
+def _stuff_table(width: int) -> tuple[tuple[int, int], ...]:
+    out = []
+    for st in _STUFF_STATES:
+        for v in range(1 << width):
+            nxt, n = _stuff_walk(st, _msb_bits(v, width))
+            out.append((_STUFF_INDEX[nxt], n))
+    return tuple(out)
+
+
+_STUFF_BYTE = _stuff_table(8)   # index state * 256 + byte
+_STUFF_BIT = _stuff_table(1)    # index state * 2 + bit
+
+
+def _stuff_count(value: int, n_bits: int) -> int:
+    """stuff_bits of the n_bits-bit big-endian integer ``value``: its leading n_bits % 8 bits one by
+    one, then a byte at a time."""
+    lead = n_bits % 8
+    state = n = 0
+    for i in range(lead):
+        state, k = _STUFF_BIT[2 * state + ((value >> (n_bits - 1 - i)) & 1)]
+        n += k
+    for byte in (value & ((1 << (n_bits - lead)) - 1)).to_bytes((n_bits - lead) // 8, "big"):
+        state, k = _STUFF_BYTE[256 * state + byte]
+        n += k
     return n
 
 
@@ -130,11 +149,9 @@ def frame_bits(arbitration_id: int, data: bytes, is_extended: bool = False) -> i
     return _frame_bits(arbitration_id, bytes(data), bool(is_extended))
 
 
-@functools.lru_cache(maxsize=4096)  # heartbeats and status frames repeat their payloads
 def _frame_bits(arbitration_id: int, data: bytes, is_extended: bool) -> int:
     value, n = _header(arbitration_id, data, is_extended)
-    stuffed = (value << CRC_BITS | _crc15_int(value, n), n + CRC_BITS)
-    return stuffed[1] + _stuff_bits_str(format(stuffed[0], f"0{stuffed[1]}b")) + TRAILER_BITS
+    return n + CRC_BITS + _stuff_count(value << CRC_BITS | _crc15_int(value, n), n + CRC_BITS) + TRAILER_BITS
 
 
 def frame_time_s(bits: int, bitrate: float = DEFAULT_BITRATE) -> float:
@@ -181,6 +198,7 @@ class _Pending:
     frame: can.Message
     sender: str
     key: tuple[int, int, int]
+    duration_s: float         # on the bus, at the timeline's bit rate
 
 
 def _arbitration_key(frame: can.Message) -> tuple[int, int, int]:
@@ -222,20 +240,24 @@ class BusTimeline:
         """Hand ``frame`` to the bus at simulated ``t_s`` from node ``sender``."""
         if not t_s >= self.now_s:
             raise ValueError(f"queue at {t_s!r} s: the timeline has already run to {self.now_s} s")
-        message_bits(frame)  # validates before anything is recorded
+        duration_s = frame_time_s(message_bits(frame), self.bitrate)  # validates before anything is recorded
         self.counts["queued"] += 1
         if self.loss is not None and self.loss(frame, self.rng):
             self.counts["lost"] += 1
             self._lost.append(Transmission(_stamped(frame, t_s), sender, t_s, t_s, t_s, lost=True))
             return
-        self._pending.append(_Pending(t_s, self._seq, frame, sender, _arbitration_key(frame)))
+        self._pending.append(_Pending(t_s, self._seq, frame, sender, _arbitration_key(frame), duration_s))
         self._seq += 1
 
     def _next_start(self) -> tuple[float, _Pending] | None:
-        if not self._pending:
+        pending = self._pending
+        if not pending:
             return None
-        start = max(self._free_s, min(p.t_queue_s for p in self._pending))
-        winner = min((p for p in self._pending if p.t_queue_s <= start), key=lambda p: (p.key, p.t_queue_s, p.seq))
+        start = max(self._free_s, min([p.t_queue_s for p in pending]))
+        winner = None
+        for p in pending:        # lowest id; ties: the earliest queued, then the first (pending is in seq order)
+            if p.t_queue_s <= start and (winner is None or (p.key, p.t_queue_s) < (winner.key, winner.t_queue_s)):
+                winner = p
         return start, winner
 
     def next_end(self) -> float | None:
@@ -247,7 +269,7 @@ class BusTimeline:
         if nxt is None:
             return None
         start, p = nxt
-        return start + frame_time_s(message_bits(p.frame), self.bitrate)
+        return start + p.duration_s
 
     def run_until(self, t_s: float) -> list[Transmission]:
         """Advance to ``t_s``: every transmission (and lost frame) that ended by then, in end order. A
@@ -268,7 +290,7 @@ class BusTimeline:
                 break
             start, p = nxt
             self._pending.remove(p)
-            end = start + frame_time_s(message_bits(p.frame), self.bitrate)
+            end = start + p.duration_s
             bad = bool(self.corrupt is not None and self.corrupt(p.frame, self.rng))
             self.counts["sent"] += 1
             self.counts["corrupted"] += bad
@@ -288,5 +310,5 @@ class BusTimeline:
 
 
 def _stamped(frame: can.Message, t_s: float) -> can.Message:
-    return can.Message(timestamp=t_s, arbitration_id=frame.arbitration_id, data=bytes(frame.data),
+    return can.Message(timestamp=t_s, arbitration_id=frame.arbitration_id, data=Payload(frame.data),
                        is_extended_id=frame.is_extended_id, dlc=frame.dlc, channel=frame.channel)

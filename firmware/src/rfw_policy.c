@@ -136,6 +136,18 @@ RFW_CORR(rfw_corr_64, RFW_H2)
 RFW_REQUANT_VEC(rfw_requant_128, RFW_H1)
 RFW_REQUANT_VEC(rfw_requant_64, RFW_H2)
 
+/* On an x86-64 host with GCC and ELF ifuncs (the emulator, the tests), the policy is compiled twice,
+ * for the baseline and for AVX2, with everything above inlined into each, and the loader picks the one
+ * the CPU runs: the same C, the same integer sums and the same float32 operations in the same order
+ * (no FMA: -ffp-contract=off, and AVX2 does not enable it), so the same results bit for bit, with
+ * vectors twice as wide. Any other build (a relay's MCU) compiles the plain function. */
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__ELF__) && defined(__linux__)
+#define RFW_HOST_CLONES __attribute__((flatten, target_clones("avx2", "default")))
+#else
+#define RFW_HOST_CLONES
+#endif
+
+RFW_HOST_CLONES
 void rfw_policy_core(const rfw_tables_t *t, const float obs[RFW_N_OBS], float q[RFW_N_ACT],
                      int32_t *action)
 {
