@@ -216,7 +216,7 @@ class FeederEmulator:
             return
         self.tx.send(frame)
         got = self.rx.recv(timeout=2.0)
-        if got is None or got.arbitration_id != frame.arbitration_id or bytes(got.data) != bytes(frame.data):
+        if got is None or got.arbitration_id != frame.arbitration_id or got.data != frame.data:
             raise EmulatorError(f"bus {self.channel}: frame 0x{frame.arbitration_id:03x} sent but not received")
         got.timestamp = tx.t_end_s if self.clock is Clock.VIRTUAL else got.timestamp
         if self.logger is not None:
@@ -322,9 +322,10 @@ class FeederEmulator:
             self.at(t_s + inj.every_s, lambda tt: self._inject(inj, tt, ep))
 
     def _block_output(self, r: int):
-        """Relay ``r``'s firmware output of the last sample it ran (firmware.rfw.StepOutput)."""
+        """Relay ``r``'s firmware output of the last sample it ran (an ``rfw_output_t`` view:
+        RelayBlock.raw_output)."""
         block, offset = self._outputs
-        return block.output(offset + r)
+        return block.raw_output(offset + r)
 
     def _heartbeats(self, t_s: float, period_s: float, ep: EpisodeOutcome) -> None:
         if ep is not self._ep:
@@ -443,7 +444,7 @@ def _lockstep(feeders: list[FeederEmulator], scen, noise, ids: list[int]) -> lis
                 ep = run.ep
                 if ep.trip_step[r] < 0:
                     ep.trip_step[r] = s
-                    ep.backstop[r] = block.output(int(j)).backstop
+                    ep.backstop[r] = bool(block.raw_output(int(j)).backstop)
                     run.feeder.relays[r].trip(run.t(s), ep.backstop[r])
             if s + 1 < m:
                 src.rewind(s + 1)

@@ -105,7 +105,8 @@ class RelayNode:
         self.rt.send(self.name, self.codec.encode(msg), t_s)
 
     def heartbeat(self, t_s: float, out) -> None:
-        """Send the heartbeat with the firmware's last output ``out`` (firmware.rfw.StepOutput)."""
+        """Send the heartbeat with the firmware's last output ``out`` (a firmware.rfw.StepOutput, or the
+        ``rfw_output_t`` it is made from)."""
         if self.silent:
             return
         self.alive = (self.alive + 1) & 0xFF

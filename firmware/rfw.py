@@ -323,6 +323,11 @@ class RelayBlock:
         """Relay ``r``'s output of the last sample run."""
         return _step_output(self._out[r])
 
+    def raw_output(self, r: int):
+        """Relay ``r``'s ``rfw_output_t`` of the last sample run, uncopied: a view of the block's
+        buffer, valid until the next ``run`` (its fields as StepOutput's, as C integers and arrays)."""
+        return self._out[r]
+
     def trips(self) -> np.ndarray:
         """(R,) bool: the relays that issued a trip at the last sample run."""
         return np.array([bool(self._out[r].trip) for r in range(self.R)])

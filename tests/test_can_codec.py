@@ -126,3 +126,23 @@ def test_relay_count_limit():
     check_relay_count(MAX_RELAYS)
     with pytest.raises(CanConfigError, match="has 9 relays; the CAN frame table .* room for 8"):
         check_relay_count(MAX_RELAYS + 1)
+
+
+@given(messages)
+def test_templates_give_cantools_bytes(msg):
+    """Frames with volatile signals (alive counter, FV, MAC) are written into a kept template: the
+    bytes are cantools' encoding of every signal, the first time and from the template, and decoding
+    them gives cantools' decoding."""
+    from dataclasses import fields
+
+    m = CODEC.db.get_message_by_frame_id(CODEC.frame_id(msg.kind, getattr(msg, "node", 0)))
+    values = {f.name.upper(): int(getattr(msg, f.name)) for f in fields(msg) if f.name != "node"}
+    if msg.kind is FrameKind.TRIP:
+        values["CMD"] = 1
+    want = bytes(m.encode(values, scaling=False, strict=False))
+    assert CODEC.payload(msg) == want and CODEC.payload(msg) == want
+    frame = CODEC.encode(msg)
+    raw = {k: v for k, v in m.decode(want, decode_choices=False, scaling=False).items() if k != "CMD"}
+    for _ in range(2):
+        got = CODEC.decode(frame)
+        assert {k: int(getattr(got, k.lower())) for k in raw} == raw

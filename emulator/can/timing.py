@@ -231,6 +231,7 @@ class BusTimeline:
         self._free_s = 0.0
         self._seq = 0
         self._pending: list[_Pending] = []
+        self._next: tuple | None = None          # _next_start's answer, None: to be found
         self._current: Transmission | None = None
         self._lost: list[Transmission] = []
         self._busy: list[tuple[float, float]] = []
@@ -248,8 +249,16 @@ class BusTimeline:
             return
         self._pending.append(_Pending(t_s, self._seq, frame, sender, _arbitration_key(frame), duration_s))
         self._seq += 1
+        self._next = None
 
     def _next_start(self) -> tuple[float, _Pending] | None:
+        """(start, frame) of the next transmission to start as things stand (kept until the pending
+        frames or the bus's free time change)."""
+        if self._next is None:
+            self._next = (self._find_next(),)
+        return self._next[0]
+
+    def _find_next(self) -> tuple[float, _Pending] | None:
         pending = self._pending
         if not pending:
             return None
@@ -277,8 +286,10 @@ class BusTimeline:
         ``t_s`` still contend with it."""
         if not t_s >= self.now_s:
             raise ValueError(f"run_until({t_s!r}): the timeline has already run to {self.now_s} s")
-        out = [tr for tr in self._lost if tr.t_end_s <= t_s]
-        self._lost = [tr for tr in self._lost if tr.t_end_s > t_s]
+        out = []
+        if self._lost:
+            out = [tr for tr in self._lost if tr.t_end_s <= t_s]
+            self._lost = [tr for tr in self._lost if tr.t_end_s > t_s]
         while True:
             if self._current is not None:
                 if self._current.t_end_s > t_s:
@@ -290,6 +301,7 @@ class BusTimeline:
                 break
             start, p = nxt
             self._pending.remove(p)
+            self._next = None
             end = start + p.duration_s
             bad = bool(self.corrupt is not None and self.corrupt(p.frame, self.rng))
             self.counts["sent"] += 1
