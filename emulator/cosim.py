@@ -16,6 +16,10 @@ identifier), which gives each frame its simulated queueing, start and end instan
 node events the firmware runs a block of samples in C (``rfw_run``), stopping at a trip. On the
 virtual clock nothing waits; on the real-time clock each sample is paced to the wall clock.
 
+A lockstep batch (``run_lockstep``) steps several feeders side by side: one plant stepper for their
+episodes and every relay of them in one C block, each feeder with its own nodes, bus (python-can
+channel) and bus clock, each episode run as it runs alone; the samples stop at the first event of any.
+
 Episodes run one after the other on one continuous bus clock (``episode_gap_ms`` apart), so
 freshness values keep rising; each episode's samples and noise are those ``nestrelay evaluate``
 draws (one noise stream per episode), and it ends as the evaluation's does: ``settle_steps`` after
