@@ -16,9 +16,12 @@ import cffi
 HERE = os.path.dirname(os.path.abspath(__file__))
 KDIR = os.path.join(HERE, "kernel")
 HEADERS = ("nrk.h",)
-# -O3: the lane loops (one SIMD vector of episodes) vectorise; -fno-math-errno lets sqrt vectorise
-CFLAGS = ["-std=c99", "-O3", "-ffp-contract=fast", "-fno-fast-math", "-fno-math-errno", "-Wall", "-Wextra",
-          "-Wno-unused-parameter"]
+# -O3: the lane loops (one SIMD vector of episodes) vectorise; -fno-math-errno lets sqrt vectorise, and
+# -fno-trapping-math lets a lane loop's selects by floating-point comparisons (the load model's clips and
+# segments) become vector blends: with trapping math the compiler keeps them as branches and the loop
+# scalar. Neither changes a computed value (no fast-math: no reassociation, reciprocals or finite-only)
+CFLAGS = ["-std=c99", "-O3", "-ffp-contract=fast", "-fno-fast-math", "-fno-math-errno", "-fno-trapping-math", "-Wall",
+          "-Wextra", "-Wno-unused-parameter"]
 _INT_DEFINE = re.compile(r"^#define\s+(NRK_\w+)\s+(\d+)\b")
 
 

@@ -274,49 +274,58 @@ static NRK_INLINE void CAT(voltages_, SFX)(const nrk_problem *p, CAT(ws_, SFX) *
     }
 }
 
+/* x = loads(u) of the PQ (pq != 0) or constant |I| phases [i0, i1) on the iterating lanes. Branch-free
+ * (both sides of every choice computed on every lane, then selected; every load unconditional) so that
+ * the lane loop vectorises as blends, with pq a constant at each call; a lane's arithmetic is the
+ * model's, operation for operation. */
+static NRK_INLINE void CAT(nonlinear_, SFX)(const nrk_problem *p, CAT(ws_, SFX) *w, double sg, const REAL *restrict u,
+                                            int i0, int i1, int pq)
+{
+    const REAL *restrict act = w->act;
+    int i, l;
+    for (i = i0; i < i1; i++) {
+        const REAL *restrict c = w->km + (size_t)(i - p->nz) * ROW, *restrict ui = u + (size_t)i * ROW;
+        const REAL c0r = (REAL)(sg * p->yv[2 * i]), c0i = (REAL)(sg * p->yv[2 * i + 1]);
+        const REAL lo = (REAL)p->lo[i], hi = (REAL)p->hi[i], vm = (REAL)p->vmin[i];
+        const REAL la = (REAL)p->la[i], lb = (REAL)p->lb[i];
+        REAL *restrict x = w->x + (size_t)i * ROW;
+        for (l = 0; l < NRK_L; l++) {
+            const REAL ur = ui[l], um = ui[NRK_L + l], xr0 = x[l], xi0 = x[NRK_L + l];
+            const REAL s = NRK_SQRT(ur * ur + um * um);
+            const REAL q0 = s < lo ? lo : s, q = q0 > hi ? hi : q0;
+            const REAL t = (REAL)1 / q;
+            const REAL nom = pq ? t * t : t, low = la + lb * t;
+            const REAL f = s > vm ? nom : low;
+            const REAL wr = c0r - c[l] * f, wi = c0i - c[NRK_L + l] * f;
+            const REAL xr = wr * ur - wi * um, xi = wr * um + wi * ur;
+            x[l] = act[l] != 0 ? xr : xr0;
+            x[NRK_L + l] = act[l] != 0 ? xi : xi0;
+        }
+    }
+}
+
 /* x = loads(u) on the iterating lanes (closed-form models: see nrk_problem's lo .. lb); d: per lane the
  * largest change of a real or imaginary part of u from uo (NaN if any is NaN) */
 static NRK_INLINE void CAT(loads_, SFX)(const nrk_problem *p, CAT(ws_, SFX) *w, double sg, const REAL *restrict u,
                                         const REAL *restrict uo, double *d)
 {
     const int P = p->P, nz = p->nz, ni0 = p->ni0;
-    const REAL *act = w->act;
+    const REAL *restrict act = w->act;
     REAL dm[NRK_L], nan[NRK_L];
     int i, l;
     for (i = 0; i < nz; i++) {
-        const REAL *c = w->cz + (size_t)i * ROW, *ui = u + (size_t)i * ROW;
-        REAL *x = w->x + (size_t)i * ROW;
+        const REAL *restrict c = w->cz + (size_t)i * ROW, *restrict ui = u + (size_t)i * ROW;
+        REAL *restrict x = w->x + (size_t)i * ROW;
         for (l = 0; l < NRK_L; l++) {
+            const REAL xr0 = x[l], xi0 = x[NRK_L + l];
             const REAL xr = c[l] * ui[l] - c[NRK_L + l] * ui[NRK_L + l];
             const REAL xi = c[l] * ui[NRK_L + l] + c[NRK_L + l] * ui[l];
-            x[l] = act[l] != 0 ? xr : x[l];
-            x[NRK_L + l] = act[l] != 0 ? xi : x[NRK_L + l];
+            x[l] = act[l] != 0 ? xr : xr0;
+            x[NRK_L + l] = act[l] != 0 ? xi : xi0;
         }
     }
-    for (i = nz; i < P; i++) {
-        const REAL *c = w->km + (size_t)(i - nz) * ROW, *ui = u + (size_t)i * ROW;
-        const REAL c0r = (REAL)(sg * p->yv[2 * i]), c0i = (REAL)(sg * p->yv[2 * i + 1]);
-        const REAL lo = (REAL)p->lo[i], hi = (REAL)p->hi[i], vm = (REAL)p->vmin[i];
-        const REAL la = (REAL)p->la[i], lb = (REAL)p->lb[i];
-        const int pq = i < ni0;
-        REAL *x = w->x + (size_t)i * ROW;
-        for (l = 0; l < NRK_L; l++) {
-            const REAL s = NRK_SQRT(ui[l] * ui[l] + ui[NRK_L + l] * ui[NRK_L + l]);
-            REAL q = s < lo ? lo : s, f;
-            q = q > hi ? hi : q;
-            {
-                const REAL t = (REAL)1 / q;
-                const REAL nom = pq ? t * t : t;
-                f = s > vm ? nom : la + lb * t;
-            }
-            {
-                const REAL wr = c0r - c[l] * f, wi = c0i - c[NRK_L + l] * f;
-                const REAL xr = wr * ui[l] - wi * ui[NRK_L + l], xi = wr * ui[NRK_L + l] + wi * ui[l];
-                x[l] = act[l] != 0 ? xr : x[l];
-                x[NRK_L + l] = act[l] != 0 ? xi : x[NRK_L + l];
-            }
-        }
-    }
+    CAT(nonlinear_, SFX)(p, w, sg, u, nz, ni0, 1);
+    CAT(nonlinear_, SFX)(p, w, sg, u, ni0, P, 0);
     if (!uo)
         return;
     for (l = 0; l < NRK_L; l++)
