@@ -8,14 +8,13 @@ from pathlib import Path
 
 import numpy as np
 
-from nestrelay.errors import UserError
-
 N_OBS = 26
 N_ACT = 11
 
 
-class ExportError(UserError):
-    """An export input or artifact is unusable; the message is one line naming what was wrong."""
+class ExportError(ValueError):
+    """An export input or artifact is unusable; the message is one line naming what was wrong (the
+    CLI, nestrelay/export_stage.py, reports it as the user's error)."""
 
 
 def one_line(msg: object) -> str:

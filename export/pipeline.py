@@ -57,9 +57,6 @@ def normalizer_params(normalizer) -> InputNorm:
     else:
         mean, inv_std = normalizer.mean, normalizer.inv_std
         clip, step = getattr(normalizer, "clip", np.inf), getattr(normalizer, "step", 0.0)
-        if np.any(getattr(normalizer, "shift", 0.0)):   # the firmware has no shift: fold it first
-            raise ExportError("normalizer has a training input shift; fold it into the network first "
-                              "(trainer.networks.fold_input_shift; checkpoints hold the folded form)")
     conv = [
         np.asarray(v.detach().cpu().numpy() if hasattr(v, "detach") else v, np.float32).reshape(-1)
         for v in (mean, inv_std)

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from export.common import ExportError
 from nestrelay.errors import UserError
 from nestrelay.pipeline import build_plant_or_fail, load_policies, write_atomic, write_json
 
@@ -172,8 +173,8 @@ def run_export(config, policies_dir: Path, out: Path, progress: bool = True, par
         try:
             arts = export_policy(relay, net, norm, calib, np.array(cal["k_ch"]), plant.samples_per_cycle,
                                  plant.agent.tick, prov, parity_obs_raw=par, rules=relay_rules(plant, relay))
-        except UserError:  # ExportError is one: already one clear line
-            raise
+        except ExportError as exc:  # already one clear line
+            raise UserError(str(exc)) from None
         except Exception as exc:  # onnx/onnxruntime failures: one line naming the relay
             raise UserError(f"export of {relay} failed: {str(exc).splitlines()[0]}") from None
         summary = json.loads(arts[f"summary_{relay}.json"])
@@ -263,6 +264,8 @@ def load_firmware_policies(folder: Path) -> dict[str, FirmwarePolicy]:
             verify_artifact(manifest, f"summary_{relay}.json", summ)
         except OSError as exc:
             raise UserError(f"export artifact missing: {exc.filename}") from None
+        except ExportError as exc:   # a hash that does not match the manifest's
+            raise UserError(str(exc)) from None
         summary = json.loads(summ)
         version = summary.get("tables_version")
         if version != TABLES_VERSION:

@@ -32,6 +32,16 @@ CHANGED = {"product.toml": {"scenario.fault_types": ["AG", "BG", "CG", "AB", "BC
            "quick.toml": {"scenario.fault_types": ["AG", "BG", "CG", "AB", "BC", "CA", "ABG", "BCG", "CAG", "ABC",
                                                    "ABCG"], "nested.select_patience": 0}}
 
+# keys removed since, each off in both presets and measured worse (docs/experiments.md, "Removed"):
+# the recorded configs hold them at these values, so removing them changes no preset's behaviour
+REMOVED = {"agent.current_from_zero": False, "agent.current_zero_input": False, "reward.armed_cost": 0.0,
+           "dqn.lr_end": 0.0005, "dqn.lr_decay_episodes": 0, "dqn.mistake_share": 0.0, "dqn.mistake_memory": 2000,
+           "dqn.weight_ema": 0.0, "nested.select_eval_share": 0.0, "nested.guide_fraction": 0.0,
+           "nested.late_start_fraction": 0.0, "nested.late_start_max_samples": 8, "nested.label_reset_lead": False,
+           "nested.label_input_view": False, "nested.supervised_training": False}
+# keys renamed since (old dotted name -> new), values unchanged
+RENAMED: dict[str, str] = {}
+
 
 def _leaves(tree: dict, where: str = "") -> dict:
     out = {}
@@ -69,7 +79,10 @@ def test_presets_merge_to_the_configs_their_policies_were_trained_with(name, rec
     key by key to the configs recorded before (``recorded``), plus the keys added since at the values
     their code had hard-coded and the values changed since on purpose (``CHANGED``)."""
     merged = _leaves(load_config(CONFIG_DIR / name).data)
-    expected = _leaves(json.loads((DATA / recorded).read_text())) | _leaves(ADDED) | CHANGED[name]
+    before = _leaves(json.loads((DATA / recorded).read_text()))
+    assert {k: before[k] for k in REMOVED} == REMOVED            # each removed key was off in the preset
+    before = {RENAMED.get(k, k): v for k, v in before.items() if k not in REMOVED}
+    expected = before | _leaves(ADDED) | CHANGED[name]
     assert sorted(merged) == sorted(expected)
     assert {k: v for k, v in merged.items() if v != expected[k]} == {}
 

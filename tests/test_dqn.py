@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import copy
-import dataclasses
 import json
 from pathlib import Path
 
@@ -167,65 +166,6 @@ def _current_samples(seed: int, n: int = 2000):
     x[:, :24] = rng.normal(1.0, 0.1, (n, 24))
     mask = np.tile([True] * 3 + [False] * 3, 4)
     return rng, x, np.ones(n, bool), mask, np.concatenate([mask, [False, False]])   # breaker, counter
-
-
-def test_normalizer_current_range_from_zero():
-    """fit_normal(from_zero=mask): the masked magnitudes' range [mean - clip std, mean + clip std]
-    becomes [0, top]: zero current on -clip, the same top on +clip, twice the resolution; the other
-    features keep their fit."""
-    rng, x, normal, mask, full = _current_samples(5)
-    centred = ObsNormalizer.fit_normal(x, normal, 24, 1.0, 24.0, 127)
-    z = ObsNormalizer.fit_normal(x, normal, 24, 1.0, 24.0, 127, from_zero=mask)
-    top = centred.mean[full].astype(np.float64) + 24.0 / centred.inv_std[full]
-    probe = np.ones((2, 26), np.float32)
-    probe[0, full], probe[1, full] = top, 0.0
-    y = z.apply(probe)
-    assert np.allclose(y[1, full], -24.0) and np.allclose(y[0, full], 24.0, atol=z.step / 2)
-    assert np.allclose(centred.inv_std[full] * 2, z.inv_std[full], rtol=0.05)   # twice the resolution
-    assert np.array_equal(z.mean[~full], centred.mean[~full])
-    assert np.array_equal(z.inv_std[~full], centred.inv_std[~full])
-    assert z.step == centred.step
-    with pytest.raises(ValueError, match="from_zero"):
-        ObsNormalizer.fit_normal(x, normal, 24, 1.0, 24.0, from_zero=mask[:6])
-    with pytest.raises(ValueError, match="finite clip"):
-        ObsNormalizer.fit_normal(x, normal, 24, 1.0, np.inf, from_zero=mask)
-
-
-def test_normalizer_shift_puts_zero_current_at_input_zero(tmp_path):
-    """fit_normal(shift_from_zero=True): the from_zero magnitudes get ``shift = clip`` (``levels`` grid
-    steps), so zero current is input 0 and the top 2 clip; invert undoes it; the codes (input minus
-    shift) are from_zero's. A shift off the grid, or without from_zero, is refused. save_checkpoint
-    folds the shift into the first bias: the loaded policy has no shift and the same Q-values."""
-    rng, x, normal, mask, full = _current_samples(6)
-    z = ObsNormalizer.fit_normal(x, normal, 24, 1.0, 24.0, 127, from_zero=mask)
-    s = ObsNormalizer.fit_normal(x, normal, 24, 1.0, 24.0, 127, from_zero=mask, shift_from_zero=True)
-    assert np.array_equal(s.shift[full], np.full(12, np.float32(127) * s.step)) and not s.shift[~full].any()
-    assert np.array_equal(s.shift_steps()[full], np.full(12, 127.0))
-    probe = rng.normal(1.0, 3.0, (50, 26)).astype(np.float32)
-    probe[0, :24] = 0.0
-    y = s.apply(probe)
-    assert np.allclose(y[0, full], 0.0, atol=1e-5)
-    assert np.array_equal(np.rint(y / s.step) - s.shift_steps(), np.rint(z.apply(probe) / z.step))   # the codes
-    np.testing.assert_allclose(s.invert(y), z.invert(z.apply(probe)), rtol=1e-6)
-    free = ObsNormalizer.fit_normal(x, normal, 24, 1.0, 24.0, 0, from_zero=mask, shift_from_zero=True)
-    assert np.array_equal(free.shift[full], np.full(12, np.float32(24.0)))   # no grid: the clip
-    with pytest.raises(ValueError, match="needs from_zero"):
-        ObsNormalizer.fit_normal(x, normal, 24, 1.0, 24.0, 127, shift_from_zero=True)
-    with pytest.raises(ValueError, match="whole grid steps"):
-        ObsNormalizer(z.mean, z.inv_std, z.clip, z.step, np.full(26, 0.5 * z.step, np.float32))
-    with pytest.raises(ValueError, match="shift"):
-        ObsNormalizer(z.mean, z.inv_std, z.clip, z.step, np.zeros(25, np.float32))
-    for net in (QNetwork(), _qat_net(4, (30.0, 60.0))):
-        if net.qat:
-            net.in_scale.fill_(float(s.step))
-        save_checkpoint(tmp_path / "R4", net, s, {})
-        net2, s2, _ = load_checkpoint(tmp_path / "R4")
-        assert not s2.shift.any() and np.array_equal(s2.mean, s.mean) and s2.step == s.step
-        with torch.no_grad():
-            q_shift = net(torch.from_numpy(s.apply(probe))).numpy()
-            q_fold = net2(torch.from_numpy(s2.apply(probe))).numpy()
-        np.testing.assert_allclose(q_fold, q_shift, rtol=1e-4, atol=1e-4)
-        assert np.array_equal(q_fold.argmax(1), q_shift.argmax(1))
 
 
 def test_checkpoint_round_trip(tmp_path):
@@ -618,74 +558,6 @@ def test_decision_share_draws_from_the_arm_and_reset_states():
     assert np.all(y == y[0]) and y[0] == pytest.approx(1.5)   # row 3: reward 1.5, terminal
 
 
-def test_mistake_share_draws_from_the_recent_mistakes():
-    """``mistake_share``: the share after the decision share comes from the last ``mistake_capacity``
-    transitions stored as mistakes; one overwritten since, or pushed out of the ring, is never drawn;
-    shares over the batch are refused."""
-    buf = ReplayBuffer(100, 3, mistake_capacity=3)
-    buf.add(*_rows(0, 40), expert=np.where(np.arange(40) == 2, 10, 0), mistake=np.isin(np.arange(40), [5, 9]))
-    buf.add(*_rows(40, 20), mistake=np.isin(np.arange(20), [0, 3]))   # writes 40, 43: 5 drops out
-    assert buf.n_mistakes == 4 and sorted(buf.mistake_writes.tolist()) == [9, 40, 43]
-    idx = buf.indices(np.random.default_rng(1), 400, 0.25, 0.5)
-    assert set(idx[:100].tolist()) == {2} and set(idx[100:300].tolist()) == {9, 40, 43}
-    assert np.array_equal(buf.indices(np.random.default_rng(2), 64, 0.0, 0.0),
-                          np.random.default_rng(2).integers(0, 60, size=64))
-    with pytest.raises(ValueError, match="exceed the batch"):
-        buf.indices(np.random.default_rng(3), 8, 0.5, 0.75)
-    small = ReplayBuffer(8, 3, mistake_capacity=4)
-    small.add(*_rows(0, 4), mistake=np.array([False, True, False, False]))   # slot 1 holds a mistake
-    small.add(*_rows(4, 6))                                                  # ...overwritten (write 9)
-    idx = small.indices(np.random.default_rng(4), 200, 0.0, 1.0)
-    assert len(set(idx.tolist())) > 4                                        # stale: uniform draws
-    with pytest.raises(ValueError, match="mistake_capacity"):
-        ReplayBuffer(8, 3, mistake_capacity=-1)
-
-
-def test_an_agent_stores_as_mistakes_the_labels_its_greedy_action_misses():
-    """With ``mistake_share`` an agent marks the labelled transitions whose greedy action (its network
-    as it is when they are stored) is not the label; unlabelled ones never; without it, no ring."""
-    cfg = DQNConfig(learning_starts=8, batch_size=8, buffer_size=64, mistake_share=0.5, expert_weight=1.0)
-    agent = DQNAgent(cfg, 3, 11, seed=0)
-    obs = np.random.default_rng(0).normal(size=(16, 3)).astype(np.float32)
-    g = agent.greedy(obs)
-    expert = np.where(np.arange(16) % 2 == 0, g, (g + 1) % 11)   # odd rows: the label differs
-    expert[1] = -1                                               # unlabelled: no mistake
-    agent.observe(obs, g, np.zeros(16), obs, np.zeros(16, bool), expert=expert)
-    assert sorted(agent.buffer.mistake_writes[:agent.buffer.n_mistakes].tolist()) == list(range(3, 16, 2))
-    assert agent.update() is not None
-    off = DQNAgent(DQNConfig(learning_starts=8, batch_size=8, buffer_size=64), 3, 11, seed=0)
-    off.observe(obs, g, np.zeros(16), obs, np.zeros(16, bool), expert=expert)
-    assert len(off.buffer.mistake_writes) == 0 and off.buffer.n_mistakes == 0
-
-
-def test_weight_ema_averages_the_online_weights_after_every_step():
-    """``weight_ema``: after every gradient step the average moves (1 - d_n) of the way to the online
-    weights, d_n = min(d, (1 + n) / (10 + n)); off, none."""
-    cfg = DQNConfig(learning_starts=8, batch_size=8, buffer_size=64, gradient_steps=1, weight_ema=0.9)
-    obs = np.random.default_rng(0).normal(size=(16, 3)).astype(np.float32)
-    agent = DQNAgent(cfg, 3, 11, seed=0)
-    agent.observe(obs, np.arange(16) % 11, np.ones(16), obs, np.zeros(16, bool))
-    expect = [p.detach().clone() for p in agent.q.parameters()]
-    for n in range(30):
-        assert agent.update() is not None
-        d = min(0.9, (1 + n) / (10 + n))
-        expect = [e + (1 - d) * (p.detach() - e) for e, p in zip(expect, agent.q.parameters(), strict=True)]
-    snap = agent.average_snapshot()
-    for (name, p), e in zip(agent.q.named_parameters(), expect, strict=True):
-        torch.testing.assert_close(snap[name], e, rtol=1e-5, atol=1e-6)
-        assert not torch.equal(snap[name], p.detach())           # the average lags the online weights
-    qat = DQNAgent(dataclasses.replace(cfg, qat=True), 3, 11, seed=0)   # the ranges are the online network's
-    qat.observe(obs, np.arange(16) % 11, np.ones(16), obs, np.zeros(16, bool))
-    qat.update()
-    assert qat.q.act_max.max() > 0 and torch.equal(qat.average_snapshot()["act_max"], qat.q.act_max)
-    with pytest.raises(ValueError, match="weight_ema"):
-        DQNAgent(DQNConfig(), 3, 11).average_snapshot()
-
-
-# --------------------------------------------------------------------------------------------------
-# Config, schedule, update gating
-# --------------------------------------------------------------------------------------------------
-
 def test_config_matches_paper_and_validates():
     from nestrelay.config import load_config
 
@@ -705,12 +577,7 @@ def test_config_matches_paper_and_validates():
                     ({"action_gap_alpha": 1.0}, "action_gap_alpha"), ({"action_gap_alpha": -0.1}, "action_gap_alpha"),
                     ({"expert_weight": -1.0}, "expert_weight"), ({"expert_margin": float("inf")}, "expert_margin"),
                     ({"qat": 1}, "qat"), ({"qat": "true"}, "qat"),
-                    ({"decision_share": 1.5}, "decision_share"), ({"decision_share": -0.1}, "decision_share"),
-                    ({"decision_share": 0.5, "mistake_share": 0.75}, "mistake_share"),
-                    ({"mistake_share": -0.1}, "mistake_share"), ({"mistake_memory": 0}, "mistake_memory"),
-                    ({"weight_ema": 1.0}, "weight_ema"), ({"weight_ema": -0.5}, "weight_ema"),
-                    ({"lr_end": 0.0}, "lr_end"), ({"lr_decay_episodes": -1}, "lr_decay_episodes"),
-                    ({"lr_decay_episodes": 2.5}, "lr_decay_episodes")]:
+                    ({"decision_share": 1.5}, "decision_share"), ({"decision_share": -0.1}, "decision_share")]:
         with pytest.raises(ValueError, match=key):
             DQNConfig(**kw)
     with pytest.raises(ValueError, match="nope"):
@@ -737,33 +604,6 @@ def test_epsilon_schedule():
     assert agent.epsilon(5) == pytest.approx(0.55)
     assert agent.epsilon(10) == pytest.approx(0.1) and agent.epsilon(1000) == pytest.approx(0.1)
     assert DQNAgent(DQNConfig(eps_decay_episodes=0), seed=0).epsilon(0) == 0.02
-
-
-def test_learning_rate_schedule_steps_as_the_reference():
-    """set_episode: linear from learning_rate to lr_end over lr_decay_episodes, then flat; constant
-    without a decay; the agent steps with the rate set (the autograd reference's networks after decayed
-    steps)."""
-    cfg = DQNConfig(learning_rate=1e-3, lr_end=1e-4, lr_decay_episodes=10)
-    agent = DQNAgent(cfg, seed=0)
-    assert agent.lr == 1e-3 and agent.set_episode(0) == 1e-3
-    assert agent.set_episode(5) == pytest.approx(5.5e-4) and agent.lr == pytest.approx(5.5e-4)
-    assert agent.set_episode(10) == pytest.approx(1e-4) and agent.set_episode(10**9) == pytest.approx(1e-4)
-    assert DQNAgent(DQNConfig(learning_rate=2e-3), seed=0).set_episode(500) == 2e-3   # no decay: constant
-    a_np = DQNAgent(cfg, seed=3)
-    a_th = TorchReference(a_np)
-    a_ref = DQNAgent(cfg, seed=3)   # the same steps at the initial rate
-    rng = np.random.default_rng(0)
-    for k in range(20):
-        b = ReplayBatch(*(torch.cat([t] * 8) for t in _batch(rng, 4)))
-        a_np.set_episode(k)
-        a_np.train_step(b)
-        a_th.train_step(b, lr=a_np.lr)
-        a_ref.train_step(b)
-    assert a_th.optimizer.param_groups[0]["lr"] == pytest.approx(1e-4)
-    _assert_same_networks(a_np, a_th)
-    # a smaller rate took other steps than the constant one
-    pairs = zip(a_np.q.parameters(), a_ref.q.parameters(), strict=True)
-    assert max(float((p - q).detach().abs().max()) for p, q in pairs) > 1e-5
 
 
 def test_update_gating_and_act():

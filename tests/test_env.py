@@ -51,18 +51,3 @@ def test_arm_cost_only_charges_setting_a_counter_without_fault(quick_plant):
     _, r_hold, *_ = env.step(10)    # reset: a plain hold
     assert r_set == plant.reward.normal_hold - 3.0 and r_hold == plant.reward.normal_hold
 
-
-def test_armed_cost_charges_every_armed_step_without_fault(quick_plant):
-    import dataclasses
-
-    plant = dataclasses.replace(unsupervised(quick_plant), reward=dataclasses.replace(quick_plant.reward,
-                                                                                        armed_cost=2.0))
-    env = RelayEnv(plant, "R5")
-    env.reset(seed=1)
-    hold = plant.reward.normal_hold
-    _, r_set, *_ = env.step(5)      # armed after the step: charged
-    _, r_count, *_ = env.step(0)    # still armed (counter 4): charged again
-    _, r_reset, *_ = env.step(10)   # idle after the step: a plain hold
-    _, r_idle, *_ = env.step(0)     # countdown while idle is a hold
-    arm = plant.reward.arm_cost      # setting the counter with no fault also pays the arm cost
-    assert (r_set, r_count, r_reset, r_idle) == (hold - arm - 2.0, hold - 2.0, hold, hold)

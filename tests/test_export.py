@@ -814,38 +814,6 @@ def test_qat_int8_model_equals_the_fake_quantized_network(qat_policy):
     assert np.quantile(d_plain, 0.9) > 100 * max(np.quantile(d, 0.9), 1e-6)
 
 
-def test_folded_input_shift_exports_the_shifted_network(qat_policy):
-    """[agent] current_zero_input: a network trained on shifted inputs (``ObsNormalizer.shift``, whole
-    grid steps on the currents) exports through ``fold_input_shift``: the int8 model of the folded
-    network on the unshifted codes computes what the QAT network computes on the shifted inputs (the
-    same bounds as above), and its first-layer int32 biases are the trained codes plus ``w_code . k``.
-    An unfolded shifted normalizer is refused by the export."""
-    from trainer.networks import ObsNormalizer, fake_quant_bias, fold_input_shift, weight_scales
-
-    net, norm, raw = qat_policy["net"], qat_policy["norm"], qat_policy["raw"]
-    k = np.zeros(26, np.float32)
-    k[:24] = np.tile([127, 127, 127, 0, 0, 0], 4)
-    shifted = ObsNormalizer(norm.mean, norm.inv_std, norm.clip, norm.step, k * norm.step)
-    with pytest.raises(ExportError, match="shift"):
-        export_policy("R5", net, shifted, raw[:2000], K_CH, 16, 1, "shifted", rules=RULES)
-    folded, plain = fold_input_shift(net, shifted)
-    assert not plain.shift.any() and np.array_equal(plain.mean, norm.mean) and folded is not net
-    arts = export_policy("R5", folded, plain, raw[:12_000], K_CH, 16, 1, "folded", parity_obs_raw=raw[12_000:],
-                         rules=RULES)
-    params = qdq_to_params(arts["policy_R5.int8.onnx"])
-    w = net.net[0].weight.detach().numpy()
-    s_w = weight_scales(w)
-    code = np.rint(fake_quant_bias(net.net[0].bias.detach().numpy(), norm.step, s_w) / (norm.step * s_w))
-    w_code = np.clip(np.rint(w / s_w[:, None]), -128, 127)
-    assert np.array_equal(params.layers[0].b.astype(np.int64), (code + w_code @ k).astype(np.int64))
-    xs = shifted.apply(raw[12_000:])
-    assert np.array_equal(np.rint(xs / norm.step) - k, np.rint(norm.apply(raw[12_000:]) / norm.step))
-    q8, q_fq = run_onnx(arts["policy_R5.int8.onnx"], plain.apply(raw[12_000:])), float_q(net, xs)
-    agree = float(np.mean(np.argmax(q8, axis=1) == np.argmax(q_fq, axis=1)))
-    assert agree >= 0.999 and np.quantile(np.abs(q8 - q_fq), 0.999) <= 1e-4
-    assert json.loads(arts["summary_R5.json"])["parity"]["int8_float_action_agreement"] >= 0.999
-
-
 def test_qat_float_onnx_is_the_float_shadow(qat_policy):
     """A QAT network's float ONNX model holds the plain float weights: equal to torch's forward with
     fake quantization off (``net.net``) within float32 rounding; the manifest flags the relay as QAT."""

@@ -43,20 +43,9 @@ def test_nested_config_validation():
     with pytest.raises(ValueError, match="phase_rotation"):
         NestedConfig.from_dict({"phase_rotation": True})
     assert NestedConfig.from_dict({"phase_rotation": ["R3"]}).phase_rotation == ("R3",)
-    for bad in (1.0, -0.1):
-        with pytest.raises(ValueError, match="guide_fraction"):
-            NestedConfig.from_dict({"guide_fraction": bad})
     for bad in (-1.0, "1.25", True, float("inf"), float("nan")):
         with pytest.raises(ValueError, match="guide_pickup_mult"):
             NestedConfig.from_dict({"guide_pickup_mult": bad})
-    for bad in (1.0, -0.1):
-        with pytest.raises(ValueError, match="late_start_fraction"):
-            NestedConfig.from_dict({"late_start_fraction": bad})
-    with pytest.raises(ValueError, match="late_start_max_samples"):
-        NestedConfig.from_dict({"late_start_max_samples": 0})
-    for key in ("label_reset_lead", "label_input_view"):
-        with pytest.raises(ValueError, match=key):
-            NestedConfig.from_dict({key: 1})
     assert NestedConfig.from_dict({}).guide_pickup_mult is None      # the graded rule's own default
     assert NestedConfig.from_dict({"guide_pickup_mult": 0}).guide_pickup_mult == 0
     for key, bad in (("guide_rel", 0.0), ("guide_rel", 1.5), ("guide_v_hold_pu", -0.1), ("guide_arm", "ramp"),
@@ -79,41 +68,6 @@ def test_nested_config_validation():
     assert own.guide_settings(labels=False)["pickup_mult_relay"] == {"R2": 1.1, "R3": 1.2}  # the stand-in
 
 
-def test_guided_episodes_feed_the_buffer_but_not_the_curves(quick_plant):
-    from nestrelay.config import load_config
-
-    cfg = load_config()
-    dqn = DQNConfig.from_mapping({**cfg.section("dqn"), "learning_starts": 64})
-    sizes = {}
-    for frac in (0.0, 0.5):
-        ncfg = NestedConfig.from_dict({**cfg.section("nested"), "episodes_per_relay": 16, "parallel_envs": 16,
-                                       "guide_fraction": frac, "select_every": 0})
-        res = train_nested(quick_plant, dqn, ncfg, seed=2, progress=False, only=["R5"])
-        assert len(res.curves["R5"].reward) == 16 - int(frac * 16)   # guided episodes are not curve points
-        sizes[frac] = res.agents["R5"].n_transitions
-    # the guided half stores its transitions too (other actions, so other trip steps and episode ends)
-    assert sizes[0.0] > 0 and sizes[0.5] > 0 and sizes[0.0] != sizes[0.5]
-
-
-def test_late_starts_hold_the_learner_after_inception(quick_plant):
-    """Late-start episodes (a random learner held at action 0 from inception, so other trip steps and
-    episode ends) feed the buffer and stay out of the curves."""
-    from nestrelay.config import load_config
-
-    cfg = load_config()
-    dqn = DQNConfig.from_mapping({**cfg.section("dqn"), "learning_starts": 10**6, "eps_decay_episodes": 10**6})
-    runs = {}
-    for frac in (0.0, 0.9):
-        ncfg = NestedConfig.from_dict({**cfg.section("nested"), "episodes_per_relay": 32, "parallel_envs": 32,
-                                       "late_start_fraction": frac, "late_start_max_samples": 16,
-                                       "select_every": 0, "candidates": 1, "mix_local": 1.0, "mix_backup": 0.0,
-                                       "mix_remote": 0.0, "mix_none": 0.0})
-        res = train_nested(quick_plant, dqn, ncfg, seed=4, progress=False, only=["R5"])
-        runs[frac] = (len(res.curves["R5"].reward), res.agents["R5"].n_transitions)
-    assert runs[0.0][0] == 32 and 0 < runs[0.9][0] < 16     # held episodes are not curve points
-    assert runs[0.9][1] > 0 and runs[0.9][1] != runs[0.0][1]
-
-
 def test_phase_rotation_names_known_relays(quick_plant):
     with pytest.raises(ValueError, match="unknown relay 'R9'"):
         train_nested(quick_plant, DQNConfig(), NestedConfig(phase_rotation=("R9",)), seed=0, progress=False)
@@ -134,43 +88,6 @@ def test_learning_window_cuts_the_stationary_tail(quick_plant):
         stored[tail] = res.agents["R5"].buffer.size
         assert len(res.curves["R5"].reward) == 16
     assert 0 < stored[1.0] < 0.7 * stored[0.0]
-
-
-def test_learning_rate_decays_over_the_learners_stage(quick_plant):
-    """[dqn] lr_decay_episodes: the trainer sets each learner's rate by its stage's episode count, so
-    a stage longer than the decay ends at lr_end."""
-    from nestrelay.config import load_config
-
-    cfg = load_config()
-    dqn = DQNConfig.from_mapping({**cfg.section("dqn"), "learning_starts": 64, "lr_end": 1e-5,
-                                  "lr_decay_episodes": 8})
-    ncfg = NestedConfig.from_dict({**cfg.section("nested"), "episodes_per_relay": 16, "parallel_envs": 8,
-                                   "select_every": 0})
-    res = train_nested(quick_plant, dqn, ncfg, seed=2, progress=False, only=["R5"])
-    agent = res.agents["R5"]
-    assert agent.n_updates > 0 and agent.lr == pytest.approx(1e-5)
-
-
-@pytest.mark.parametrize("select_every", [0, 8])
-def test_weight_ema_keeps_the_weights_average(quick_plant, monkeypatch, select_every):
-    """[dqn] weight_ema: the network a stage keeps is its learner's moving average of weights, the
-    last one without model selection, the best one validated with it (training goes on online)."""
-    from nestrelay.config import load_config
-
-    cfg = load_config()
-    dqn = DQNConfig.from_mapping({**cfg.section("dqn"), "learning_starts": 64, "weight_ema": 0.99})
-    ncfg = NestedConfig.from_dict({**cfg.section("nested"), "episodes_per_relay": 16, "parallel_envs": 8,
-                                   "candidates": 1, "select_every": select_every, "select_episodes": 8})
-    seen = []
-    averaged = DQNAgent.average_snapshot
-    monkeypatch.setattr(DQNAgent, "average_snapshot", lambda self, c=0: seen.append(averaged(self, c)) or seen[-1])
-    res = train_nested(quick_plant, dqn, ncfg, seed=2, progress=False, only=["R5"])
-    agent = res.agents["R5"]
-    assert agent.n_updates > 0 and len(seen) == (1 if select_every == 0 else 2)
-    kept = agent.snapshot()
-    assert any(all(torch.equal(kept[k], s[k]) for k in kept) for s in seen)
-    if select_every:   # two checks, two different averages: training went on between them
-        assert any(not torch.equal(seen[0][k], seen[1][k]) for k in kept)
 
 
 def test_remote_episodes_fail_the_owners_breaker(quick_plant):
@@ -276,66 +193,6 @@ def test_through_fault_floor_keeps_the_through_fault_below_the_clip(quick_plant)
     assert norm.step == input_step(agent.obs_clip, agent.input_levels)  # and the configured input grid
 
 
-def _relay_obs(i_pu, counter):
-    """One 26-feature observation: phase A current ``i_pu`` over the 4-sample history (oldest first),
-    phase A voltage 1 pu, the breaker closed, the counter at ``counter``; the rest 0."""
-    import numpy as np
-
-    o = np.zeros((1, 26), np.float32)
-    o[0, 0:24:6] = i_pu
-    o[0, 3:24:6] = 1.0
-    o[0, 24], o[0, 25] = 1.0, counter
-    return o
-
-
-def test_reset_labels_lead_by_a_sample():
-    """With the lead, an armed state is labelled reset when the graded policy resets one observation
-    later (looked at with the counter still armed); idle states and the policy's own labels otherwise
-    stay as they are."""
-
-    from trainer.graded import ResetRule, graded_policy
-    from trainer.nested import expert_labels
-
-    guide = graded_policy(2, 0.1, (1, 5, 7, 9), ResetRule.DECLINE)
-
-    now = _relay_obs([9.0, 9.0, 9.0, 8.8], 2)
-    nxt = _relay_obs([9.0, 9.0, 8.8, 7.0], 0)                                # the decline shows next
-    assert guide(now).tolist() == [0] and guide(nxt).tolist() == [0]          # next is idle: no reset
-    assert expert_labels(guide, now, nxt, None).tolist() == [0]
-    assert expert_labels(guide, now, nxt, 10).tolist() == [10]               # looked at armed: reset
-    idle = _relay_obs([9.0, 9.0, 9.0, 8.8], 0)
-    assert expert_labels(guide, idle, nxt, 10).tolist() == guide(idle).tolist()
-    steady = _relay_obs([9.0, 9.0, 9.0, 9.0], 2)
-    assert expert_labels(guide, now, steady, 10).tolist() == [0]
-
-
-def test_labels_on_the_input_view_see_what_the_network_sees():
-    """``input_view`` puts the magnitudes on the normalizer's grid (clip included) and leaves the
-    status features; a decline finer than a grid step is a reset on the raw magnitudes but not on the
-    grid, so the label follows the network's input."""
-    import numpy as np
-
-    from trainer.graded import ResetRule, graded_policy
-    from trainer.nested import expert_labels, input_view
-    from trainer.networks import ObsNormalizer
-
-    n_obs = 26
-    mean = np.zeros(n_obs, np.float32)
-    inv_std = np.ones(n_obs, np.float32)
-    inv_std[:24] = 0.5                                   # 2 pu per unit: a grid step of 1 pu below
-    norm = ObsNormalizer(mean, inv_std, clip=10.0, step=0.5)
-
-    o = _relay_obs([9.0, 9.0, 8.6, 7.9], 3)              # a 12% decline over the history
-    seen = input_view(norm, o, 24)
-    assert seen[0, 0:24:6].tolist() == [9.0, 9.0, 9.0, 8.0]   # on the 1 pu grid (half to even)
-    assert seen[0, 3:24:6].tolist() == [1.0] * 4 and seen[0, 24:].tolist() == [1.0, 3.0]
-    assert input_view(norm, _relay_obs([30.0] * 4, 0), 24)[0, 0] == 20.0   # the clip: 10 units of 2 pu
-    guide = graded_policy(2, 0.1, (1, 5, 7, 9), ResetRule.DECLINE)
-    assert expert_labels(guide, o, o, None).tolist() == [10]            # raw: 7.9 < 0.9 * 9 - 0.1
-    assert expert_labels(guide, seen, seen, None).tolist() == [0]       # grid: 8 is not below 8.0
-    assert np.array_equal(norm.invert(norm.apply(seen)), seen)          # the view is a fixed point
-
-
 def test_outer_episodes_fail_a_grandchild_breaker(quick_plant):
     """mix_outer: the fault lies in a grandchild's zone and that grandchild's breaker is stuck, so the
     learner's child clears it as backup; relays without grandchildren get none (their mix renormalized)."""
@@ -364,86 +221,24 @@ def test_outer_episodes_fail_a_grandchild_breaker(quick_plant):
         NestedConfig.from_dict({**mix, "mix_outer": 0.6})
 
 
-def test_current_from_zero_reaches_the_relays_normalizer(quick_plant):
-    """[agent] current_from_zero: the trainer's normalizer puts zero current on -clip and the centred
-    range's top on +clip for every phase current in every history step; voltages stay centred."""
-    import dataclasses
-
-    import numpy as np
-
-    from trainer.nested import fit_normalizer
-
-    r4 = quick_plant.section.names.index("R4")
-    centred = fit_normalizer(quick_plant, np.random.default_rng(3), 16, r4)
-    plant = dataclasses.replace(quick_plant, agent=dataclasses.replace(quick_plant.agent, current_from_zero=True))
-    z = fit_normalizer(plant, np.random.default_rng(3), 16, r4)
-    cur = np.tile([True] * 3 + [False] * 3, 4)
-    zero = z.apply(np.zeros((1, 26), np.float32))[0, :24]
-    assert np.allclose(zero[cur], -z.clip)
-    top = centred.mean[:24][cur] + z.clip / centred.inv_std[:24][cur]
-    assert np.allclose(z.mean[:24][cur], top / 2, rtol=1e-6)
-    assert np.array_equal(z.mean[:24][~cur], centred.mean[:24][~cur])
-    # current_zero_input: the same codes, zero current at input 0
-    agent = dataclasses.replace(plant.agent, current_zero_input=True)
-    s = fit_normalizer(dataclasses.replace(plant, agent=agent), np.random.default_rng(3), 16, r4)
-    assert np.allclose(s.apply(np.zeros((1, 26), np.float32))[0, :24][cur], 0.0, atol=1e-5)
-    assert np.array_equal(s.mean, z.mean) and np.array_equal(s.shift[:24][cur], np.full(12, 127 * s.step))
-
-
-def test_validation_episodes_mix_the_stage_and_the_evaluation(quick_plant):
-    """[nested] select_eval_share: that share of a stage's validation episodes is Table V's draw (its
-    four classes in equal parts, trainer.evaluate.class_scenarios), the rest the stage's mix; 0 draws
-    exactly the stage's mix, as before the key existed."""
-    import dataclasses
-
-    import numpy as np
-
-    from emulator.plant.scenarios import Scenarios
-    from nestrelay.config import load_config
-    from trainer.evaluate import CLASSES, class_scenarios
-    from trainer.nested import training_scenarios, validation_scenarios
-
-    base = NestedConfig.from_dict({**load_config().section("nested"), "select_episodes": 10})
-    assert base.select_eval_share == 0.0
-    same = lambda a, b: all(np.array_equal(getattr(a.faults, f), getattr(b.faults, f))  # noqa: E731
-                            for f in ("kind", "where", "ftype", "rf_ohm")) and np.array_equal(a.trend, b.trend)
-    v = validation_scenarios(quick_plant, np.random.default_rng(0), ["R4"], base)
-    assert same(v, training_scenarios(quick_plant, np.random.default_rng(0), 10, ["R4"], base))
-    cfg = dataclasses.replace(base, select_eval_share=0.6)
-    v = validation_scenarios(quick_plant, np.random.default_rng(0), ["R4"], cfg)
-    rng = np.random.default_rng(0)
-    stage = training_scenarios(quick_plant, rng, 4, ["R4"], cfg)
-    seed = int(rng.integers(2**31))
-    table_v = [class_scenarios(quick_plant, cls, m, seed + k)[0]
-               for k, (cls, m) in enumerate(zip(CLASSES.values(), (2, 2, 1, 1), strict=True))]
-    assert len(v) == 10 and same(v, Scenarios.concat([stage, *table_v]))
-    with pytest.raises(ValueError, match="select_eval_share"):
-        NestedConfig.from_dict({**load_config().section("nested"), "select_eval_share": 1.5})
-
-
-def test_learners_train_without_the_supervision_unless_asked(quick_plant):
-    """``supervised_training = false``: the learners' plant has the supervision off (the same run as on
-    a plant without it); ``true``: a random learner's arming in normal operation is held, so it never
-    pays the arm cost (docs/relay_agent.md section 4a)."""
+def test_learners_train_without_the_relay_rules(quick_plant):
+    """The learners' plant has the relay rules off (docs/relay_agent.md section 4a): training on the
+    preset's plant is the same run as on a plant without them, and the caller's plant keeps them."""
     from nestrelay.config import load_config
     from trainer.plant import without_supervision
 
     cfg = load_config()
     dqn = DQNConfig.from_mapping({**cfg.section("dqn"), "learning_starts": 10**6, "eps_decay_episodes": 10**6})
-    base = {**cfg.section("nested"), "episodes_per_relay": 32, "parallel_envs": 32, "select_every": 0,
-            "candidates": 1, "mix_local": 0.0, "mix_backup": 0.0, "mix_remote": 0.0, "mix_none": 1.0}
+    ncfg = NestedConfig.from_dict({**cfg.section("nested"), "episodes_per_relay": 32, "parallel_envs": 32,
+                                   "select_every": 0, "candidates": 1, "mix_local": 0.0, "mix_backup": 0.0,
+                                   "mix_remote": 0.0, "mix_none": 1.0})
 
-    def run(plant, supervised: bool):
-        ncfg = NestedConfig.from_dict({**base, "supervised_training": supervised})
+    def run(plant):
         res = train_nested(plant, dqn, ncfg, seed=4, progress=False, only=["R5"])
         return list(res.curves["R5"].reward), res.agents["R5"].n_transitions
 
-    off = run(quick_plant, False)
     assert quick_plant.calibration.sup_pu.min() > 0     # the caller's plant keeps its supervision
-    assert off == run(without_supervision(quick_plant), True)
-    on = run(quick_plant, True)
-    # held: every learning step a plain hold, the same reward in every episode
-    assert quick_plant.reward.arm_cost > 0 and len(set(on[0])) == 1 and min(on[0]) > max(off[0])
+    assert run(quick_plant) == run(without_supervision(quick_plant))
 
 
 def test_a_label_pickup_leaves_the_relays_stand_in_alone(quick_plant):

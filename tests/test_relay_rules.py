@@ -403,8 +403,6 @@ def test_configs_match_paper_toml():
     assert AgentConfig.from_mapping({"obs_clip": 12, "norm_std_floor_i_pu": 0.1}).obs_clip == 12
     floors = AgentConfig(norm_std_floor_i_pu=2.0, norm_std_floor_v_pu=0.5, history=2).std_floors()
     assert floors.tolist() == [2.0, 2.0, 2.0, 0.5, 0.5, 0.5] * 2
-    assert AgentConfig().from_zero() is None
-    assert AgentConfig(current_from_zero=True, history=2).from_zero().tolist() == ([True] * 3 + [False] * 3) * 2
 
 
 @pytest.mark.parametrize("kw,key", [
@@ -455,8 +453,6 @@ def test_configs_match_paper_toml():
     ({"monotone_countdown_relays": [1]}, "monotone_countdown_relays"),
     ({"decline_reset_rel": 1.0}, "decline_reset_rel"),
     ({"decline_reset_rel": -0.1}, "decline_reset_rel"), ({"decline_reset_rel": True}, "decline_reset_rel"),
-    ({"current_from_zero": 1}, "current_from_zero"), ({"current_from_zero": "true"}, "current_from_zero"),
-    ({"current_zero_input": 1}, "current_zero_input"), ({"current_zero_input": True}, "needs current_from_zero"),
 ])
 def test_agent_config_validation(kw, key):
     with pytest.raises(ValueError, match=key):

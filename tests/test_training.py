@@ -162,8 +162,7 @@ def test_model_selection_keeps_the_best_validated_network(quick_plant):
     assert ncfg.untrained is Untrained.GRADED   # as the preset trains: the other relays act graded
     graded = graded_policies(quick_plant, **ncfg.guide_settings(labels=False))
     stand_ins = {i: graded[n] for i, n in enumerate(names) if n != "R5"}
-    # on the learners' plant: the preset trains and validates without the supervision (supervised_training)
-    assert not ncfg.supervised_training
+    # on the learners' plant: the learners train and validate without the relay rules
     again = validation_failure(without_supervision(quick_plant), result.agents, val, np.random.default_rng(val_seed),
                                stand_ins)
     assert again == result.validation["R5"]

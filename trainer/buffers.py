@@ -1,5 +1,5 @@
 """Replay buffer (a numpy ring of transitions, sampled uniformly with replacement, optionally with a
-share of each minibatch drawn from its decision states and one from its recent mistakes) and the
+share of each minibatch drawn from its decision states) and the
 n-step accumulator that turns each environment's one-step transitions into n-step ones."""
 
 from __future__ import annotations
@@ -36,17 +36,11 @@ class ReplayBuffer:
     is a *decision state*: the expert arms or resets there. The buffer keeps their slots in a second
     ring, so ``indices`` can draw a share of a minibatch from them (a slot overwritten since by a
     transition that is not a decision state is replaced by a uniform draw).
-
-    A transition stored with ``mistake`` set (the learner's greedy action was not its expert label)
-    goes into a third ring of the last ``mistake_capacity`` such transitions, kept by their running
-    write index, so ``indices`` can draw another share from the learner's recent mistakes (a
-    transition overwritten since is replaced by a uniform draw).
     """
 
-    def __init__(self, capacity: int, n_obs: int, mistake_capacity: int = 0):
-        if capacity < 1 or n_obs < 1 or mistake_capacity < 0:
-            raise ValueError(f"capacity and n_obs must be >= 1 and mistake_capacity >= 0, got {capacity}, "
-                             f"{n_obs}, {mistake_capacity}")
+    def __init__(self, capacity: int, n_obs: int):
+        if capacity < 1 or n_obs < 1:
+            raise ValueError(f"capacity and n_obs must be >= 1, got {capacity}, {n_obs}")
         self.capacity, self.n_obs = int(capacity), int(n_obs)
         self.obs = np.zeros((self.capacity, self.n_obs), dtype=np.float32)
         self.next_obs = np.zeros((self.capacity, self.n_obs), dtype=np.float32)
@@ -58,8 +52,6 @@ class ReplayBuffer:
         self.n_written = 0  # transitions written so far (slot = write index % capacity)
         self.decision_slots = np.zeros(self.capacity, dtype=np.int64)  # ring of decision-state slots
         self.n_decisions = 0  # decision states written so far (the ring holds the last `capacity`)
-        self.mistake_writes = np.zeros(int(mistake_capacity), dtype=np.int64)  # ring of mistakes' write indices
-        self.n_mistakes = 0  # mistakes written so far (the ring holds the last `mistake_capacity`)
 
     @property
     def pos(self) -> int:
@@ -87,7 +79,7 @@ class ReplayBuffer:
         """``k`` entries drawn uniformly with replacement from those ``ring`` holds."""
         return ring[rng.integers(0, min(n_pushed, len(ring)), size=k)]
 
-    def add(self, obs, act, rew, next_obs, done, steps=1, expert=-1, mistake=None) -> None:
+    def add(self, obs, act, rew, next_obs, done, steps=1, expert=-1) -> None:
         obs = np.asarray(obs, dtype=np.float32).reshape(-1, self.n_obs)
         next_obs = np.asarray(next_obs, dtype=np.float32).reshape(-1, self.n_obs)
         k = obs.shape[0]
@@ -96,12 +88,11 @@ class ReplayBuffer:
         done = np.broadcast_to(np.asarray(done, dtype=np.float32).reshape(-1), (k,))
         steps = np.broadcast_to(np.asarray(steps, dtype=np.float32).reshape(-1), (k,))
         expert = np.broadcast_to(np.asarray(expert, dtype=np.int64).reshape(-1), (k,))
-        mistake = np.zeros(k, bool) if mistake is None else np.broadcast_to(np.asarray(mistake, bool).reshape(-1), (k,))
         if next_obs.shape[0] != k:
             raise ValueError(f"obs has {k} rows but next_obs has {next_obs.shape[0]}")
         if k > self.capacity:  # only the newest `capacity` survive
-            obs, act, rew, next_obs, done, steps, expert, mistake = (
-                a[-self.capacity:] for a in (obs, act, rew, next_obs, done, steps, expert, mistake))
+            obs, act, rew, next_obs, done, steps, expert = (
+                a[-self.capacity:] for a in (obs, act, rew, next_obs, done, steps, expert))
             k = self.capacity
         idx = (self.pos + np.arange(k)) % self.capacity
         self.obs[idx] = obs
@@ -114,18 +105,13 @@ class ReplayBuffer:
         slots = idx[expert > 0]
         if len(slots):
             self.n_decisions = self._push(self.decision_slots, self.n_decisions, slots)
-        writes = self.n_written + np.flatnonzero(mistake)
-        if len(self.mistake_writes) and len(writes):
-            self.n_mistakes = self._push(self.mistake_writes, self.n_mistakes, writes)
         self.n_written += k
 
-    def indices(self, rng: np.random.Generator, batch: int, decision_share: float = 0.0,
-                mistake_share: float = 0.0) -> np.ndarray:
+    def indices(self, rng: np.random.Generator, batch: int, decision_share: float = 0.0) -> np.ndarray:
         """``batch`` slots drawn uniformly with replacement; with ``decision_share`` > 0, the first
         ``round(decision_share * batch)`` of them from the decision states instead (uniformly over
-        those the buffer holds; uniform draws where it holds none), and with ``mistake_share`` > 0 the
-        next ``round(mistake_share * batch)`` from the mistakes ring likewise. With both 0 the draws
-        are those of ``rng.integers(0, size, batch)`` alone."""
+        those the buffer holds; uniform draws where it holds none). With 0 the draws are those of
+        ``rng.integers(0, size, batch)`` alone."""
         if self.size == 0:
             raise ValueError("cannot sample from an empty replay buffer")
         idx = rng.integers(0, self.size, size=batch)
@@ -134,18 +120,10 @@ class ReplayBuffer:
             pick = self._draw(rng, self.decision_slots, self.n_decisions, k)
             live = self.experts[pick] > 0          # not overwritten since by a non-decision transition
             idx[:k] = np.where(live, pick, idx[:k])
-        k_m = round(mistake_share * batch)
-        if k + k_m > batch:
-            raise ValueError(f"decision_share {decision_share} and mistake_share {mistake_share} exceed the batch")
-        if k_m and self.n_mistakes:
-            write = self._draw(rng, self.mistake_writes, self.n_mistakes, k_m)
-            live = write >= self.n_written - self.capacity   # not overwritten since
-            idx[k:k + k_m] = np.where(live, write % self.capacity, idx[k:k + k_m])
         return idx
 
-    def sample(self, rng: np.random.Generator, batch: int, decision_share: float = 0.0,
-               mistake_share: float = 0.0) -> ReplayBatch:
-        idx = self.indices(rng, batch, decision_share, mistake_share)
+    def sample(self, rng: np.random.Generator, batch: int, decision_share: float = 0.0) -> ReplayBatch:
+        idx = self.indices(rng, batch, decision_share)
         return ReplayBatch(
             torch.from_numpy(self.obs[idx]),
             torch.from_numpy(self.actions[idx]),

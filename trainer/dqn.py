@@ -36,17 +36,7 @@ Update (one gradient step, repeated ``gradient_steps`` times every ``train_every
 - with ``decision_share = s > 0`` (beyond the paper), a share ``s`` of each minibatch is drawn from
   the buffer's decision states, the transitions whose expert label arms or resets
   (``ReplayBuffer.indices``); the rest, and every minibatch with ``s = 0``, uniformly;
-- with ``mistake_share = m > 0`` (beyond the paper), a further share ``m`` from the learner's recent
-  mistakes: the last ``mistake_memory`` labelled transitions whose greedy action, when they were
-  stored, was not the expert's (the network acting at that step; exploration aside), so the states
-  the learner still gets wrong come back until it gets them right;
 - soft target update after every gradient step: ``theta_target <- theta_target + tau (theta - theta_target)``;
-- with ``weight_ema = d > 0`` (beyond the paper: an exponential moving average of the weights, after
-  Polyak-Ruppert averaging), an average of the online weights updated after every gradient step,
-  ``theta_avg <- theta_avg + (1 - d_n) (theta - theta_avg)``, ``d_n = min(d, (1 + n) / (10 + n))`` at
-  the n-th step (the short start forgets the initial weights); ``average_snapshot`` gives it as a
-  ``snapshot``. It never acts or bootstraps while training: the trainer validates and keeps it
-  (``trainer.nested``). The activation ranges are the online network's.
 
 The step is written out in float32 numpy on the networks' own parameter memory (the parameters of
 every candidate's ``q`` and ``q_target`` are views of one (C, n) array each): the MLP forward and
@@ -131,14 +121,7 @@ class DQNConfig:
     tau: float = 0.005
     """Soft target update rate, applied after every gradient step (1.0 = hard copy)."""
     learning_rate: float = 0.0005
-    """Adam learning rate (at episode 0 of the schedule below)."""
-    lr_end: float = 0.0005
-    """Adam learning rate from episode ``lr_decay_episodes`` on (beyond the paper: its rate is
-    constant). A stage's policy keeps moving at a constant rate, so its greedy decisions flip from one
-    validation check to the next; a decaying rate lets it settle."""
-    lr_decay_episodes: int = 0
-    """Episodes of the linear decay from ``learning_rate`` to ``lr_end`` (0: ``learning_rate``
-    throughout, the paper)."""
+    """Adam learning rate (constant, the paper)."""
     gamma: float = 0.95
     """Discount factor."""
     double_dqn: bool = True
@@ -172,21 +155,6 @@ class DQNConfig:
     """Share of each minibatch drawn from the buffer's decision states, the transitions whose expert
     label arms or resets (beyond the paper; 0: uniform sampling; ``ReplayBuffer.indices``). The
     states that decide coordination are a few percent of a stage's transitions."""
-    mistake_share: float = 0.0
-    """Share of each minibatch drawn from the learner's recent mistakes (beyond the paper; 0: off;
-    see the module docstring). A rare state where the network disagrees with its teacher (a decaying
-    offset's swing under a held voltage, a fault near the pickup) is one transition among the
-    buffer's 100,000 and is drawn about once; a mistake costs the episode. Measured worse than 0 on
-    two seeds of the paper preset (docs/relay_agent.md section 9); the presets keep 0."""
-    mistake_memory: int = 2000
-    """Mistakes kept for ``mistake_share`` (the most recent; older ones the network has since seen
-    corrected drop out)."""
-    weight_ema: float = 0.0
-    """Decay per gradient step of the online weights' moving average (beyond the paper; 0: off; see the
-    module docstring). A constant-rate learner's greedy decisions flip from one validation check to the
-    next; the average of its recent weights is a steadier network than any one of them, but on the
-    paper preset it measured worse than the best validated online network, or level, on two seeds at
-    0.9998 and 0.999 (docs/relay_agent.md section 9); the presets keep 0."""
     qat: bool = False
     """Quantization-aware training (False: the paper's float training; see the module docstring)."""
 
@@ -198,8 +166,7 @@ class DQNConfig:
                 or any(isinstance(x, bool) or not isinstance(x, int) or x < 1 for x in h)):
             raise ValueError(f"[dqn] hidden must be a non-empty list of positive integers, got {h!r}")
         for key, lo in (("buffer_size", 1), ("batch_size", 1), ("eps_decay_episodes", 0), ("learning_starts", 0),
-                        ("lr_decay_episodes", 0), ("train_every", 1), ("gradient_steps", 1), ("n_step", 1),
-                        ("mistake_memory", 1)):
+                        ("train_every", 1), ("gradient_steps", 1), ("n_step", 1)):
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ValueError(f"[dqn] {key} must be an integer >= {lo}, got {v!r}")
@@ -212,9 +179,8 @@ class DQNConfig:
 
         if not 0 < num("tau") <= 1:
             raise ValueError(f"[dqn] tau must be in (0, 1], got {self.tau!r}")
-        for key in ("learning_rate", "lr_end"):
-            if not num(key) > 0:
-                raise ValueError(f"[dqn] {key} must be > 0, got {getattr(self, key)!r}")
+        if not num("learning_rate") > 0:
+            raise ValueError(f"[dqn] learning_rate must be > 0, got {self.learning_rate!r}")
         if not 0 <= num("gamma") <= 1:
             raise ValueError(f"[dqn] gamma must be in [0, 1], got {self.gamma!r}")
         for key in ("eps_start", "eps_end"):
@@ -225,10 +191,6 @@ class DQNConfig:
                 raise ValueError(f"[dqn] {key} must be >= 0, got {getattr(self, key)!r}")
         if not 0 <= num("decision_share") <= 1:
             raise ValueError(f"[dqn] decision_share must be in [0, 1], got {self.decision_share!r}")
-        if not 0 <= num("mistake_share") <= 1 - self.decision_share:
-            raise ValueError(f"[dqn] mistake_share must be in [0, 1 - decision_share], got {self.mistake_share!r}")
-        if not 0 <= num("weight_ema") < 1:
-            raise ValueError(f"[dqn] weight_ema must be in [0, 1), got {self.weight_ema!r}")
         if not 0 <= num("action_gap_alpha") < 1:
             raise ValueError(f"[dqn] action_gap_alpha must be in [0, 1), got {self.action_gap_alpha!r}")
         for key in ("double_dqn", "qat"):
@@ -290,19 +252,16 @@ class DQNAgent:
         self._amax_t = np.zeros((C, n_hidden), np.float32)   # ... and target
         self._grad = np.zeros((C, n_par), np.float32)
         self._link()
-        self.buffers = [ReplayBuffer(cfg.buffer_size, self.n_obs, cfg.mistake_memory if cfg.mistake_share else 0)
-                        for _ in seeds]
+        self.buffers = [ReplayBuffer(cfg.buffer_size, self.n_obs) for _ in seeds]
         self.rngs = [np.random.default_rng(s) for s in seeds]
         self.transitions = np.zeros(C, np.int64)   # stored so far, per candidate
         self.updates = np.zeros(C, np.int64)       # gradient steps taken, per candidate
         self._calls = np.zeros(C, np.int64)
         self.last_target: np.ndarray | None = None   # (C, b) the targets of the last step
-        self.lr = float(cfg.learning_rate)   # the Adam rate now (``set_episode``)
+        self.lr = float(cfg.learning_rate)   # the Adam rate
         self._m = np.zeros((C, n_par), np.float32)
         self._v = np.zeros((C, n_par), np.float32)
         self._tmp = np.zeros((C, n_par), np.float32)
-        # the online weights' moving average (weight_ema), laid out like the online parameters
-        self._avg = self._flat.copy() if cfg.weight_ema else None
         b = cfg.batch_size
         self._x = np.zeros((C, 2 * b, self.n_obs), np.float32)   # [obs; next_obs] of each candidate's batch
         self._batch = {"actions": np.zeros((C, b), np.int64), "rewards": np.zeros((C, b), np.float32),
@@ -410,14 +369,6 @@ class DQNAgent:
         frac = min(max(episode, 0) / c.eps_decay_episodes, 1.0)
         return float(c.eps_start + (c.eps_end - c.eps_start) * frac)
 
-    def set_episode(self, episode: int) -> float:
-        """Set the learning rate for ``episode`` (linear decay: ``learning_rate`` at episode 0 to
-        ``lr_end`` at ``lr_decay_episodes``, then flat; without a decay, ``learning_rate``); returns it."""
-        c = self.cfg
-        frac = min(max(episode, 0) / c.lr_decay_episodes, 1.0) if c.lr_decay_episodes else 0.0
-        self.lr = float(c.learning_rate + (c.lr_end - c.learning_rate) * frac)
-        return self.lr
-
     def _stacked(self, obs) -> np.ndarray:
         """Raw observations as (C, B, n_obs): (B, n_obs) or (n_obs,) for one candidate."""
         x = np.asarray(obs)
@@ -441,18 +392,6 @@ class DQNAgent:
     def snapshot(self, c: int = 0) -> dict:
         """A copy of candidate ``c``'s online network parameters (``restore`` puts them back)."""
         return {k: v.detach().clone() for k, v in self.qs[c].state_dict().items()}
-
-    def average_snapshot(self, c: int = 0) -> dict:
-        """A ``snapshot`` with the weights' moving average (``weight_ema``) in place of the online weights."""
-        if self._avg is None:
-            raise ValueError("average_snapshot needs [dqn] weight_ema > 0")
-        snap = self.snapshot(c)
-        off = 0
-        for name, prm in self.qs[c].named_parameters():
-            n = prm.numel()
-            snap[name] = torch.from_numpy(self._avg[c, off:off + n].reshape(tuple(prm.shape)).copy())
-            off += n
-        return snap
 
     def restore(self, snap: dict, c: int = 0) -> None:
         """Load a ``snapshot`` into candidate ``c``'s online network in place (its views stay)."""
@@ -479,13 +418,7 @@ class DQNAgent:
         expert's action in ``obs``, the large-margin loss's label, -1 for none)."""
         c = candidate
         o = self.normalizer.apply(obs).reshape(-1, self.n_obs)
-        mistake = None
-        if self.cfg.mistake_share:
-            e = np.broadcast_to(np.asarray(expert, dtype=np.int64).reshape(-1), (o.shape[0],))
-            one = [(w[c:c + 1], b[c:c + 1], None if s is None else s[c:c + 1]) for w, b, s in self._acting()]
-            with one_blas_thread():
-                mistake = (e >= 0) & (_mlp(one, o[None])[0][-1][0].argmax(axis=1) != e)
-        self.buffers[c].add(o, act, rew, self.normalizer.apply(next_obs), done, steps, expert, mistake)
+        self.buffers[c].add(o, act, rew, self.normalizer.apply(next_obs), done, steps, expert)
         self.transitions[c] += o.shape[0]
 
     def augment(self, obs: np.ndarray, next_obs: np.ndarray, candidate: int = 0) -> None:
@@ -526,7 +459,7 @@ class DQNAgent:
             active = k < n_steps
             for cand in np.flatnonzero(active):
                 buf = self.buffers[cand]
-                idx = buf.indices(self.rngs[cand], b, c.decision_share, c.mistake_share)
+                idx = buf.indices(self.rngs[cand], b, c.decision_share)
                 np.take(buf.obs, idx, axis=0, out=x[cand, :b])
                 np.take(buf.next_obs, idx, axis=0, out=x[cand, b:])
                 self.augment(x[cand, :b], x[cand, b:], cand)
@@ -596,7 +529,6 @@ class DQNAgent:
         for part in ([slice(None)] if active.all() else [slice(k, k + 1) for k in np.flatnonzero(active)]):
             self._adam(part)
             self._amax_t[part] = self._amax[part]   # the target network takes the online ranges
-            self._average(part)
             self.updates[part] += 1
         self.last_target = y
         return loss
@@ -631,14 +563,6 @@ class DQNAgent:
         np.subtract(p, t, out=tmp)
         tmp *= np.float32(c.tau)
         t += tmp
-
-    def _average(self, part: slice) -> None:
-        """One step of the weights' moving average of the candidates ``part`` (module docstring)."""
-        if self._avg is not None:
-            n = self.updates[part].astype(np.float64)
-            d = np.minimum(self.cfg.weight_ema, (1 + n) / (10 + n))
-            avg = self._avg[part]
-            avg += (1.0 - d).astype(np.float32)[:, None] * (self._flat[part] - avg)
 
 
 def _params_of(net: QNetwork) -> np.ndarray:

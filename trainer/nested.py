@@ -17,14 +17,12 @@ independent learners, stacked into one network per relay (trainer/dqn.py) over o
 ``candidates`` x ``parallel_envs`` episodes, each candidate on its own block of episodes (the relays of
 earlier stages, the stand-ins and the teacher's labels computed once over all blocks); every
 ``select_every`` episodes (and at the end) the learners act greedily on ``select_episodes`` fixed
-validation episodes of the stage's mix (with ``select_eval_share``, partly of the evaluation's classes;
-every candidate alone on the same episodes and noise), and the network with the lowest
-failure rate of those episodes (any relay failing; the later network on a tie, the first candidate on a
-tie between candidates) is kept (``NestedResult.validation``). DQN's greedy policy swings from one check
-to the next; the kept network is the best one seen, not the last. With ``[dqn] weight_ema`` the network
-validated and kept at each check is the learner's moving average of its weights, not its online
-network. With ``select_patience`` (early stopping, beyond the paper) a stage ends at a check where its
-best validation failure rate has stood for that many episodes without being bettered.
+validation episodes of the stage's mix (every candidate alone on the same episodes and noise), and
+the network with the lowest failure rate of those episodes (any relay failing; the later network on a
+tie, the first candidate on a tie between candidates) is kept (``NestedResult.validation``). DQN's
+greedy policy swings from one check to the next; the kept network is the best one seen, not the last.
+With ``select_patience`` (early stopping, beyond the paper) a stage ends at a check where its best
+validation failure rate has stood for that many episodes without being bettered.
 
 Episodes run ``parallel_envs`` at a time on the batched plant (trainer/sim.py). Every vector step
 adds each live learner's transitions to its replay buffer and calls its ``update()`` once per
@@ -33,16 +31,13 @@ n-step returns, trainer/buffers.py). A learner's episode ends at its trip (termi
 episode horizon (truncation, bootstrapped); with ``tail_cycles`` (beyond the paper) it is truncated
 earlier, ``tail_cycles`` after the episode's last event (``FeederSim.learning_window``), where the rest
 of the episode is stationary (the learning curves then sum the rewards of that window).
-With ``guide_fraction`` (beyond the paper) some episodes of every batch are demonstrations: the
-learners follow the hand-written graded policy there (trainer/graded.py) and learn from it off-policy.
 With ``[dqn] expert_weight > 0`` (beyond the paper) every transition a learner stores is labelled with
 the graded policy's action in its observation, in every episode (DAgger-style: the expert labels the
 states the learner itself visits), and DQN's large-margin loss pulls the greedy policy toward it.
 A learner listed in ``phase_rotation`` (beyond the paper; three-phase relays only, ``check_plant``) trains
 on phase-rotated copies of its sampled transitions too (symmetry augmentation, trainer/dqn.py).
 Exploration: epsilon decays linearly from ``eps_start`` to ``eps_end`` over ``eps_decay_episodes`` of
-the relay's own stage (trainer/dqn.py), and (beyond the paper) Adam's rate from ``learning_rate`` to
-``lr_end`` over ``lr_decay_episodes``.
+the relay's own stage (trainer/dqn.py).
 
 Learning curves: per relay, the episodic reward and whether the episode failed (any relay failing,
 trainer/failures.py; as the validation counts) for every training episode. ``episodes_to_converge``:
@@ -114,10 +109,6 @@ class NestedConfig:
     # check where its best validation failure rate (over its candidates) was first reached at least
     # this many episodes before and not bettered since
     select_patience: int = 0
-    # beyond the paper (0: the stage's mix only): this share of the validation episodes is drawn as the
-    # evaluation draws Table V (its four classes in equal parts, each spread over the relays that have
-    # it), so the kept network is chosen on the cases it is graded on, not only on its own stage's
-    select_eval_share: float = 0.0
     # learning window (beyond the paper; 0 = off, the whole episode): a learner's transitions stop
     # ``tail_cycles`` after the episode's last event (inception, a trip, a breaker opening, the
     # primary deadline of a fault still present); the rest of the episode is stationary and is truncated
@@ -125,31 +116,6 @@ class NestedConfig:
     # phase rotation (beyond the paper; empty = off): the relays whose sampled transitions get symmetry
     # augmentation by cyclic phase rotations, three-phase relays only (trainer/dqn.py, trainer.relay.phase_rotations)
     phase_rotation: tuple[str, ...] = ()
-    # guided episodes (beyond the paper; 0 = off): in this fraction of each batch's episodes the
-    # stage's learners act by the hand-written graded policy (trainer/graded.py, its reset rule by the
-    # tick) instead of epsilon-greedily; their transitions enter the replay buffer like any other
-    # (DQN learns off-policy), and the learning curves leave those episodes out
-    guide_fraction: float = 0.0
-    # late starts (beyond the paper; 0 = off): in this fraction of each batch's other fault episodes the
-    # learners are held at action 0 for 1..late_start_max_samples samples from inception (drawn per
-    # episode), so their buffers hold the states of a start they missed, labelled by the graded policy
-    # (expert_weight); the learning curves leave those episodes out
-    late_start_fraction: float = 0.0
-    late_start_max_samples: int = 8
-    # reset labels one sample early (beyond the paper; false = off): an armed learner state is labelled
-    # "reset" when the graded policy resets in the next observation, so the learned reset, which lags
-    # its teacher's by about a sample (docs section 9), still comes before the counter ends
-    label_reset_lead: bool = False
-    # labels on the learner's view (beyond the paper; false = off, the raw observation): the graded
-    # policy labels the magnitudes as the learner's int8 input grid shows them, so that a label is a
-    # function of the network's input (at R2-R4 the labels change on 12-29% as many states as the
-    # teacher arms or resets on). Its learners did worse (P16I, docs section 9)
-    label_input_view: bool = False
-    # the overcurrent supervision ([agent] supervision_mult, docs section 4a) in the learners' plant
-    # (beyond the paper; false: the learners train without it, the relays run with it from evaluation
-    # and export on, as a supervising element is added to a relay; on the preset training with it
-    # failed more Table V episodes, docs section 9)
-    supervised_training: bool = False
     # the relays not trained yet (beyond the paper: "graded"; the paper: "null", see Untrained)
     untrained: Untrained = Untrained.NULL
     # the graded policy's pickup (beyond the paper; None: its reset rule's default, trainer.graded.DEFAULTS;
@@ -191,12 +157,6 @@ class NestedConfig:
                      "select_episodes"):
             if getattr(cfg, name) < 1:
                 raise ValueError(f"nested.{name} must be >= 1, got {getattr(cfg, name)}")
-        if not 0.0 <= cfg.guide_fraction < 1.0:
-            raise ValueError(f"nested.guide_fraction must be in [0, 1), got {cfg.guide_fraction}")
-        if not 0.0 <= cfg.late_start_fraction < 1.0:
-            raise ValueError(f"nested.late_start_fraction must be in [0, 1), got {cfg.late_start_fraction}")
-        if cfg.late_start_max_samples < 1:
-            raise ValueError(f"nested.late_start_max_samples must be >= 1, got {cfg.late_start_max_samples}")
         p = cfg.guide_pickup_mult
         if p is not None and (isinstance(p, bool) or not isinstance(p, (int, float)) or not 0 <= p < float("inf")):
             raise ValueError(f"nested.guide_pickup_mult must be a number >= 0 (0: no pickup), got {p!r}")
@@ -223,15 +183,12 @@ class NestedConfig:
         if cfg.select_patience < 0 or (cfg.select_patience and not cfg.select_every):
             raise ValueError(f"nested.select_patience must be >= 0 (0: off) and needs select_every > 0, "
                              f"got {cfg.select_patience}")
-        if not 0.0 <= cfg.select_eval_share <= 1.0:
-            raise ValueError(f"nested.select_eval_share must be in [0, 1], got {cfg.select_eval_share}")
         if cfg.candidates > 1 and not cfg.freeze_trained:
             raise ValueError("nested.candidates > 1 needs freeze_trained = true (the candidates of a stage "
                              "must meet the same earlier relays)")
         if cfg.seed < 0:
             raise ValueError(f"nested.seed must be >= 0, got {cfg.seed}")
-        for name in ("freeze_trained", "train_equal_height_together", "label_reset_lead", "label_input_view",
-                     "supervised_training"):
+        for name in ("freeze_trained", "train_equal_height_together"):
             if not isinstance(getattr(cfg, name), bool):
                 raise ValueError(f"nested.{name} must be true or false, got {getattr(cfg, name)!r}")
         mix = (cfg.mix_local, cfg.mix_backup, cfg.mix_remote, cfg.mix_none, cfg.mix_outer)
@@ -312,8 +269,7 @@ def fit_normalizer(plant: Plant, rng: np.random.Generator, episodes: int, relay_
     at ``norm_std_floor_i_pu`` (currents; with ``through_fault_clip_frac`` raised to keep the relay's
     through-fault current below the clip, ``through_fault_peak_pu`` on ``episodes`` faults per
     downstream zone) and ``norm_std_floor_v_pu`` (voltages), and a clip at ``obs_clip``, on the grid
-    of ``input_levels``, the currents from zero with ``current_from_zero`` and shifted to input 0 at
-    zero current with ``current_zero_input`` (docs/relay_agent.md section 3a, network input)."""
+    of ``input_levels`` (docs/relay_agent.md section 3a, network input)."""
     agent = plant.agent
     through = through_fault_peak_pu(plant, rng, episodes, relay_index) if agent.through_fault_clip_frac > 0 else 0.0
     sim = FeederSim(plant, plant.episode_steps, rng)
@@ -324,8 +280,7 @@ def fit_normalizer(plant: Plant, rng: np.random.Generator, episodes: int, relay_
         obs.append(sim.step().obs[:, relay_index])
         normal.append(~sim.faulted)
     return ObsNormalizer.fit_normal(np.concatenate(obs), np.concatenate(normal), agent.n_magnitudes,
-                                    agent.std_floors(through), agent.obs_clip, agent.input_levels,
-                                    agent.from_zero(), agent.current_zero_input)
+                                    agent.std_floors(through), agent.obs_clip, agent.input_levels)
 
 
 def training_scenarios(plant: Plant, rng: np.random.Generator, n: int, learners: list[str],
@@ -377,21 +332,8 @@ def stages_for(plant: Plant, together: bool) -> list[list[str]]:
 
 
 def validation_scenarios(plant: Plant, rng: np.random.Generator, stage: list[str], cfg: NestedConfig) -> Scenarios:
-    """A stage's ``select_episodes`` validation episodes: ``select_eval_share`` of them drawn as the
-    evaluation draws Table V (``trainer.evaluate.class_scenarios``, the four classes in equal parts),
-    the rest from the stage's training mix."""
-    from trainer.evaluate import CLASSES, class_scenarios, even_split
-
-    n_eval = int(round(cfg.select_eval_share * cfg.select_episodes))
-    parts = []
-    if n_eval < cfg.select_episodes:
-        parts.append(training_scenarios(plant, rng, cfg.select_episodes - n_eval, stage, cfg))
-    if n_eval:
-        seed = int(rng.integers(2**31))
-        for k, (cls, m) in enumerate(zip(CLASSES.values(), even_split(n_eval, len(CLASSES)), strict=True)):
-            if m:
-                parts.append(class_scenarios(plant, cls, m, seed + k)[0])
-    return Scenarios.concat(parts)
+    """A stage's ``select_episodes`` validation episodes, drawn from the stage's training mix."""
+    return training_scenarios(plant, rng, cfg.select_episodes, stage, cfg)
 
 
 def validation_failure(plant: Plant, agents: dict[str, DQNAgent], scen: Scenarios,
@@ -418,30 +360,6 @@ def validation_failure(plant: Plant, agents: dict[str, DQNAgent], scen: Scenario
     return float(episode_failed(classify(sim.record())).mean())
 
 
-def input_view(normalizer: ObsNormalizer, obs: np.ndarray, n_magnitudes: int) -> np.ndarray:
-    """``obs`` (B, n_obs) with its first ``n_magnitudes`` features as the network's input shows them
-    (``normalizer.invert(normalizer.apply(obs))``: clipped, on the int8 grid); the status features
-    (breaker, counter) as they are."""
-    out = np.array(obs, dtype=np.float32, copy=True)
-    out[:, :n_magnitudes] = normalizer.invert(normalizer.apply(obs))[:, :n_magnitudes]
-    return out
-
-
-def expert_labels(guide: Callable, obs: np.ndarray, next_obs: np.ndarray, reset_action: int | None) -> np.ndarray:
-    """The graded policy's action in each of ``obs`` (B, n_obs), the learner's labels. With
-    ``reset_action`` (None: off), an armed state (the counter field, the last, > 0) is labelled reset
-    already when the policy would reset in ``next_obs`` with the counter still armed: the learned
-    reset, which lags its teacher's by about a sample (docs/relay_agent.md section 9), then still comes
-    before the counter ends."""
-    expert = guide(obs)
-    if reset_action is None:
-        return expert
-    peek = np.array(next_obs, copy=True)
-    armed = obs[:, -1] > 0
-    peek[:, -1] = np.maximum(obs[:, -1], 1)
-    return np.where(armed & (guide(peek) == reset_action), reset_action, expert)
-
-
 def check_plant(plant: Plant, cfg: NestedConfig) -> None:
     """The config's relay names and teacher settings against ``plant`` (a ValueError naming the key)."""
     names = plant.section.names
@@ -464,8 +382,7 @@ def train_nested(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, seed: int,
     """Run the nested schedule; ``only`` restricts it to the stages holding these relays (a leaf
     relay can be trained alone: its stage does not depend on the others)."""
     check_plant(plant, cfg)
-    if not cfg.supervised_training:
-        plant = without_supervision(plant)
+    plant = without_supervision(plant)   # the learners train without the relay rules (docs section 4a)
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
@@ -477,7 +394,7 @@ def train_nested(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, seed: int,
     validation: dict[str, float] = {}
     history: dict[str, list] = {}
     # the graded policy (its reset rule by the tick), where demonstrations, labels or stand-ins need it
-    needed = cfg.guide_fraction > 0 or dqn.expert_weight > 0 or cfg.untrained is Untrained.GRADED
+    needed = dqn.expert_weight > 0 or cfg.untrained is Untrained.GRADED
     guides = graded_policies(plant, **cfg.guide_settings()) if needed else {}
     stand_ins = {}   # the graded policy as the stand-in of a relay not trained yet
     if cfg.untrained is Untrained.GRADED:
@@ -542,19 +459,13 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
     labels = dqn.expert_weight > 0   # the learners' transitions carry the graded policy's action
     stand_ins = {i: stand_in_guides[n] for i, n in enumerate(names) if n not in agents and n in stand_in_guides}
 
-    reset_lead = plant.agent.n_actions - 1 if cfg.label_reset_lead else None   # the reset action
-    n_mag = plant.agent.n_magnitudes
-
     def store(r: int, parts: list[tuple]) -> None:
         """Candidate c's transitions ``parts[c]`` into its buffer, the teacher labelling all at once."""
         agent = agents[names[r]]
         experts = [-1] * len(parts)
         if labels and r in learners and any(parts):
             full = [t for t in parts if t]
-            o, o_next = np.concatenate([t[0] for t in full]), np.concatenate([t[3] for t in full])
-            if cfg.label_input_view:
-                o, o_next = input_view(agent.normalizer, o, n_mag), input_view(agent.normalizer, o_next, n_mag)
-            lab = expert_labels(guides[names[r]], o, o_next, reset_lead)
+            lab = guides[names[r]](np.concatenate([t[0] for t in full]))
             cuts = np.cumsum([len(t[0]) if t else 0 for t in parts])[:-1]
             experts = np.split(lab, cuts)
         for c, (t, e) in enumerate(zip(parts, experts, strict=True)):
@@ -565,12 +476,6 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
         nonlocal stage_best, stage_best_ep
         if val_scen is None:
             return
-        online = None
-        if dqn.weight_ema:   # the weights' moving average is validated and kept; training goes on online
-            online = {r: [agents[names[r]].snapshot(c) for c in range(C)] for r in learners}
-            for r in learners:
-                for c in range(C):
-                    agents[names[r]].restore(agents[names[r]].average_snapshot(c), c)
         # each candidate alone on the same episodes and noise (the candidates compete on equal terms)
         scores = np.array([validation_failure(plant, {**agents, **{names[r]: agents[names[r]].candidate(c)
                                                                    for r in learners}},
@@ -582,10 +487,6 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
                 best_score[c], best_snap[c] = score, {r: agents[names[r]].snapshot(c) for r in learners}
         if scores.min() < stage_best:
             stage_best, stage_best_ep = float(scores.min()), done_eps
-        if online is not None:
-            for r in learners:
-                for c in range(C):
-                    agents[names[r]].restore(online[r][c], c)
 
     sim = FeederSim(plant, T, rng)
     bar = tqdm(total=cfg.episodes_per_relay, desc=f"train {label}", unit="ep", disable=not progress, leave=True)
@@ -599,20 +500,10 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
         ep_reward = np.zeros((E, R))
         # learners follow the exploration schedule; relays of earlier stages that keep learning
         # (freeze_trained = false) explore at the schedule's end value
-        # (the learning-rate schedule likewise)
-        eps = {}
-        for r in updating:
-            episode = done_eps if r in learners else 10**9
-            eps[r] = agents[names[r]].epsilon(episode)
-            agents[names[r]].set_episode(episode)
+        eps = {r: agents[names[r]].epsilon(done_eps if r in learners else 10**9) for r in updating}
         # one n-step accumulator per candidate (relays of earlier stages that keep learning: one, C = 1)
         nstep = {r: [NStepAccumulator(dqn.n_step, dqn.gamma, b) for _ in range(agents[names[r]].n_cand)]
                  for r in updating}
-        guided = np.arange(E) % b < int(cfg.guide_fraction * b)     # each block's first episodes (< b)
-        late = np.zeros(E, dtype=bool)
-        if cfg.late_start_fraction > 0:   # drawn only when on: the runs without it keep their random stream
-            late = ~guided & sim.has_fault & (rng.random(E) < cfg.late_start_fraction)
-            hold_end = np.where(late, sim.fault_step + rng.integers(1, cfg.late_start_max_samples + 1, E), -1)
         learn = sim.learning_window(tail)
         done = np.zeros((E, R), dtype=bool)
 
@@ -627,12 +518,6 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
                 actions[:, r] = agent.act(blocks(obs[:, r], agent.n_cand), eps[r], rng).reshape(-1)
             for r, policy in stand_ins.items():
                 actions[:, r] = policy(obs[:, r])
-            if guided.any():
-                for r in learners:
-                    actions[guided, r] = guides[names[r]](obs[guided, r])
-            if late.any():
-                held = late & (sim.n >= sim.fault_step) & (sim.n < hold_end)
-                actions[np.ix_(held, learners)] = 0
             res = sim.step(actions)
             done = res.done
             learn_next = sim.learning_window(tail)
@@ -654,10 +539,9 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
             n_c = agents[names[r]].n_cand
             store(r, [acc.flush(oc) for acc, oc in zip(nstep[r], blocks(obs[:, r], n_c), strict=True)])
         failed = episode_failed(classify(sim.record()))
-        shown = ~guided & ~late
         for r in learners:
             for c in range(C):
-                rows = (block == c) & shown
+                rows = block == c
                 curves[names[r]][c].reward.extend(ep_reward[rows, r].tolist())
                 curves[names[r]][c].failed.extend(failed[rows].tolist())
         done_eps += b
@@ -677,9 +561,6 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
         pick = int(np.argmin(best_score))   # the first candidate on a tie
         for r in learners:
             agents[names[r]].restore(best_snap[pick][r], pick)
-    elif dqn.weight_ema:
-        for r in learners:
-            agents[names[r]].restore(agents[names[r]].average_snapshot(pick), pick)
     score = float(best_score[pick]) if val_scen is not None else float("nan")
     return ({names[r]: agents[names[r]].candidate(pick) for r in learners},
             {names[r]: curves[names[r]][pick] for r in learners}, score, checks)

@@ -40,7 +40,6 @@ them and takes the activation scales from ``act_scales()``.
 
 from __future__ import annotations
 
-import copy
 import hashlib
 import json
 from collections.abc import Sequence
@@ -254,18 +253,13 @@ class ObsNormalizer:
     firmware's input QuantizeLinear uses (scale ``step``, zero point 0): the float network's input is
     exactly the dequantized int8 input (``rint`` is round half to even, as QuantizeLinear).
 
-    ``shift`` (float32, length n_obs; default zeros) is added last, ``xn = xn + shift``: the training
-    network's input origin (``fit_normal``'s ``shift_from_zero``), a whole number of grid steps with
-    ``step > 0``. The firmware never sees it: ``fold_input_shift`` moves it into the first layer's bias
-    (exactly, in the int32 bias codes), and ``save_checkpoint`` saves that folded form.
-
     ``fit`` takes the mean and standard deviation over all samples in float64 and rounds them to
     float32; ``inv_std = float32(1 / std)`` where ``std > min_std`` and 1 elsewhere (constant features
     such as absent channels pass through centred). ``fit_normal`` is the trainer's fit:
     normal-operation rows only, floored magnitude spread, status features passed through.
     """
 
-    def __init__(self, mean, inv_std, clip: float = float("inf"), step: float = 0.0, shift=None):
+    def __init__(self, mean, inv_std, clip: float = float("inf"), step: float = 0.0):
         self.mean = np.ascontiguousarray(mean, dtype=np.float32)
         self.inv_std = np.ascontiguousarray(inv_std, dtype=np.float32)
         if self.mean.ndim != 1 or self.mean.shape != self.inv_std.shape:
@@ -284,12 +278,6 @@ class ObsNormalizer:
         self.step = np.float32(st)
         if self.step > 0 and not np.isfinite(self.clip):
             raise ValueError("normalizer step > 0 (the int8 input grid) needs a finite clip")
-        self.shift = (np.zeros_like(self.mean) if shift is None
-                      else np.ascontiguousarray(shift, dtype=np.float32))
-        if self.shift.shape != self.mean.shape or not np.all(np.isfinite(self.shift)):
-            raise ValueError(f"normalizer shift must be {self.mean.shape} finite numbers, got {self.shift.shape}")
-        if self.step > 0 and not np.array_equal(self.shift_steps() * self.step, self.shift):
-            raise ValueError("normalizer shift must be whole grid steps (float32(k * step))")
 
     @classmethod
     def identity(cls, n_obs: int) -> ObsNormalizer:
@@ -307,7 +295,7 @@ class ObsNormalizer:
 
     @classmethod
     def fit_normal(cls, obs, normal_mask, n_magnitudes: int, std_floor, clip: float,
-                   levels: int = 0, from_zero=None, shift_from_zero: bool = False) -> ObsNormalizer:
+                   levels: int = 0) -> ObsNormalizer:
         """The network-input normalization of docs/relay_agent.md section 3a.
 
         ``obs`` (n, n_obs), ``normal_mask`` (n,) bool: the rows of normal operation (before any fault).
@@ -315,13 +303,7 @@ class ObsNormalizer:
         features ``std = max(std, std_floor)`` (``std_floor``: one number, or one per magnitude); the
         remaining features (breaker status, counter) get mean 0 and inv_std 1; ``inv_std = 1 / std``
         (1 where ``std`` is 0); both rounded to float32. ``levels`` > 0: the input grid
-        ``step = input_step(clip, levels)``; 0: no grid. ``from_zero`` ((n_magnitudes,) bool, or None):
-        those magnitudes' range ``[mean - clip std, mean + clip std]`` becomes ``[0, top]`` with
-        ``top = mean + clip std``: ``mean = top / 2``, ``std = top / (2 clip)`` (a magnitude is never
-        negative, so the centred range wastes its lower half; this one has twice the resolution up
-        to the same top). ``shift_from_zero``: those features' ``shift`` is ``clip`` (``levels`` grid
-        steps with a grid), so zero current is the network's input 0 and its range ``[0, 2 clip]``
-        (the codes are the same; load current no longer sits at the large constant input ``-clip``).
+        ``step = input_step(clip, levels)``; 0: no grid.
         """
         x = np.asarray(obs, dtype=np.float64)
         m = np.asarray(normal_mask)
@@ -342,50 +324,28 @@ class ObsNormalizer:
         std = rows.std(axis=0)
         std[:k] = np.maximum(std[:k], floor)
         mean[k:], std[k:] = 0.0, 1.0
-        if from_zero is not None:
-            z = np.asarray(from_zero)
-            if z.shape != (k,) or z.dtype != np.bool_:
-                raise ValueError(f"from_zero must be ({k},) bool, got {z.shape} {z.dtype}")
-            if not np.isfinite(clip):
-                raise ValueError("from_zero needs a finite clip")
-            top = mean[:k][z] + float(clip) * std[:k][z]
-            mean[:k][z], std[:k][z] = top / 2.0, top / (2.0 * float(clip))
         inv = np.where(std > 0, 1.0 / np.where(std > 0, std, 1.0), 1.0)
-        step = input_step(clip, levels)
-        shift = np.zeros(x.shape[1], np.float32)
-        if shift_from_zero:
-            if from_zero is None:
-                raise ValueError("shift_from_zero needs from_zero")
-            shift[:k][np.asarray(from_zero)] = np.float32(levels) * step if levels else np.float32(clip)
-        return cls(mean.astype(np.float32), inv.astype(np.float32), clip, step, shift)
+        return cls(mean.astype(np.float32), inv.astype(np.float32), clip, input_step(clip, levels))
 
     @property
     def n_obs(self) -> int:
         return self.mean.shape[0]
 
-    def shift_steps(self) -> np.ndarray:
-        """``shift`` in grid steps, ``rint(shift / step)`` (float32; needs ``step > 0``)."""
-        return np.rint(self.shift / self.step).astype(np.float32)
-
     def apply(self, obs) -> np.ndarray:
         """``min(max((obs - mean) * inv_std, -clip), clip)`` in float32 (subtract, multiply, clip), then
-        the grid (``step > 0``) and the ``shift`` (class docstring)."""
+        the grid (``step > 0``; class docstring)."""
         x = np.asarray(obs, dtype=np.float32)
         y = (x - self.mean) * self.inv_std
         if np.isfinite(self.clip):  # inf: the clip is the identity (NaN stays NaN either way)
             np.minimum(np.maximum(y, -self.clip, out=y), self.clip, out=y)
         if self.step > 0:
             y = (np.rint(y / self.step) * self.step).astype(np.float32)
-        if self.shift.any():
-            y = y + self.shift
         return y
 
     def invert(self, y) -> np.ndarray:
-        """Observation units of a normalized input, ``(y - shift) / inv_std + mean`` in float32: of
-        ``apply(obs)``, the observation as the network's input (clip and grid) shows it."""
+        """Observation units of a normalized input, ``y / inv_std + mean`` in float32: of ``apply(obs)``,
+        the observation as the network's input (clip and grid) shows it."""
         y = np.asarray(y, dtype=np.float32)
-        if self.shift.any():
-            y = y - self.shift
         return (y / self.inv_std + self.mean).astype(np.float32)
 
 
@@ -397,40 +357,12 @@ def input_step(clip: float, levels: int) -> np.float32:
     return np.float32(float(clip) / int(levels)) if levels else np.float32(0.0)
 
 
-def fold_input_shift(net: QNetwork, normalizer: ObsNormalizer) -> tuple[QNetwork, ObsNormalizer]:
-    """The same policy with the normalizer's ``shift`` moved into the first layer's bias: ``W (x + shift)
-    + b = W x + (b + W shift)``. With QAT on a grid the sum is taken in the int32 bias codes
-    (``bias_codes`` plus ``w_code @ shift_steps``, times ``s_b``), so the folded network's int8 model is
-    exactly the shifted one's; otherwise in float64. Returns copies (``net``, ``normalizer`` untouched);
-    no shift: both as they are."""
-    if not normalizer.shift.any():
-        return net, normalizer
-    folded = copy.deepcopy(net)
-    lin = folded.net[0]
-    w = lin.weight.detach().numpy()
-    b = lin.bias.detach().numpy()
-    if net.qat and normalizer.step > 0:
-        w_code, s_w = weight_codes(w)
-        code, s_b = bias_codes(b, normalizer.step, s_w)
-        code += w_code.astype(np.float64) @ normalizer.shift_steps().astype(np.float64)
-        new_b = (code.astype(np.float32) * s_b).astype(np.float32)
-    else:
-        w_eff = fake_quant_weight(w) if net.qat else w
-        new_b = (b.astype(np.float64) + w_eff.astype(np.float64) @ normalizer.shift.astype(np.float64))
-    with torch.no_grad():
-        lin.bias.copy_(torch.from_numpy(np.asarray(new_b, np.float32)))
-    return folded, ObsNormalizer(normalizer.mean, normalizer.inv_std, normalizer.clip, normalizer.step)
-
-
 def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def save_checkpoint(path_stem, net: QNetwork, normalizer: ObsNormalizer, metadata: dict) -> tuple[Path, Path]:
-    """Write ``<stem>.pt`` (tensors only) and ``<stem>.json`` (architecture, metadata, sha256). A
-    normalizer ``shift`` is folded into the first bias first (``fold_input_shift``): a checkpoint holds
-    the form the firmware runs."""
-    net, normalizer = fold_input_shift(net, normalizer)
+    """Write ``<stem>.pt`` (tensors only) and ``<stem>.json`` (architecture, metadata, sha256)."""
     stem = Path(path_stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
     pt, js = stem.with_name(stem.name + ".pt"), stem.with_name(stem.name + ".json")

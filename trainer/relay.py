@@ -554,9 +554,6 @@ class RewardConfig:
     # beyond the paper (0 = Table III exactly): a cost for arming a counter (actions 1..9) while no
     # fault is present, which breaks the near-ties between the non-tripping actions in normal operation
     arm_cost: float = 0.0
-    # beyond the paper (0 = Table III exactly): a cost for every step a counter is active (after the
-    # step's action) while no fault is present: pre-armed counters in normal operation pay for it
-    armed_cost: float = 0.0
 
     def __post_init__(self):
         for f in fields(self):
@@ -603,10 +600,7 @@ class AgentConfig:
     normal-operation spread of the current and voltage magnitudes, ``norm_std_floor_i_pu`` and
     ``norm_std_floor_v_pu`` (the current floor raised per relay with ``through_fault_clip_frac``, see
     ``std_floors``), and ``input_levels``, the int8 input grid the network is trained on
-    (``obs_clip / input_levels`` per code, zero point 0; 0: no grid, the float input), whose current
-    magnitudes start at zero current with ``current_from_zero`` (see ``from_zero``), and with
-    ``current_zero_input`` zero current is also the training network's input 0 (the normalizer's
-    ``shift``, folded into the first bias when saved: the firmware's codes do not change); and
+    (``obs_clip / input_levels`` per code, zero point 0; 0: no grid, the float input); and
     ``primary_deadline_cycles``, the time after inception by which a primary relay that has not
     tripped counts as failed (its backup is then due); and ``supervision_mult`` (beyond the paper; 0:
     off), the overcurrent supervision's level in multiples of the relay's normal-operation peak current
@@ -644,8 +638,6 @@ class AgentConfig:
     norm_std_floor_v_pu: float = 0.05
     input_levels: int = 0
     through_fault_clip_frac: float = 0.0
-    current_from_zero: bool = False
-    current_zero_input: bool = False
     primary_deadline_cycles: float = 2.0
     supervision_mult: float = 0.0
     supervision_mult_relay: dict = field(default_factory=dict)
@@ -684,10 +676,6 @@ class AgentConfig:
         v = self.through_fault_clip_frac
         if isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v <= 1:
             raise ValueError(f"[agent] through_fault_clip_frac must be a number in 0..1 (0: off), got {v!r}")
-        if not isinstance(self.current_from_zero, bool):
-            raise ValueError(f"[agent] current_from_zero must be true or false, got {self.current_from_zero!r}")
-        if not isinstance(self.current_zero_input, bool):
-            raise ValueError(f"[agent] current_zero_input must be true or false, got {self.current_zero_input!r}")
         for key in ("supervision_mult", "reset_interlock_mult", "reset_interlock_v_hold_pu"):
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
@@ -730,8 +718,6 @@ class AgentConfig:
         v = self.decline_reset_rel
         if isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v < 1:
             raise ValueError(f"[agent] decline_reset_rel must be a number in [0, 1) (0: off), got {v!r}")
-        if self.current_zero_input and not self.current_from_zero:
-            raise ValueError("[agent] current_zero_input = true needs current_from_zero = true")
 
     @classmethod
     def from_mapping(cls, data: Mapping) -> AgentConfig:
@@ -767,14 +753,6 @@ class AgentConfig:
         in every history step)."""
         step = [self.current_floor_pu(through_fault_pu)] * 3 + [self.norm_std_floor_v_pu] * 3
         return np.tile(np.asarray(step, dtype=np.float64), self.history)
-
-    def from_zero(self) -> np.ndarray | None:
-        """(6 * history,) bool: the magnitude features whose input range starts at zero (the current
-        magnitudes, with ``current_from_zero``), or None (every range centred on its normal-operation
-        mean; ``ObsNormalizer.fit_normal``)."""
-        if not self.current_from_zero:
-            return None
-        return np.tile(np.array([True] * 3 + [False] * 3), self.history)
 
     def deadline_steps(self, samples_per_cycle: int) -> int:
         """``primary_deadline_cycles * N`` rounded up: a primary relay that has not tripped this many

@@ -190,9 +190,6 @@ class FeederSim:
         if cost:
             arm = (actions >= 1) & (actions <= self.plant.agent.counter_max)
             rew -= np.float32(cost) * (arm & ~present[:, None])
-        cost = self.plant.reward.armed_cost
-        if cost:
-            rew -= np.float32(cost) * (self.counter.active.reshape(B, R) & ~present[:, None])
         rew *= live
         self.trip_step[trip & (self.trip_step < 0)] = n
         self.breaker.command(trip.reshape(B * R), n, self.stuck)
