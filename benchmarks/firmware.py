@@ -132,7 +132,8 @@ def make_streams(rng: np.random.Generator, spc: int, episodes: int, steps: int, 
 def stream_observations(k_ch, spc: int, prefill, codes, closed, fault_step, rng):
     """Raw observations (E*T, 26) of the streams through the trainer's front end (counter feature drawn
     0..9 so that calibration covers it) and the normal-operation mask (E*T,) (steps before the fault)."""
-    from trainer.relay import FrontEnd, History, build_observation
+    from trainer.frontend import FrontEnd
+    from trainer.observation import History, build_observation
 
     e, steps = codes.shape[:2]
     front, hist = FrontEnd(k_ch, spc), History(e)
@@ -152,8 +153,8 @@ def stream_observations(k_ch, spc: int, prefill, codes, closed, fault_step, rng)
 def trained_policy():
     """(net, normalizer, calibration dict, metadata, AgentConfig) of ``runs/demo/policy_R5`` if it
     exists, loads (hash-checked), carries its relay calibration and a config of this schema; else None."""
+    from trainer.agent import AgentConfig
     from trainer.networks import load_checkpoint
-    from trainer.relay import AgentConfig
 
     if not DEMO_POLICY.with_suffix(".pt").exists():
         return None
@@ -400,7 +401,8 @@ def run(quick: bool = False, config=None, seed=None) -> dict:
     from export.pipeline import export_policy, normalizer_params
     from export.quantize import qdq_to_params
     from firmware import rfw
-    from trainer.relay import AgentConfig, k_channel
+    from trainer.agent import AgentConfig
+    from trainer.frontend import k_channel
 
     cfg = _config(config)
     samp, scen, wave = (cfg.get(k, {}) for k in ("sampling", "scenario", "waveform"))

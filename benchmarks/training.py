@@ -72,7 +72,7 @@ def update_rates(plant, dqn, ncfg, rng, reps: int = UPDATE_REPS, calls: int = UP
     from trainer.graded import graded_policies
     from trainer.nested import fit_normalizer, stages_for
     from trainer.networks import QNetwork
-    from trainer.relay import phase_rotations
+    from trainer.observation import phase_rotations
 
     relay = stages_for(plant, ncfg.train_equal_height_together)[0][0]
     (obs, nxt, rew, done), env_rate = _transitions(plant, ncfg, rng, relay, SIM_BATCHES)

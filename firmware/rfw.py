@@ -242,7 +242,7 @@ class Firmware:
 
     def prefill(self, codes, n0: int = 0) -> None:
         """Start an episode with the pre-fault cycle ``codes`` (N, 6) int16 = samples n0-N .. n0-1 (the
-        next step is sample n0; trainer/relay.py's convention); resets the counter machine."""
+        next step is sample n0; the trainer's convention, trainer/frontend.py); resets the counter machine."""
         n = self.samples_per_cycle
         c = _codes_cycle(codes, n)
         n0 = int(n0)

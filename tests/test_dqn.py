@@ -13,7 +13,7 @@ import torch
 from trainer.buffers import NStepAccumulator, ReplayBatch, ReplayBuffer
 from trainer.dqn import DQNAgent, DQNConfig
 from trainer.networks import ObsNormalizer, QNetwork, load_checkpoint, save_checkpoint
-from trainer.relay import phase_rotations
+from trainer.observation import phase_rotations
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -796,8 +796,16 @@ def fall_codes(rng, spc: int, t_len: int, recover: bool) -> np.ndarray:
     return np.clip(np.rint(base * amp + rng.normal(0, 50, base.shape)), -32768, 32767).astype(np.int16)
 
 
+def trainer_parts():
+    """The trainer's relay parts (front end, observation, counter machine, relay rules) as one namespace."""
+    import types
+
+    mods = [pytest.importorskip(f"trainer.{m}") for m in ("frontend", "observation", "counter", "relay_rules")]
+    return types.SimpleNamespace(**{k: v for m in mods for k, v in vars(m).items() if not k.startswith("_")})
+
+
 def trainer_relay(relay, T: rfw.Tables, codes: np.ndarray):
-    """The firmware and ``relay`` (trainer.relay)'s FrontEnd, History, CounterMachine, ResetInterlock
+    """The firmware and ``relay`` (the trainer's) FrontEnd, History, CounterMachine, ResetInterlock
     and StepBackstop of one relay with the tables ``T``, each prefilled with the first cycle of
     ``codes``."""
     spc = int(T["samples_per_cycle"])
@@ -813,7 +821,7 @@ def trainer_relay(relay, T: rfw.Tables, codes: np.ndarray):
 
 
 def trainer_steps(relay, T: rfw.Tables, codes: np.ndarray, steps: int):
-    """The firmware and ``relay`` (trainer.relay)'s relay of ``trainer_relay`` stepped side by side over
+    """The firmware and ``relay`` (the trainer's) relay of ``trainer_relay`` stepped side by side over
     ``steps`` samples of ``codes``, the breaker closed: the policy's action through the monotone
     countdown, the decline reset and the supervision with the reset interlock (section 4a, in the
     simulator's order), then the counter machine. Asserts they agree on the action, the counter and
@@ -838,8 +846,8 @@ def test_step_interlock_voltage_hold():
     """The reset interlock's voltage hold (``il_v_hold``): a fall of the current under a voltage held
     below it and not recovering is no clearing, so the pick-up outlasts it; a fall with the voltage
     recovering (by more than ``il_v_rise``) releases it, as does any fall with the hold off. C ==
-    the written-out reference (``run_composed``) == trainer.relay.ResetInterlock at every step."""
-    relay = pytest.importorskip("trainer.relay")
+    the written-out reference (``run_composed``) == trainer.relay_rules.ResetInterlock at every step."""
+    relay = trainer_parts()
     rng = np.random.default_rng(43)
     spc, steps = 16, 260
     k_ch = np.full(rfw.N_CH, 2.0 / (spc * 16384 * 20000))   # voltages about 0.8 pu, 0.4 under the fault
@@ -889,12 +897,12 @@ def test_step_backstop_equals_trainer(net, bs_pu):
     """The step backstop (section 4a): on a step of the currents that drops out before its 40-sample
     delay nothing fires; on one that lasts, it fires 40 samples after its pick-up and trips the relay
     once (the latch only), and fires on while picked up; with its level above every current it never
-    picks up. C == the written-out reference (``run_composed``) == trainer.relay.StepBackstop +
+    picks up. C == the written-out reference (``run_composed``) == trainer.relay_rules.StepBackstop +
     ResetInterlock, supervise and CounterMachine + the simulator's latch rule (``FeederSim.step``: a
     relay not tripped before the step) at every step, the float32 reference bit for bit. Networks:
     reset at every step (the backstop's trip the only one), random, and ``arm_reset_tables`` under the
     reset interlock (its counter trips first: the backstop fires later and issues no trip)."""
-    relay = pytest.importorskip("trainer.relay")
+    relay = trainer_parts()
     rng = np.random.default_rng(44)
     spc, tick, steps = 16, 2, 300
     k_ch = np.full(rfw.N_CH, 2.0 / (spc * 16384 * 20000))
@@ -965,12 +973,12 @@ def test_step_backstop_off_changes_nothing():
         assert fws[0].backstop_state[1:] == fws[1].backstop_state[1:] == (False, 0)
 
 
-# ------------------------------------------------------------------ parity with trainer/relay.py
+# ------------------------------------------------------------------ parity with the trainer's relay
 
 
 @pytest.mark.parametrize("spc", [8, 12, 16, 32, 64])
 def test_frontend_equals_trainer(spc):
-    relay = pytest.importorskip("trainer.relay")
+    relay = trainer_parts()
     rng = np.random.default_rng(100 + spc)
     b, t_len, n0 = 6, 250, int(rng.integers(-50, 50))
     k_ch = rng.uniform(0.3, 1.5, 6) * 2.0 / (spc * 16384 * 20000)
@@ -989,7 +997,7 @@ def test_frontend_equals_trainer(spc):
 
 @pytest.mark.parametrize("tick", [1, 2, 3])
 def test_counter_machine_equals_trainer(tick):
-    relay = pytest.importorskip("trainer.relay")
+    relay = trainer_parts()
     rng = np.random.default_rng(200 + tick)
     b = 16
     p = np.full(11, 0.02)
@@ -1018,7 +1026,7 @@ def test_step_equals_trainer_pipeline(net, il_pu, il_rise):
     """Firmware.step == trainer FrontEnd + History + build_observation + C policy + trainer
     ResetInterlock and supervise (with and without the reset interlock, with and without its rise) +
     trainer counter; random tables, and ``arm_reset_tables`` (whose resets the interlock refuses)."""
-    relay = pytest.importorskip("trainer.relay")
+    relay = trainer_parts()
     rng = np.random.default_rng(300)
     spc, tick = 16, 2
     if net == "random":
@@ -1070,9 +1078,9 @@ def arm_count_tables(rng: np.random.Generator, **kw) -> rfw.Tables:
 def test_step_decline_reset_equals_trainer(dr_rel):
     """The decline reset (section 4a): a counting relay's action becomes reset where its current falls
     below ``dr_rel`` times its value three samples back (a fall to a quarter at sample 130), before the
-    supervision and the interlock. C == the written-out reference (``run_composed``) == trainer.relay
+    supervision and the interlock. C == the written-out reference (``run_composed``) == the trainer's relay
     (``trainer_steps``) at every step; off (0) it never acts."""
-    relay = pytest.importorskip("trainer.relay")
+    relay = trainer_parts()
     rng = np.random.default_rng(45)
     spc, tick, steps = 16, 16, 300
     k_ch = np.full(rfw.N_CH, 2.0 / (spc * 16384 * 20000))
@@ -1105,8 +1113,8 @@ def test_step_monotone_countdown_equals_trainer(tick, mc_on):
     """The monotone countdown (section 4a): with ``mc_on`` a counting relay's "set k" above the units
     still to run becomes countdown, first, before the decline reset and the supervision. ``rearm_tables``
     re-arms on its last unit: off it never trips; on it trips 5 units after arming, each re-arm kept.
-    C == the written-out reference (``run_composed``) == trainer.relay (``trainer_steps``) at every step."""
-    relay = pytest.importorskip("trainer.relay")
+    C == the written-out reference (``run_composed``) == the trainer's relay (``trainer_steps``) at every step."""
+    relay = trainer_parts()
     rng = np.random.default_rng(47)
     steps = 8 * tick + 8
     T = rearm_tables(rng, tick=tick, mc_on=mc_on)

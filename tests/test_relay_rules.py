@@ -1,4 +1,5 @@
-"""The relay agent's rules (trainer/relay.py) against docs/relay_agent.md."""
+"""The relay agent's parts (trainer/frontend.py, observation.py, counter.py, breaker.py, rewards.py and
+agent.py) against docs/relay_agent.md."""
 
 from __future__ import annotations
 
@@ -10,20 +11,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from trainer import relay
-from trainer.relay import (
-    AgentConfig,
-    Breaker,
-    CounterMachine,
-    FrontEnd,
-    History,
-    RewardConfig,
-    build_observation,
-    dft_coefficients,
-    k_channel,
-    magnitude_pu,
-    reward,
-)
+from trainer.agent import AgentConfig
+from trainer.breaker import Breaker
+from trainer.counter import CounterMachine
+from trainer.frontend import FrontEnd, dft_coefficients, k_channel, magnitude_pu
+from trainer.observation import History, build_observation
+from trainer.rewards import BACKUP, MAIN, OUTSIDE, RewardConfig, reward
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -321,7 +314,7 @@ def test_history_and_observation_layout():
 # Rewards
 # --------------------------------------------------------------------------------------------------
 
-O, M, BK = relay.OUTSIDE, relay.MAIN, relay.BACKUP
+O, M, BK = OUTSIDE, MAIN, BACKUP
 REWARD_CASES = [
     # fault_present, zone, primary_failed, trip, expected
     (False, O, False, True, -150.0), (False, O, False, False, 3.0),

@@ -117,7 +117,7 @@ def test_supervision_holds_relays_below_their_level(quick_plant):
 
     from trainer.graded import normal_currents_pu, normal_peak_pu
     from trainer.plant import supervision_calibration, without_supervision
-    from trainer.relay import supervise
+    from trainer.relay_rules import supervise
 
     cal = quick_plant.calibration
     peak = normal_peak_pu(normal_currents_pu(quick_plant), quick_plant.samples_per_cycle)
@@ -171,7 +171,7 @@ def test_reset_interlock_refuses_resets_at_or_above_its_level(quick_plant):
     import dataclasses
 
     from trainer.plant import without_supervision
-    from trainer.relay import ResetInterlock, supervise
+    from trainer.relay_rules import ResetInterlock, supervise
 
     cal = quick_plant.calibration
     assert quick_plant.agent.reset_interlock_rel == 0.9 and quick_plant.agent.reset_interlock_rise == 1.4
@@ -217,7 +217,7 @@ def test_reset_interlock_rise_tells_a_step_from_a_drift():
     held); a current that drifts above the level with its reference never picks it up, a step does,
     the pick-up holds past the reference's memory until a decline, and ``il_rise = 0`` is the level
     and the decline test alone."""
-    from trainer.relay import ResetInterlock
+    from trainer.relay_rules import ResetInterlock
 
     def run(i_pu, rise):
         lock = ResetInterlock(1, np.float32(1.2), np.float32(0.9), np.float32(rise), np.float32(1 / 64))
@@ -251,7 +251,7 @@ def test_reset_interlock_voltage_hold_tells_a_clearing_from_the_dc_swing():
     decaying DC offset) is no clearing: the interlock keeps holding; the same fall with a phase
     voltage up by more than ``il_v_rise`` over the history, or under a voltage at or above the hold,
     or with the hold off, releases it. Absent phases (voltage 0) play no part."""
-    from trainer.relay import ResetInterlock
+    from trainer.relay_rules import ResetInterlock
 
     def held(v_now, v_old, v_hold=0.9):
         lock = ResetInterlock(1, np.float32(1.2), np.float32(0.9), 0.0, 0.0, np.float32(v_hold), np.float32(0.02))
@@ -276,7 +276,7 @@ def test_step_backstop_times_a_step_and_not_a_drift():
     up (at or above ``bs_drop`` times the frozen reference) for ``bs_delay`` samples, and starts over
     when the current falls back; a drift that the reference follows, a current under the level and
     ``bs_pu = 0`` never pick it up. float32 throughout."""
-    from trainer.relay import StepBackstop
+    from trainer.relay_rules import StepBackstop
 
     def run(i_seq, bs_pu=0.3, delay=20):
         bs = StepBackstop(1, np.float32(bs_pu), np.float32(1.3), np.float32(1.15), np.float32(1 / 64), delay)
@@ -377,7 +377,7 @@ def test_decline_reset_resets_a_counting_relay_on_a_fall(quick_plant):
     from dataclasses import replace
 
     from trainer.plant import supervision_calibration, without_supervision
-    from trainer.relay import decline_reset
+    from trainer.relay_rules import decline_reset
 
     mag, old = np.zeros((4, 6), np.float32), np.zeros((4, 6), np.float32)
     old[:, 0] = 2.0
@@ -422,7 +422,7 @@ def test_monotone_countdown_keeps_an_armed_count(quick_plant):
     from dataclasses import replace
 
     from trainer.plant import supervision_calibration, without_supervision
-    from trainer.relay import monotone_countdown
+    from trainer.relay_rules import monotone_countdown
 
     a = np.array([5, 3, 3, 2, 10, 5, 5])
     counter, phase = np.array([3, 3, 3, 3, 3, 0, 3]), np.array([1, 0, 1, 2, 1, 0, 1])

@@ -54,7 +54,7 @@ Observations are normalized by the agent's ``ObsNormalizer`` before they reach t
 they are stored (the buffer holds normalized observations); the candidates share it.
 
 Symmetry augmentation (beyond the paper, ``symmetries``: feature permutations such as
-``trainer.relay.phase_rotations``): every sampled transition is replaced, with equal probability, by
+``trainer.observation.phase_rotations``): every sampled transition is replaced, with equal probability, by
 itself or one of its permuted copies, the same permutation for ``s`` and ``s'`` (raw values permuted,
 then normalized and clipped again). A relay should answer a fault on phase a as it answers the same
 fault on phase b; without it a policy can be blind to one phase's faults. On an unbalanced feeder,

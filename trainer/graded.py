@@ -57,8 +57,9 @@ from collections.abc import Callable
 import numpy as np
 
 from emulator.plant.scenarios import EvalClass
+from trainer.frontend import N_CHANNELS
 from trainer.plant import Plant
-from trainer.relay import N_CHANNELS, voltage_released
+from trainer.relay_rules import voltage_released
 from trainer.sim import FeederSim
 
 

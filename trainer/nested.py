@@ -64,8 +64,8 @@ from trainer.dqn import DQNAgent, DQNConfig
 from trainer.failures import classify, episode_failed
 from trainer.graded import Arm, graded_policies, graded_settings, pickup_mults
 from trainer.networks import ObsNormalizer
+from trainer.observation import phase_rotations
 from trainer.plant import Plant, build_plant, without_supervision
-from trainer.relay import phase_rotations
 from trainer.sim import FeederSim
 
 
@@ -114,7 +114,8 @@ class NestedConfig:
     # primary deadline of a fault still present); the rest of the episode is stationary and is truncated
     tail_cycles: float = 0.0
     # phase rotation (beyond the paper; empty = off): the relays whose sampled transitions get symmetry
-    # augmentation by cyclic phase rotations, three-phase relays only (trainer/dqn.py, trainer.relay.phase_rotations)
+    # augmentation by cyclic phase rotations, three-phase relays only (trainer/dqn.py,
+    # trainer.observation.phase_rotations)
     phase_rotation: tuple[str, ...] = ()
     # the relays not trained yet (beyond the paper: "graded"; the paper: "null", see Untrained)
     untrained: Untrained = Untrained.NULL

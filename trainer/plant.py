@@ -19,7 +19,9 @@ from emulator.plant.section import RelaySection, derive_section
 from emulator.plant.solver import PlantSolver
 from emulator.plant.types import FaultBatch, FaultType
 from emulator.plant.waveforms import WaveformConfig, current_full_scale, voltage_full_scale
-from trainer.relay import AgentConfig, RewardConfig, k_channel
+from trainer.agent import AgentConfig
+from trainer.frontend import k_channel
+from trainer.rewards import RewardConfig
 
 
 @dataclass(frozen=True)

@@ -24,21 +24,14 @@ import numpy as np
 from emulator.plant.scenarios import Scenarios
 from emulator.plant.section import Zone
 from emulator.plant.stepper import PlantStepper
+from trainer.breaker import Breaker
+from trainer.counter import CounterMachine
 from trainer.failures import EpisodeRecord
+from trainer.frontend import FrontEnd
+from trainer.observation import History, build_observation
 from trainer.plant import Plant
-from trainer.relay import (
-    Breaker,
-    CounterMachine,
-    FrontEnd,
-    History,
-    ResetInterlock,
-    StepBackstop,
-    build_observation,
-    decline_reset,
-    monotone_countdown,
-    reward,
-    supervise,
-)
+from trainer.relay_rules import ResetInterlock, StepBackstop, decline_reset, monotone_countdown, supervise
+from trainer.rewards import reward
 
 
 @dataclass
@@ -156,7 +149,7 @@ class FeederSim:
     def step(self, actions: np.ndarray | None = None, trips: np.ndarray | None = None) -> StepResult:
         """Advance one sample. ``actions`` (B, R) int, chosen on the current observation, feed the counter
         machines through section 4a's rules where the calibration has them on: the monotone countdown,
-        the decline reset, the overcurrent supervision and the reset interlock (``trainer.relay``; the
+        the decline reset, the overcurrent supervision and the reset interlock (``trainer.relay_rules``; the
         caller's array is not changed), the step backstop tripping beside them; ``trips`` (B, R) bool,
         where given, are direct trip decisions (conventional relays) and bypass them all."""
         B, R, n = self.B, self.R, self.n
