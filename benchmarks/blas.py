@@ -41,7 +41,7 @@ def _step_ms(mode: str, batch: int, steps: int) -> float:
         if blas is not None:
             blas[1](os.cpu_count() or 1)
         x = np.concatenate([b.obs.numpy(), b.next_obs.numpy()])[None]
-        args = tuple(t.numpy()[None] for t in (b.actions, b.rewards, b.dones, b.steps, b.experts))
+        args = tuple(t.numpy()[None] for t in (b.actions, b.rewards, b.dones, b.steps, b.teacher_actions))
 
         def step(_):
             return agent._np_step(x, *args, np.ones(1, bool))

@@ -29,11 +29,11 @@ def run(quick: bool = False, config=None, seed=None) -> dict:
     from nestrelay.config import load_config
     from nestrelay.emulation import emulator_config, feeder_setup
     from nestrelay.export_stage import export_untrained
-    from nestrelay.pipeline import build_plant_or_fail, eval_config, int8_policies_for
+    from nestrelay.pipeline import build_setup_or_fail, eval_config, int8_policies_for
     from trainer import evaluate as ev
 
     cfg = load_config(config, seed)
-    plant = build_plant_or_fail(cfg)
+    plant = build_setup_or_fail(cfg)
     names = plant.section.names
     per_class = 10 if quick else 40
     long_s = 10.0 if quick else 60.0

@@ -69,21 +69,21 @@ def update_rates(plant, dqn, ncfg, rng, reps: int = UPDATE_REPS, calls: int = UP
 
     from emulator.blas import one_blas_thread
     from trainer.dqn import DQNAgent
-    from trainer.graded import graded_policies
     from trainer.nested import fit_normalizer, stages_for
     from trainer.networks import QNetwork
     from trainer.observation import phase_rotations
+    from trainer.teacher import teacher_policies
 
     relay = stages_for(plant, ncfg.train_equal_height_together)[0][0]
     (obs, nxt, rew, done), env_rate = _transitions(plant, ncfg, rng, relay, SIM_BATCHES)
-    teacher = graded_policies(plant, **ncfg.guide_settings())[relay]
+    teacher = teacher_policies(plant, **plant.teacher.settings())[relay]
     act = rng.integers(0, plant.agent.n_actions, len(obs))
     C = ncfg.candidates
     agent = DQNAgent(dqn, plant.agent.n_obs, plant.agent.n_actions, seed=list(range(C)),
                      normalizer=fit_normalizer(plant, rng, ncfg.normalizer_episodes, plant.section.names.index(relay)),
                      symmetries=phase_rotations(plant.agent.history) if relay in ncfg.phase_rotation else ())
     for c in range(C):
-        agent.observe(obs, act, rew, nxt, done, expert=teacher(obs), candidate=c)
+        agent.observe(obs, act, rew, nxt, done, teacher_action=teacher(obs), candidate=c)
     # the reference: CleanRL dqn.py's update, plain torch, the same network and batch
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)
@@ -136,9 +136,9 @@ def nested_run(cfg) -> dict:
     trained and the kept network's validation failure rate."""
     from nestrelay.pipeline import dqn_config, nested_config
     from trainer.nested import train_nested
-    from trainer.plant import build_plant
+    from trainer.setup import build_setup
 
-    plant = build_plant(cfg)
+    plant = build_setup(cfg)
     ncfg = nested_config(cfg, plant)
     result = train_nested(plant, dqn_config(cfg), ncfg, ncfg.seed, progress=False)
     return {"nested_wall_s": round(result.wall_s, 2), "config": cfg.path, "config_sha256": cfg.sha256,
@@ -154,12 +154,12 @@ def run(quick: bool = False, config: str | None = None, seed: int | None = None)
 
     from nestrelay.config import CONFIG_DIR, load_config
     from nestrelay.pipeline import dqn_config, nested_config
-    from trainer.plant import build_plant
+    from trainer.setup import build_setup
 
     torch.set_num_threads(1)
     load = [round(os.getloadavg()[0], 2)]
     product = load_config(config or CONFIG_DIR / "product.toml", seed)
-    plant = build_plant(product)
+    plant = build_setup(product)
     ncfg = nested_config(product, plant)
     out = update_rates(plant, dqn_config(product), ncfg, np.random.default_rng(ncfg.seed),
                        reps=2 if quick else UPDATE_REPS)

@@ -159,11 +159,11 @@ def run(args) -> dict:
     from nestrelay.config import load_config
     from nestrelay.emulation import emulator_config, feeder_setup, load_keys
     from nestrelay.export_stage import firmware_bank
-    from nestrelay.pipeline import build_plant_or_fail, eval_config, int8_policies_for
+    from nestrelay.pipeline import build_setup_or_fail, eval_config, int8_policies_for
     from trainer import evaluate as ev
 
     config = load_config(args.config)
-    plant = build_plant_or_fail(config)
+    plant = build_setup_or_fail(config)
     names = plant.section.names
     R = len(names)
     ecfg = eval_config(config, args.episodes)

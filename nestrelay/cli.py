@@ -22,6 +22,7 @@ COMMANDS = {
     "export": "Quantize policies and export ONNX, int8 ONNX and C tables.",
     "emulate": "Run the relays' int8 firmware and their breakers on a CAN bus; response times over the bus.",
     "diagnose": "The learned relays against their teacher on one relay's cases; one episode traced.",
+    "teacher": "The hand-written teacher alone as every relay, on the evaluation's classes.",
     "bench": "Run the benchmarks: bench.json, and the bench section of a report.json beside it.",
     "config": "The merged config a run would use, each key with the file it came from.",
 }

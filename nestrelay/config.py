@@ -29,8 +29,8 @@ EXTENDS = "extends"       # the top-level key naming the preset a config builds 
 # free-form tables keyed by relay name, replaced whole by a config (not merged key by key); the
 # schema's inline tables (tests/test_config.py holds the two lists equal):
 # key -> (what the values are, a value of their type, whether the table may be empty)
-MAPPINGS = {"relay_lines": ("strings", "", False), "guide_pickup_mult_relay": ("numbers", 0.0, True),
-            "label_pickup_mult_relay": ("numbers", 0.0, True), "supervision_mult_relay": ("numbers", 0.0, True)}
+MAPPINGS = {"relay_lines": ("strings", "", False), "pickup_mult_relay": ("numbers", 0.0, True),
+            "learner_pickup_mult_relay": ("numbers", 0.0, True), "supervision_mult_relay": ("numbers", 0.0, True)}
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from nestrelay.errors import UserError
-from nestrelay.pipeline import build_plant_or_fail, eval_config, typed_section
+from nestrelay.pipeline import build_setup_or_fail, eval_config, typed_section
 
 CLASS_NAMES = ("local_fault", "backup", "remote_fault", "no_fault")
 
@@ -120,7 +120,7 @@ def run_emulation(config, policies_dir: Path, out: Path, classes=CLASS_NAMES, ep
     from trainer import evaluate as ev
     from trainer.failures import episode_failed
 
-    plant = build_plant_or_fail(config)
+    plant = build_setup_or_fail(config)
     ecfg = eval_config(config, episodes)
     emu = emulator_config(config)
     names = plant.section.names

@@ -20,7 +20,7 @@ import numpy as np
 
 from export.common import ExportError
 from nestrelay.errors import UserError
-from nestrelay.pipeline import build_plant_or_fail, load_policies, write_atomic, write_json
+from nestrelay.pipeline import build_setup_or_fail, load_policies, write_atomic, write_json
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -82,7 +82,7 @@ def build_firmware() -> str:
 
 def relay_rules(plant, relay: str):
     """The section 4a rules (docs/relay_agent.md) the plant applies at ``relay``, as its tables hold them
-    (``export.ctables.RelayRules``): the export writes them, ``check_supervision`` compares them."""
+    (``export.ctables.RelayRules``): the export writes them, ``check_relay_rules`` compares them."""
     from export.ctables import RelayRules
 
     i, c, a, spc = plant.section.names.index(relay), plant.calibration, plant.agent, plant.samples_per_cycle
@@ -93,7 +93,7 @@ def relay_rules(plant, relay: str):
                       dr_rel=c.dr_rel[i], mc_on=int(c.mc_on[i]))
 
 
-# what each rule is and the [agent] config keys that set it, for check_supervision's error line
+# what each rule is and the [agent] config keys that set it, for check_relay_rules's error line
 _RULES_SAID = {"sup_pu": ("supervision level", " pu", "supervision_mult / supervision_mult_relay"),
                "il_pu": ("reset interlock level", " pu", "reset_interlock_mult"),
                "il_rel": ("reset interlock ratio", "", "reset_interlock_rel"),
@@ -152,7 +152,7 @@ def run_export(config, policies_dir: Path, out: Path, progress: bool = True, par
     from export.pipeline import build_export_manifest, export_policy
 
     torch.set_num_threads(1)
-    plant = build_plant_or_fail(config)
+    plant = build_setup_or_fail(config)
     loaded = load_policies(policies_dir, plant)
     seed = int(config.data["nested"]["seed"])
     episodes = 48
@@ -207,7 +207,7 @@ def run_export(config, policies_dir: Path, out: Path, progress: bool = True, par
 class FirmwarePolicy:
     """One relay's exported table set run by the C firmware's policy: obs (n, 26) float32 -> actions
     (n,). Its tables hold the relay's section 4a rules (docs/relay_agent.md; ``relay_rules``), which
-    the simulator applies from the plant (``check_supervision`` compares them)."""
+    the simulator applies from the plant (``check_relay_rules`` compares them)."""
 
     tables: object   # firmware.rfw.Tables
 
@@ -222,7 +222,7 @@ class FirmwarePolicy:
 
 
 
-def check_supervision(plant, policies: Mapping[str, FirmwarePolicy]) -> None:
+def check_relay_rules(plant, policies: Mapping[str, FirmwarePolicy]) -> None:
     """UserError unless every firmware policy's tables hold the plant's supervision level, reset
     interlock, step backstop and decline reset: the evaluation applies the plant's (``FeederSim.step``), a
     relay the ones in its tables."""
@@ -237,10 +237,10 @@ def check_supervision(plant, policies: Mapping[str, FirmwarePolicy]) -> None:
 
 def firmware_bank(plant, policies: Mapping[str, FirmwarePolicy]):
     """The evaluation's bank (``trainer.evaluate.CallableBank``) of the firmware policies, once their
-    tables are shown to hold the plant's supervision level (``check_supervision``)."""
+    tables are shown to hold the plant's supervision level (``check_relay_rules``)."""
     from trainer.evaluate import CallableBank
 
-    check_supervision(plant, policies)
+    check_relay_rules(plant, policies)
     return CallableBank(plant, policies)
 
 

@@ -27,12 +27,12 @@ def policies_folder(arg: str) -> Path:
     return folder
 
 
-def build_plant_or_fail(config):
+def build_setup_or_fail(config):
     from emulator.plant.types import PlantError
-    from trainer.plant import build_plant
+    from trainer.setup import build_setup
 
     try:
-        return build_plant(config)
+        return build_setup(config)
     except (PlantError, ValueError) as exc:
         raise UserError(str(exc).splitlines()[0]) from None
 
@@ -135,7 +135,7 @@ def run_training(config, out: Path, seeds: int | None = None, progress: bool = T
     from trainer.nested import train_nested, train_seeds
 
     torch.set_num_threads(1)
-    plant = build_plant_or_fail(config)
+    plant = build_setup_or_fail(config)
     ncfg = nested_config(config, plant)
     dqn = dqn_config(config)
     n_seeds = seeds or ncfg.seeds
@@ -192,7 +192,7 @@ def run_evaluation(config, policies_dir: Path, out: Path, episodes: int | None =
     from trainer import evaluate as ev
 
     torch.set_num_threads(1)
-    plant = build_plant_or_fail(config)
+    plant = build_setup_or_fail(config)
     ecfg = eval_config(config, episodes)
     bcfg = baseline_config(config)
     seed = int(config.data["nested"]["seed"])

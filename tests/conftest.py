@@ -5,9 +5,9 @@ import pytest
 def quick_plant():
     """The plant of configs/quick.toml (IEEE 34 section), built once per test session."""
     from nestrelay.config import load_config
-    from trainer.plant import build_plant
+    from trainer.setup import build_setup
 
-    return build_plant(load_config())
+    return build_setup(load_config())
 
 
 @pytest.fixture(scope="session")

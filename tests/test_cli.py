@@ -34,8 +34,8 @@ def test_train_bad_config_value(tmp_path):
 
 
 @pytest.mark.parametrize("text, needle", [
-    ('[nested]\nguide_pickup_mult_relay = { R9 = 1.1 }\n', "guide_pickup_mult_relay: unknown relay 'R9'"),
-    ('[nested]\nuntrained = "graded"\nguide_arm = "level"\nguide_pickup_mult = 0\n', '"level" needs a pickup'),
+    ('[teacher]\npickup_mult_relay = { R9 = 1.1 }\n', "pickup_mult_relay: unknown relay 'R9'"),
+    ('[nested]\nuntrained = "teacher"\n[teacher]\narm = "level"\npickup_mult = 0\n', '"level" needs a pickup'),
     ('[nested]\nphase_rotation = ["R9"]\n', "phase_rotation: unknown relay 'R9'"),
     ('[nested]\nphase_rotation = ["R5"]\n', "phase_rotation: relay 'R5' is not three-phase"),
 ])

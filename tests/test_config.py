@@ -39,15 +39,23 @@ REMOVED = {"agent.current_from_zero": False, "agent.current_zero_input": False, 
            "dqn.weight_ema": 0.0, "nested.select_eval_share": 0.0, "nested.guide_fraction": 0.0,
            "nested.late_start_fraction": 0.0, "nested.late_start_max_samples": 8, "nested.label_reset_lead": False,
            "nested.label_input_view": False, "nested.supervised_training": False}
-# keys renamed since (old dotted name -> new), values unchanged
-RENAMED: dict[str, str] = {}
+# keys renamed since (old dotted name -> new), values unchanged: one name for the teacher
+RENAMED = {"dqn.expert_weight": "dqn.teacher_weight", "dqn.expert_margin": "dqn.teacher_margin",
+           "nested.guide_pickup_mult": "teacher.pickup_mult",
+           "nested.guide_pickup_mult_relay": "teacher.pickup_mult_relay",
+           "nested.label_pickup_mult_relay": "teacher.learner_pickup_mult_relay", "nested.guide_rel": "teacher.rel",
+           "nested.guide_v_hold_pu": "teacher.v_hold_pu", "nested.guide_arm": "teacher.arm",
+           "nested.guide_dropout": "teacher.dropout"}
+# values renamed since (dotted key -> {old: new})
+RENAMED_VALUES = {"nested.untrained": {"graded": "teacher"}}
 
 
-def _leaves(tree: dict, where: str = "") -> dict:
+def _leaves(tree: dict, where: str = "", tables=frozenset(MAPPINGS)) -> dict:
+    """``{dotted key: value}``, the per-relay ``tables`` as values."""
     out = {}
     for key, value in tree.items():
         name = f"{where}.{key}" if where else key
-        out.update(_leaves(value, name) if isinstance(value, dict) and key not in MAPPINGS else {name: value})
+        out.update(_leaves(value, name, tables) if isinstance(value, dict) and key not in tables else {name: value})
     return out
 
 
@@ -67,7 +75,8 @@ def test_paper_preset_is_the_defaults():
     with SCHEMA_FILE.open("rb") as f:
         assert paper.data == tomllib.load(f)
     a, d, n = paper.data["agent"], paper.data["dqn"], paper.data["nested"]
-    assert (a["tick"], d["buffer_size"], d["expert_weight"], d["qat"], n["untrained"]) == (1, 10000, 0.0, False, "null")
+    assert (a["tick"], d["buffer_size"], d["teacher_weight"], d["qat"], n["untrained"]) == \
+        (1, 10000, 0.0, False, "null")
     assert a["supervision_mult"] == a["reset_interlock_mult"] == a["backstop_rise"] == a["decline_reset_rel"] == 0
     assert a["monotone_countdown_relays"] == [] and paper.data["reward"]["arm_cost"] == 0
 
@@ -79,9 +88,11 @@ def test_presets_merge_to_the_configs_their_policies_were_trained_with(name, rec
     key by key to the configs recorded before (``recorded``), plus the keys added since at the values
     their code had hard-coded and the values changed since on purpose (``CHANGED``)."""
     merged = _leaves(load_config(CONFIG_DIR / name).data)
-    before = _leaves(json.loads((DATA / recorded).read_text()))
+    old_tables = set(MAPPINGS) | {k.split(".")[-1] for k, v in RENAMED.items() if v.split(".")[-1] in MAPPINGS}
+    before = _leaves(json.loads((DATA / recorded).read_text()), tables=old_tables)
     assert {k: before[k] for k in REMOVED} == REMOVED            # each removed key was off in the preset
-    before = {RENAMED.get(k, k): v for k, v in before.items() if k not in REMOVED}
+    before = {RENAMED.get(k, k): RENAMED_VALUES.get(k, {}).get(v, v) if isinstance(v, str) else v
+              for k, v in before.items() if k not in REMOVED}
     expected = before | _leaves(ADDED) | CHANGED[name]
     assert sorted(merged) == sorted(expected)
     assert {k: v for k, v in merged.items() if v != expected[k]} == {}
@@ -169,8 +180,8 @@ def test_seed_override():
     ("[nonsense]\nx = 1\n", "nonsense"),
     ("[dqn\n", "not valid TOML"),
     ("[feeder]\nrelay_lines = { R1 = 3 }\n", "feeder.relay_lines"),
-    ("[nested]\nguide_pickup_mult_relay = { R2 = 'low' }\n", "nested.guide_pickup_mult_relay"),
-    ("[nested]\nguide_pickup_mult_relay = 1.1\n", "nested.guide_pickup_mult_relay"),
+    ("[teacher]\npickup_mult_relay = { R2 = 'low' }\n", "teacher.pickup_mult_relay"),
+    ("[teacher]\npickup_mult_relay = 1.1\n", "teacher.pickup_mult_relay"),
     ("[scenario.rf]\nweights = ['a']\n", "scenario.rf.weights"),
 ])
 def test_bad_config_is_one_clear_error(tmp_path, text, needle):
@@ -184,9 +195,9 @@ def test_bad_config_is_one_clear_error(tmp_path, text, needle):
 def test_relay_tables_are_replaced_whole(tmp_path):
     """A table keyed by relay name is a value, not a section: a config's table replaces the default's."""
     p = tmp_path / "per.toml"
-    p.write_text("[nested]\nguide_pickup_mult_relay = { R2 = 1.1, R3 = 1 }\n")
-    assert load_config(p).section("nested")["guide_pickup_mult_relay"] == {"R2": 1.1, "R3": 1}
-    assert load_config().section("nested")["guide_pickup_mult_relay"] == {}
+    p.write_text("[teacher]\npickup_mult_relay = { R2 = 1.1, R3 = 1 }\n")
+    assert load_config(p).section("teacher")["pickup_mult_relay"] == {"R2": 1.1, "R3": 1}
+    assert load_config().section("teacher")["pickup_mult_relay"] == {}
 
 
 def test_missing_config_file(tmp_path):

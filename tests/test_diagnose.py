@@ -24,7 +24,7 @@ def test_versus_counts_both_and_the_trace_reproduces_a_listed_episode(untrained_
     assert out["episodes"] == 12 and out["seed"] == 100 and out["class"] == "local_fault"
     assert json.loads((tmp_path / "diagnose.json").read_text()) == out
     failed = out["failed"]
-    assert failed["rl"] >= 10 and failed["teacher"] <= 2, failed   # an untrained R5 against the graded relays
+    assert failed["rl"] >= 10 and failed["teacher"] <= 2, failed   # an untrained R5 against the teacher as every relay
     assert out["only_rl"] == len(out["listed"]) >= 8
     row = out["listed"][0]
     hi = 300
@@ -117,9 +117,9 @@ def test_trace_replays_the_evaluation_run_of_its_episode(quick_plant):
     from emulator.plant.scenarios import EvalClass
     from trainer import diagnose
     from trainer.evaluate import CallableBank, EvalConfig, _batched
-    from trainer.graded import graded_policies
+    from trainer.teacher import teacher_policies
 
-    teachers = graded_policies(quick_plant)
+    teachers = teacher_policies(quick_plant)
     bank = CallableBank(quick_plant, teachers)
     cfg = EvalConfig(batch=4)
     scen = diagnose.zone_scenarios(quick_plant, "R4", EvalClass.BACKUP, 10, 100)

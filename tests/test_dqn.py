@@ -48,13 +48,13 @@ class TorchReference:
                 gap = q_t.max(dim=1).values - q_t.gather(1, batch.actions.unsqueeze(1)).squeeze(1)
                 y = y - c.action_gap_alpha * gap
         loss = F.mse_loss(q_all.gather(1, batch.actions.unsqueeze(1)).squeeze(1), y)
-        labelled = batch.experts >= 0
-        if c.expert_weight and labelled.any():
-            q_l, a_e = q_all[labelled], batch.experts[labelled]
-            margin = torch.full_like(q_l, float(c.expert_margin))
+        labelled = batch.teacher_actions >= 0
+        if c.teacher_weight and labelled.any():
+            q_l, a_e = q_all[labelled], batch.teacher_actions[labelled]
+            margin = torch.full_like(q_l, float(c.teacher_margin))
             margin.scatter_(1, a_e.unsqueeze(1), 0.0)
             excess = (q_l + margin).max(dim=1).values - q_l.gather(1, a_e.unsqueeze(1)).squeeze(1)
-            loss = loss + c.expert_weight * excess.sum() / q_all.shape[0]
+            loss = loss + c.teacher_weight * excess.sum() / q_all.shape[0]
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
@@ -528,31 +528,31 @@ def test_buffer_sampling():
 
 
 def test_decision_share_draws_from_the_arm_and_reset_states():
-    """``decision_share``: that share of a minibatch comes from the transitions whose expert label is
+    """``decision_share``: that share of a minibatch comes from the transitions whose teacher's label is
     not the null action, the rest uniformly; 0 draws exactly what ``rng.integers`` alone draws; a
     decision slot overwritten by a plain transition is never drawn as a decision."""
     buf = ReplayBuffer(100, 3)
-    experts = np.where(np.arange(60) % 20 == 5, 10, np.where(np.arange(60) % 20 == 7, 3, 0))  # 6 decisions
-    experts[:3] = -1                                            # unlabelled rows are no decisions
-    buf.add(*_rows(0, 60), expert=experts)
+    teacher_actions = np.where(np.arange(60) % 20 == 5, 10, np.where(np.arange(60) % 20 == 7, 3, 0))  # 6 decisions
+    teacher_actions[:3] = -1                                            # unlabelled rows are no decisions
+    buf.add(*_rows(0, 60), teacher_action=teacher_actions)
     assert buf.n_decisions == 6
-    dec = set(np.flatnonzero(experts > 0).tolist())
+    dec = set(np.flatnonzero(teacher_actions > 0).tolist())
     idx = buf.indices(np.random.default_rng(1), 4000, 0.25)
     assert set(idx[:1000].tolist()) == dec                      # the first quarter: decisions only
     assert 0.05 < np.isin(idx[1000:], list(dec)).mean() < 0.15  # the rest uniform (6 of 60)
     assert np.array_equal(buf.indices(np.random.default_rng(2), 64),
                           np.random.default_rng(2).integers(0, 60, size=64))
     b = buf.sample(np.random.default_rng(3), 32, 1.0)
-    assert set((b.experts.numpy() > 0).tolist()) == {True}
+    assert set((b.teacher_actions.numpy() > 0).tolist()) == {True}
     small = ReplayBuffer(8, 3)
-    small.add(*_rows(0, 4), expert=np.array([0, 10, 0, 0]))    # slot 1 holds a decision
+    small.add(*_rows(0, 4), teacher_action=np.array([0, 10, 0, 0]))    # slot 1 holds a decision
     small.add(*_rows(4, 6))                                     # ...overwritten (slots 4-7, 0, 1)
     idx = small.indices(np.random.default_rng(4), 200, 1.0)
-    assert np.all(small.experts[idx] <= 0) and len(set(idx.tolist())) > 4   # stale: uniform draws
+    assert np.all(small.teacher_actions[idx] <= 0) and len(set(idx.tolist())) > 4   # stale: uniform draws
     # the agent's minibatch: the one decision row, 8 times
     agent = DQNAgent(DQNConfig(learning_starts=8, batch_size=8, buffer_size=64, gradient_steps=1,
-                               decision_share=1.0, expert_weight=1.0), 3, 11, seed=0)
-    agent.observe(*_rows(0, 16), expert=np.where(np.arange(16) == 3, 10, 0))
+                               decision_share=1.0, teacher_weight=1.0), 3, 11, seed=0)
+    agent.observe(*_rows(0, 16), teacher_action=np.where(np.arange(16) == 3, 10, 0))
     assert agent.update() is not None
     y = agent.last_target[0]
     assert np.all(y == y[0]) and y[0] == pytest.approx(1.5)   # row 3: reward 1.5, terminal
@@ -566,7 +566,7 @@ def test_config_matches_paper_and_validates():
     # Table IV, plus advantage learning, the large-margin loss, the longer replay buffer, the
     # decision-state share and quantization-aware training as the preset sets them (the defaults,
     # 0, 10,000, 0 and false, are the paper's target, loss, buffer, uniform sampling and float training)
-    beyond = {k: d[k] for k in ("action_gap_alpha", "expert_weight", "expert_margin", "buffer_size",
+    beyond = {k: d[k] for k in ("action_gap_alpha", "teacher_weight", "teacher_margin", "buffer_size",
                                 "decision_share", "qat")}
     assert cfg == DQNConfig(**beyond) and cfg.hidden == (128, 64) and DQNConfig().buffer_size == 10000
     assert DQNConfig().decision_share == 0.0 and cfg.decision_share > 0
@@ -575,7 +575,7 @@ def test_config_matches_paper_and_validates():
                     ({"double_dqn": 1}, "double_dqn"), ({"train_every": 1.5}, "train_every"),
                     ({"learning_rate": float("nan")}, "learning_rate"),
                     ({"action_gap_alpha": 1.0}, "action_gap_alpha"), ({"action_gap_alpha": -0.1}, "action_gap_alpha"),
-                    ({"expert_weight": -1.0}, "expert_weight"), ({"expert_margin": float("inf")}, "expert_margin"),
+                    ({"teacher_weight": -1.0}, "teacher_weight"), ({"teacher_margin": float("inf")}, "teacher_margin"),
                     ({"qat": 1}, "qat"), ({"qat": "true"}, "qat"),
                     ({"decision_share": 1.5}, "decision_share"), ({"decision_share": -0.1}, "decision_share")]:
         with pytest.raises(ValueError, match=key):
@@ -674,38 +674,38 @@ def test_td_target_by_hand(double, alpha):
 
 def test_large_margin_loss_by_hand():
     lam, margin = 2.5, 3.0
-    agent = DQNAgent(DQNConfig(expert_weight=lam, expert_margin=margin), seed=1)
+    agent = DQNAgent(DQNConfig(teacher_weight=lam, teacher_margin=margin), seed=1)
     plain = DQNAgent(DQNConfig(), seed=1)
     batch = _batch(np.random.default_rng(2))
     with torch.no_grad():
         q = agent.q(batch.obs).numpy().astype(np.float64)
     excess = 0.0
-    for i, a_e in enumerate(batch.experts.numpy()):
+    for i, a_e in enumerate(batch.teacher_actions.numpy()):
         if a_e >= 0:   # max_a [Q(s, a) + l (a != a_E)] - Q(s, a_E)
             excess += max(q[i, a] + (margin if a != a_e else 0.0) for a in range(11)) - q[i, a_e]
     assert excess > 0
     loss, loss_td = agent.train_step(batch), plain.train_step(batch)
     assert loss == pytest.approx(loss_td + lam * excess / 4, rel=1e-5)
     # labels only where given: with every label -1 the loss is the TD loss
-    unlabelled = batch._replace(experts=torch.full((4,), -1, dtype=torch.int64))
-    again = DQNAgent(DQNConfig(expert_weight=lam, expert_margin=margin), seed=1)
+    unlabelled = batch._replace(teacher_actions=torch.full((4,), -1, dtype=torch.int64))
+    again = DQNAgent(DQNConfig(teacher_weight=lam, teacher_margin=margin), seed=1)
     assert again.train_step(unlabelled) == pytest.approx(loss_td, rel=1e-6)
 
 
-def test_large_margin_loss_moves_the_greedy_action_to_the_expert():
-    agent = DQNAgent(DQNConfig(expert_weight=10.0, expert_margin=1.0, learning_starts=32, gamma=0.0),
+def test_large_margin_loss_moves_the_greedy_action_to_the_teachers():
+    agent = DQNAgent(DQNConfig(teacher_weight=10.0, teacher_margin=1.0, learning_starts=32, gamma=0.0),
                      seed=0)
     rng = np.random.default_rng(0)
     obs = rng.normal(size=(64, 26)).astype(np.float32)
-    expert = (obs[:, 0] > 0).astype(np.int64) * 9 + 1   # set 1 or set 10 by the sign of feature 0
-    agent.observe(obs, np.zeros(64, np.int64), np.zeros(64), obs, np.ones(64, bool), expert=expert)
+    teacher_action = (obs[:, 0] > 0).astype(np.int64) * 9 + 1   # set 1 or set 10 by the sign of feature 0
+    agent.observe(obs, np.zeros(64, np.int64), np.zeros(64), obs, np.ones(64, bool), teacher_action=teacher_action)
     for _ in range(400):
         agent.update()
-    assert (agent.greedy(obs) == expert).mean() > 0.95
+    assert (agent.greedy(obs) == teacher_action).mean() > 0.95
 
 
 def test_numpy_step_matches_torch_autograd_and_adam():
-    cfg = DQNConfig(learning_rate=1e-3, expert_weight=0.5, expert_margin=0.8)
+    cfg = DQNConfig(learning_rate=1e-3, teacher_weight=0.5, teacher_margin=0.8)
     a_np = DQNAgent(cfg, seed=3)
     a_th = TorchReference(a_np)
     rng = np.random.default_rng(0)
@@ -735,7 +735,7 @@ def test_numpy_step_matches_torch_with_qat(one_thread):
     ranges move identically (moving average of the batch maxima) and the target network copies them."""
     from trainer.networks import fake_quant_weight
 
-    cfg = DQNConfig(learning_rate=1e-3, expert_weight=0.5, expert_margin=0.8, action_gap_alpha=0.5, qat=True)
+    cfg = DQNConfig(learning_rate=1e-3, teacher_weight=0.5, teacher_margin=0.8, action_gap_alpha=0.5, qat=True)
     a_np = DQNAgent(cfg, seed=3)
     a_th = TorchReference(a_np)
     rng = np.random.default_rng(0)
@@ -945,14 +945,15 @@ def test_stacked_candidates_train_as_they_would_alone(one_thread):
     norm = ObsNormalizer(np.zeros(26), np.full(26, 0.5), 6.0, 6.0 / 127)
     rng = np.random.default_rng(0)
     obs = rng.normal(0, 4, (600, 26)).astype(np.float32)
-    expert = np.where(rng.random(600) < 0.5, rng.integers(0, 11, 600), -1)
+    teacher_action = np.where(rng.random(600) < 0.5, rng.integers(0, 11, 600), -1)
     act, rew, done = rng.integers(0, 11, 600), rng.normal(size=600), rng.random(600) < 0.05
     kw = {"normalizer": norm, "symmetries": phase_rotations(4)}
     stacked = DQNAgent(cfg, seed=[5, 9], **kw)
     alone = [DQNAgent(cfg, seed=s, **kw) for s in (5, 9)]
     for c, a in enumerate(alone):
         for agent, cand in ((a, 0), (stacked, c)):
-            agent.observe(obs[:300], act[:300], rew[:300], obs[1:301], done[:300], expert=expert[:300], candidate=cand)
+            agent.observe(obs[:300], act[:300], rew[:300], obs[1:301], done[:300],
+                          teacher_action=teacher_action[:300], candidate=cand)
     for calls in [(3, 5), (0, 2), (4, 4), (1, 0)] * 4:
         losses = stacked.update(np.array(calls))
         for a, n in zip(alone, calls, strict=True):

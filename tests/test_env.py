@@ -3,7 +3,7 @@ from gymnasium.utils.env_checker import check_env
 from pettingzoo.test import parallel_api_test
 
 from trainer.env import RelayEnv, RelayParallelEnv
-from trainer.plant import without_supervision as unsupervised
+from trainer.setup import without_rules as unsupervised
 
 # these tests arm in normal operation, where the supervision (docs section 4a) would hold the counter
 

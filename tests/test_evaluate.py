@@ -97,7 +97,7 @@ def test_rl_bank_null_policy_fails_every_local_fault(quick_plant):
 def test_level_floor_counts_the_faults_below_a_robust_pickup(quick_plant):
     """Bolted faults all sit above the level floor; far-out high-impedance faults at light load all sit
     below it; the share grows with the load margin and is the relays' shares pooled."""
-    from trainer.graded import normal_currents_pu, normal_peak_pu
+    from trainer.setup import normal_currents_pu, normal_peak_pu
 
     peak = normal_peak_pu(normal_currents_pu(quick_plant, episodes=40), quick_plant.samples_per_cycle)
     kept = {}

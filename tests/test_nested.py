@@ -43,29 +43,6 @@ def test_nested_config_validation():
     with pytest.raises(ValueError, match="phase_rotation"):
         NestedConfig.from_dict({"phase_rotation": True})
     assert NestedConfig.from_dict({"phase_rotation": ["R3"]}).phase_rotation == ("R3",)
-    for bad in (-1.0, "1.25", True, float("inf"), float("nan")):
-        with pytest.raises(ValueError, match="guide_pickup_mult"):
-            NestedConfig.from_dict({"guide_pickup_mult": bad})
-    assert NestedConfig.from_dict({}).guide_pickup_mult is None      # the graded rule's own default
-    assert NestedConfig.from_dict({"guide_pickup_mult": 0}).guide_pickup_mult == 0
-    for key, bad in (("guide_rel", 0.0), ("guide_rel", 1.5), ("guide_v_hold_pu", -0.1), ("guide_arm", "ramp"),
-                     ("guide_dropout", 0.0), ("guide_dropout", 1.2)):
-        with pytest.raises(ValueError, match=key):
-            NestedConfig.from_dict({key: bad})
-    chosen = NestedConfig.from_dict({"guide_rel": 0.92, "guide_v_hold_pu": 0.9, "guide_arm": "window"})
-    assert chosen.guide_settings() == {"pickup_mult": None, "pickup_mult_relay": {}, "rel": 0.92, "v_hold_pu": 0.9,
-                                       "arm": "window", "dropout": None}
-    for bad in ({"R2": -1.0}, {"R2": True}, {"R2": "1.1"}, [1.1]):
-        with pytest.raises(ValueError, match="guide_pickup_mult_relay"):
-            NestedConfig.from_dict({"guide_pickup_mult_relay": bad})
-    per = NestedConfig.from_dict({"guide_pickup_mult": 1.25, "guide_pickup_mult_relay": {"R2": 1.1}})
-    assert per.guide_settings()["pickup_mult_relay"] == {"R2": 1.1}
-    with pytest.raises(ValueError, match="label_pickup_mult_relay"):
-        NestedConfig.from_dict({"label_pickup_mult_relay": {"R3": -1}})
-    own = NestedConfig.from_dict({"guide_pickup_mult_relay": {"R2": 1.1, "R3": 1.2},
-                                  "label_pickup_mult_relay": {"R3": 1.15}})
-    assert own.guide_settings()["pickup_mult_relay"] == {"R2": 1.1, "R3": 1.15}             # the teacher
-    assert own.guide_settings(labels=False)["pickup_mult_relay"] == {"R2": 1.1, "R3": 1.2}  # the stand-in
 
 
 def test_phase_rotation_names_known_relays(quick_plant):
@@ -108,60 +85,60 @@ def test_remote_episodes_fail_the_owners_breaker(quick_plant):
         assert scen.breaker_fail.sum() == (owned.sum() if p_fail else 0)
 
 
-def test_expert_labels_come_with_the_large_margin_loss(quick_plant):
+def test_teacher_labels_come_with_the_large_margin_loss(quick_plant):
     from nestrelay.config import load_config
 
     cfg = load_config()
     ncfg = NestedConfig.from_dict({**cfg.section("nested"), "episodes_per_relay": 16, "select_every": 0})
     for weight in (0.0, 5.0):
-        dqn = DQNConfig.from_mapping({**cfg.section("dqn"), "learning_starts": 64, "expert_weight": weight,
-                                      "expert_margin": 2.0})
+        dqn = DQNConfig.from_mapping({**cfg.section("dqn"), "learning_starts": 64, "teacher_weight": weight,
+                                      "teacher_margin": 2.0})
         buf = train_nested(quick_plant, dqn, ncfg, seed=2, progress=False, only=["R5"]).agents["R5"].buffer
-        labels = buf.experts[: buf.size]
+        labels = buf.teacher_actions[: buf.size]
         if weight == 0:
             assert (labels == -1).all()
-        else:   # every stored transition labelled with the graded policy's action: holds and some sets
+        else:   # every stored transition labelled with the teacher's action: holds and some sets
             assert labels.min() >= 0 and labels.max() <= 10 and (labels > 0).any() and (labels == 0).any()
 
 
-def test_untrained_relays_act_by_the_graded_policy(quick_plant):
+def test_untrained_relays_act_by_the_teacher(quick_plant):
     import numpy as np
 
     from emulator.plant.scenarios import EvalClass
-    from trainer.graded import graded_policies
     from trainer.nested import Untrained, validation_failure
+    from trainer.teacher import teacher_policies
 
-    assert NestedConfig.from_dict({"untrained": "graded"}).untrained is Untrained.GRADED
-    with pytest.raises(ValueError, match="untrained must be one of null, graded"):
+    assert NestedConfig.from_dict({"untrained": "teacher"}).untrained is Untrained.TEACHER
+    with pytest.raises(ValueError, match="untrained must be one of null, teacher"):
         NestedConfig.from_dict({"untrained": "greedy"})
     names = quick_plant.section.names
     scen = quick_plant.sampler.sample(np.random.default_rng(3), 60, cls=EvalClass.LOCAL_FAULT, relay="R5")
-    graded = graded_policies(quick_plant)
-    stand_ins = {i: graded[n] for i, n in enumerate(names)}
-    # no agents: with null stand-ins every local fault goes uncleared; the graded relays clear most
+    teachers = teacher_policies(quick_plant)
+    untrained = {i: teachers[n] for i, n in enumerate(names)}
+    # no agents: with the null action every local fault goes uncleared; the teacher clears most
     assert validation_failure(quick_plant, {}, scen, np.random.default_rng(0)) == 1.0
-    assert validation_failure(quick_plant, {}, scen, np.random.default_rng(0), stand_ins) < 0.3
-    # a learner that never trips fails the episodes where its upstream stand-in backs it up early: the
-    # rules blame the stand-in (FP_EARLY_BACKUP), the validation counts the episode
+    assert validation_failure(quick_plant, {}, scen, np.random.default_rng(0), untrained) < 0.3
+    # a learner that never trips fails the episodes where its upstream teacher backs it up early: the
+    # rules blame the teacher (FP_EARLY_BACKUP), the validation counts the episode
     dead = DQNAgent(DQNConfig(), quick_plant.agent.n_obs, quick_plant.agent.n_actions)
     with torch.no_grad():
         for prm in dead.q.parameters():
             prm.zero_()
         dead.q.net[-1].bias[0] = 1.0                  # action 0 (count down, idle: nothing) everywhere
-    others = {i: p for i, p in stand_ins.items() if names[i] != "R5"}
+    others = {i: p for i, p in untrained.items() if names[i] != "R5"}
     assert validation_failure(quick_plant, {"R5": dead}, scen, np.random.default_rng(0), others) > 0.5
-    # in training the stand-ins change what a learner meets (other trips, other episode ends)
+    # in training the teacher for the untrained relays changes what a learner meets (other trips and ends)
     from nestrelay.config import load_config
 
     cfg = load_config()
     dqn = DQNConfig.from_mapping({**cfg.section("dqn"), "learning_starts": 64})
     sizes = {}
-    for how in ("null", "graded"):
+    for how in ("null", "teacher"):
         ncfg = NestedConfig.from_dict({**cfg.section("nested"), "episodes_per_relay": 16, "select_every": 0,
                                        "untrained": how})
         res = train_nested(quick_plant, dqn, ncfg, seed=2, progress=False, only=["R5"])
         sizes[how] = res.agents["R5"].n_transitions
-    assert sizes["null"] != sizes["graded"]
+    assert sizes["null"] != sizes["teacher"]
 
 
 def test_through_fault_floor_keeps_the_through_fault_below_the_clip(quick_plant):
@@ -225,7 +202,7 @@ def test_learners_train_without_the_relay_rules(quick_plant):
     """The learners' plant has the relay rules off (docs/relay_agent.md section 4a): training on the
     preset's plant is the same run as on a plant without them, and the caller's plant keeps them."""
     from nestrelay.config import load_config
-    from trainer.plant import without_supervision
+    from trainer.setup import without_rules
 
     cfg = load_config()
     dqn = DQNConfig.from_mapping({**cfg.section("dqn"), "learning_starts": 10**6, "eps_decay_episodes": 10**6})
@@ -238,24 +215,27 @@ def test_learners_train_without_the_relay_rules(quick_plant):
         return list(res.curves["R5"].reward), res.agents["R5"].n_transitions
 
     assert quick_plant.calibration.sup_pu.min() > 0     # the caller's plant keeps its supervision
-    assert run(quick_plant) == run(without_supervision(quick_plant))
+    assert run(quick_plant) == run(without_rules(quick_plant))
 
 
-def test_a_label_pickup_leaves_the_relays_stand_in_alone(quick_plant):
-    """``label_pickup_mult_relay`` changes a relay's teacher for its own learner only: a downstream
-    learner trained beside its stand-in trains to the byte as without it (``guide_pickup_mult_relay``,
-    which moves the stand-in too, does not)."""
+def test_a_learner_pickup_leaves_the_teacher_of_untrained_relays_alone(quick_plant):
+    """``[teacher] learner_pickup_mult_relay`` changes a relay's teacher for its own learner only: a
+    downstream learner trained beside the teacher acting for that relay, untrained, trains to the byte
+    as without it (``pickup_mult_relay``, which moves that teacher too, does not)."""
+    import dataclasses
+
     from nestrelay.config import load_config
 
     cfg = load_config()
     dqn = DQNConfig.from_mapping({**cfg.section("dqn"), "learning_starts": 64})
     nets = {}
-    for how, extra in (("none", {}), ("label", {"label_pickup_mult_relay": {"R4": 0}}),
-                       ("guide", {"guide_pickup_mult_relay": {"R4": 0}}),
-                       ("own", {"label_pickup_mult_relay": {"R5": 0}})):
-        ncfg = NestedConfig.from_dict({**cfg.section("nested"), "episodes_per_relay": 16, "select_every": 0,
-                                       "untrained": "graded", **extra})
-        agent = train_nested(quick_plant, dqn, ncfg, seed=2, progress=False, only=["R5"]).agents["R5"]
+    ncfg = NestedConfig.from_dict({**cfg.section("nested"), "episodes_per_relay": 16, "select_every": 0,
+                                   "untrained": "teacher"})
+    for how, extra in (("none", {}), ("label", {"learner_pickup_mult_relay": {"R4": 0}}),
+                       ("guide", {"pickup_mult_relay": {"R4": 0}}),
+                       ("own", {"learner_pickup_mult_relay": {"R5": 0}})):
+        plant = dataclasses.replace(quick_plant, teacher=dataclasses.replace(quick_plant.teacher, **extra))
+        agent = train_nested(plant, dqn, ncfg, seed=2, progress=False, only=["R5"]).agents["R5"]
         nets[how] = (agent.n_transitions, [p.detach().clone() for p in agent.q.parameters()])
 
     def same(a, b):

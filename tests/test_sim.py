@@ -115,9 +115,8 @@ def test_supervision_holds_relays_below_their_level(quick_plant):
     0`` is off. The caller's actions are not changed."""
     from dataclasses import replace
 
-    from trainer.graded import normal_currents_pu, normal_peak_pu
-    from trainer.plant import supervision_calibration, without_supervision
     from trainer.relay_rules import supervise
+    from trainer.setup import normal_currents_pu, normal_peak_pu, rules_calibration, without_rules
 
     cal = quick_plant.calibration
     peak = normal_peak_pu(normal_currents_pu(quick_plant), quick_plant.samples_per_cycle)
@@ -127,15 +126,15 @@ def test_supervision_holds_relays_below_their_level(quick_plant):
     assert quick_plant.agent.supervision_mult_relay == {"R3": 1.25}     # the presets: R3 graded above R2
     mult = np.array([1.25 if r == "R3" else 1.15 for r in names])
     np.testing.assert_array_equal(cal.sup_pu, (mult * peak).astype(np.float32))
-    flat = supervision_calibration(replace(quick_plant, agent=replace(quick_plant.agent, supervision_mult_relay={})))
+    flat = rules_calibration(replace(quick_plant, agent=replace(quick_plant.agent, supervision_mult_relay={})))
     np.testing.assert_array_equal(flat.sup_pu, (np.full(len(names), 1.15) * peak).astype(np.float32))  # float64 product
     with pytest.raises(ValueError, match="supervision_mult_relay names 'R9'"):
-        supervision_calibration(replace(quick_plant, agent=replace(quick_plant.agent,
+        rules_calibration(replace(quick_plant, agent=replace(quick_plant.agent,
                                                                    supervision_mult_relay={"R9": 1.2})))
     normal = quick_plant.sampler.sample(np.random.default_rng(7), 16, cls=EvalClass.NO_FAULT)
     held = _always_arm(FeederSim(quick_plant, 40, np.random.default_rng(0)), normal, 40)
     assert np.all(held.trip_step < 0)
-    off = without_supervision(quick_plant)
+    off = without_rules(quick_plant)
     free = _always_arm(FeederSim(off, 40, np.random.default_rng(0)), normal, 40)
     tick = quick_plant.agent.tick
     assert np.all(free.trip_step == tick)
@@ -170,8 +169,8 @@ def test_reset_interlock_refuses_resets_at_or_above_its_level(quick_plant):
     and in normal operation the supervision holds it reset either way."""
     import dataclasses
 
-    from trainer.plant import without_supervision
     from trainer.relay_rules import ResetInterlock, supervise
+    from trainer.setup import without_rules
 
     cal = quick_plant.calibration
     assert quick_plant.agent.reset_interlock_rel == 0.9 and quick_plant.agent.reset_interlock_rise == 1.4
@@ -204,7 +203,7 @@ def test_reset_interlock_refuses_resets_at_or_above_its_level(quick_plant):
     assert np.all(sealed.trip_step[:, r5] > 20)
     free = dataclasses.replace(quick_plant, calibration=dataclasses.replace(cal, il_pu=np.zeros_like(cal.il_pu)))
     assert np.all(_arm_then_reset(FeederSim(free, 60, np.random.default_rng(0)), fault, 60).trip_step < 0)
-    off = without_supervision(quick_plant)   # the learners' plant: neither element
+    off = without_rules(quick_plant)   # the learners' plant: neither element
     assert not off.calibration.il_pu.any() and cal.il_pu.all()
     assert np.all(_arm_then_reset(FeederSim(off, 60, np.random.default_rng(0)), fault, 60).trip_step < 0)
     normal = quick_plant.sampler.sample(np.random.default_rng(7), 16, cls=EvalClass.NO_FAULT)
@@ -309,11 +308,11 @@ def test_step_backstop_trips_relays_deciding_by_actions(quick_plant):
     """The simulator applies a relay's step backstop to the relays deciding by actions (the learned
     relays, their teacher): a fault under a relay that only holds trips it ``bs_delay`` samples after
     its current stepped up, and the trip is counted as the backstop's; normal operation never trips;
-    the conventional baselines (direct trips), ``backstop_rise = 0`` and ``without_supervision`` go
+    the conventional baselines (direct trips), ``backstop_rise = 0`` and ``without_rules`` go
     without it."""
     from dataclasses import replace
 
-    from trainer.plant import supervision_calibration, without_supervision
+    from trainer.setup import rules_calibration, without_rules
 
     names = quick_plant.section.names
     r2 = names.index("R2")
@@ -344,9 +343,9 @@ def test_step_backstop_trips_relays_deciding_by_actions(quick_plant):
     assert np.array_equal(sim.backstop_tripped, t >= 0)
     assert np.all(run(quick_plant, normal).trip_step < 0)
     assert np.all(run(on, fault, direct=True).trip_step < 0)
-    assert np.all(run(without_supervision(on), fault).trip_step < 0)
+    assert np.all(run(without_rules(on), fault).trip_step < 0)
     off = replace(quick_plant.agent, backstop_rise=0.0)
-    assert not supervision_calibration(replace(quick_plant, agent=off)).bs_pu.any()
+    assert not rules_calibration(replace(quick_plant, agent=off)).bs_pu.any()
 
 
 def _bolted_in_r4_zone(plant, seed: int):
@@ -373,11 +372,11 @@ def test_decline_reset_resets_a_counting_relay_on_a_fall(quick_plant):
     """Section 4a's decline reset: a counting relay's action becomes reset where its largest phase
     current has fallen below ``dr_rel`` times its value three samples back (float32 product), not at a
     relay that is not counting, not on a smaller fall, not with ``dr_rel = 0``; the simulator applies it
-    from the calibration at the ``decline_reset_relays``, and ``without_supervision`` turns it off."""
+    from the calibration at the ``decline_reset_relays``, and ``without_rules`` turns it off."""
     from dataclasses import replace
 
-    from trainer.plant import supervision_calibration, without_supervision
     from trainer.relay_rules import decline_reset
+    from trainer.setup import rules_calibration, without_rules
 
     mag, old = np.zeros((4, 6), np.float32), np.zeros((4, 6), np.float32)
     old[:, 0] = 2.0
@@ -390,14 +389,14 @@ def test_decline_reset_resets_a_counting_relay_on_a_fall(quick_plant):
     at_r2 = [np.float32(0.85) if r == "R2" else 0.0 for r in names]
     assert quick_plant.calibration.dr_rel.tolist() == at_r2            # the presets: on at R2, 0.85
     off = replace(quick_plant.agent, decline_reset_rel=0.0)
-    assert not supervision_calibration(replace(quick_plant, agent=off)).dr_rel.any()
+    assert not rules_calibration(replace(quick_plant, agent=off)).dr_rel.any()
     on = replace(quick_plant.agent, decline_reset_rel=0.85)
-    cal = supervision_calibration(replace(quick_plant, agent=on))
+    cal = rules_calibration(replace(quick_plant, agent=on))
     assert cal.dr_rel.tolist() == at_r2
     plant = replace(quick_plant, agent=on, calibration=cal)
-    assert not without_supervision(plant).calibration.dr_rel.any()
+    assert not without_rules(plant).calibration.dr_rel.any()
     with pytest.raises(ValueError, match="decline_reset_relays names 'R9'"):
-        supervision_calibration(replace(quick_plant, agent=replace(on, decline_reset_relays=("R9",))))
+        rules_calibration(replace(quick_plant, agent=replace(on, decline_reset_relays=("R9",))))
     # in the simulator: R2 set counting (counter 9) by a bolted fault in R4's zone that R4 clears at
     # sample 40: with the decline reset R2 resets on its current's fall, without it it trips
     r2, r4 = names.index("R2"), names.index("R4")
@@ -407,7 +406,7 @@ def test_decline_reset_resets_a_counting_relay_on_a_fall(quick_plant):
         return _scripted_trips(p, scen, 120, lambda n: np.eye(len(names), dtype=np.int64)[r2] * (9 if n == 24 else 0),
                                lambda n: np.eye(len(names), dtype=bool)[r4] if n == 40 else None)[:, r2]
 
-    assert np.all(r2_trips(without_supervision(plant)) >= 0)
+    assert np.all(r2_trips(without_rules(plant)) >= 0)
     assert np.all(r2_trips(replace(plant, calibration=replace(cal, sup_pu=np.zeros_like(cal.sup_pu),
                                                               il_pu=np.zeros_like(cal.il_pu),
                                                               bs_pu=np.zeros_like(cal.bs_pu)))) < 0)
@@ -418,11 +417,11 @@ def test_monotone_countdown_keeps_an_armed_count(quick_plant):
     (``k * tick >= counter * tick - phase``: a set to the count itself would hold it) becomes
     countdown; a set below them, a reset, an idle relay and a relay without it are left alone. The
     simulator applies it from the calibration at the ``monotone_countdown_relays`` (the presets:
-    every relay), and ``without_supervision`` turns it off."""
+    every relay), and ``without_rules`` turns it off."""
     from dataclasses import replace
 
-    from trainer.plant import supervision_calibration, without_supervision
     from trainer.relay_rules import monotone_countdown
+    from trainer.setup import rules_calibration, without_rules
 
     a = np.array([5, 3, 3, 2, 10, 5, 5])
     counter, phase = np.array([3, 3, 3, 3, 3, 0, 3]), np.array([1, 0, 1, 2, 1, 0, 1])
@@ -432,11 +431,11 @@ def test_monotone_countdown_keeps_an_armed_count(quick_plant):
     assert monotone_countdown(a, counter, 0 * phase, active, 1, on).tolist() == [0, 0, 0, 2, 10, 5, 5]  # tick 1
     names = quick_plant.section.names
     assert quick_plant.calibration.mc_on.all()                           # the presets: every relay
-    assert not without_supervision(quick_plant).calibration.mc_on.any()
+    assert not without_rules(quick_plant).calibration.mc_on.any()
     some = replace(quick_plant.agent, monotone_countdown_relays=("R4",))
-    assert supervision_calibration(replace(quick_plant, agent=some)).mc_on.tolist() == [r == "R4" for r in names]
+    assert rules_calibration(replace(quick_plant, agent=some)).mc_on.tolist() == [r == "R4" for r in names]
     with pytest.raises(ValueError, match="monotone_countdown_relays names 'R9'"):
-        supervision_calibration(replace(quick_plant, agent=replace(some, monotone_countdown_relays=("R9",))))
+        rules_calibration(replace(quick_plant, agent=replace(some, monotone_countdown_relays=("R9",))))
     # in the simulator: R4 under a bolted fault in its zone sets its counter to 2 at every step from
     # sample 24: kept, it trips 2 counter units later; without the rule it re-arms for ever
     r4, tick = names.index("R4"), quick_plant.agent.tick
@@ -446,4 +445,4 @@ def test_monotone_countdown_keeps_an_armed_count(quick_plant):
         return _scripted_trips(p, scen, 80, lambda n: np.eye(len(names), dtype=np.int64)[r4] * 2 * (n >= 24))[:, r4]
 
     assert np.all(r4_trips(quick_plant) == 24 + 2 * tick)
-    assert np.all(r4_trips(without_supervision(quick_plant)) < 0)
+    assert np.all(r4_trips(without_rules(quick_plant)) < 0)

@@ -1,8 +1,8 @@
 """Seeded training runs of R5 on configs/quick.toml, then 500 evaluation episodes per check.
 
-The learner checks train as the paper does: the large-margin loss off (``expert_weight = 0``, double
+The learner checks train as the paper does: the large-margin loss off (``teacher_weight = 0``, double
 DQN on the reward alone) and the other relays idle (``untrained = "null"``), so imitation of the
-graded policy cannot hide a broken learner: no learning, wrong rewards or wrong targets cannot pass
+teacher cannot hide a broken learner: no learning, wrong rewards or wrong targets cannot pass
 (the null policy never trips and fails every local fault, a trip-happy policy fails every no-fault
 episode). The export check trains with the preset as shipped.
 """
@@ -29,7 +29,7 @@ def _train_r5(plant, dqn_overrides=None, nested_overrides=None):
 
 @pytest.fixture(scope="module")
 def trained_r5(quick_plant):   # the paper's learner: reward only, the other relays idle
-    return _train_r5(quick_plant, {"expert_weight": 0.0}, {"untrained": "null"})
+    return _train_r5(quick_plant, {"teacher_weight": 0.0}, {"untrained": "null"})
 
 
 @pytest.fixture(scope="module")
@@ -75,7 +75,7 @@ def test_export_parity_on_recorded_observations(quick_plant, preset_r5):
         FirmwarePolicy,
         _tables_from_qdq,
         c_parity,
-        check_supervision,
+        check_relay_rules,
         record_observations,
         relay_rules,
     )
@@ -98,52 +98,52 @@ def test_export_parity_on_recorded_observations(quick_plant, preset_r5):
     cp = c_parity(tables, params, arts["policy_R5.int8.onnx"], par, agent.normalizer)
     assert cp["c_equals_reference"] and cp["c_equals_ort"] and cp["c_actions_equal_reference"]
     # the evaluation applies the plant's supervision level: the tables must hold the same one
-    check_supervision(quick_plant, {"R5": FirmwarePolicy(tables)})
+    check_relay_rules(quick_plant, {"R5": FirmwarePolicy(tables)})
     # it compares every rule the tables hold, each named with its config keys
     assert list(_RULES_SAID) == list(relay_rules(quick_plant, "R5").as_dict())
     with pytest.raises(UserError, match="R5's tables hold the supervision level 0 pu"):
-        check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(sup_pu=np.float32(0)))})
+        check_relay_rules(quick_plant, {"R5": FirmwarePolicy(tables.replace(sup_pu=np.float32(0)))})
     assert cal["il_pu"] == cal["sup_pu"] > 0 and summary["il_pu"] == cal["il_pu"]   # the preset: at the supervision's
     assert summary["il_rel"] == np.float32(0.9)
     with pytest.raises(UserError, match="R5's tables hold the reset interlock level 0 pu"):
-        check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_pu=np.float32(0)))})
+        check_relay_rules(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_pu=np.float32(0)))})
     with pytest.raises(UserError, match=r"interlock ratio 1, the config's is 0.9 \(\[agent\] reset_interlock_rel"):
-        check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_rel=np.float32(1)))})
+        check_relay_rules(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_rel=np.float32(1)))})
     assert summary["il_rise"] == np.float32(1.4) and summary["il_k"] == np.float32(1 / 64)
     with pytest.raises(UserError, match=r"interlock rise 0, the config's is 1.4 \(\[agent\] reset_interlock_rise"):
-        check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_rise=np.float32(0)))})
+        check_relay_rules(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_rise=np.float32(0)))})
     with pytest.raises(UserError, match=r"reference step 0.03125, .* \(\[agent\] reset_interlock_memory_cycles"):
-        check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_k=np.float32(1 / 32)))})
+        check_relay_rules(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_k=np.float32(1 / 32)))})
     assert summary["il_v_hold"] == 0 and summary["il_v_rise"] == np.float32(0.02)   # the preset: hold off
     with pytest.raises(UserError, match=r"voltage hold 0.9 pu, the config's is 0 pu \(\[agent\] reset_interlock_v_h"):
-        check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_v_hold=np.float32(0.9)))})
+        check_relay_rules(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_v_hold=np.float32(0.9)))})
     with pytest.raises(UserError, match=r"voltage recovery 0.05 pu, the config's is 0.02 pu \(\[agent\] reset_int"):
-        check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_v_rise=np.float32(0.05)))})
+        check_relay_rules(quick_plant, {"R5": FirmwarePolicy(tables.replace(il_v_rise=np.float32(0.05)))})
     # the preset: the step backstop on (backstop_rise 1.3) but not at R5 (not among backstop_relays: level
     # 0), its delay R5's
     assert (summary["bs_pu"], summary["bs_rise"], summary["bs_drop"]) == (0, np.float32(1.3), np.float32(1.15))
     assert summary["bs_k"] == np.float32(1 / 64) and summary["bs_delay"] == cal["bs_delay_steps"] >= 1
     with pytest.raises(UserError, match=r"step backstop rise 1.4, the config's is 1.3 \(\[agent\] backstop_rise\)"):
-        check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(bs_rise=np.float32(1.4)))})
+        check_relay_rules(quick_plant, {"R5": FirmwarePolicy(tables.replace(bs_rise=np.float32(1.4)))})
     with pytest.raises(UserError, match=r"step backstop level 0.5 pu, .* \(\[agent\] backstop_level_mult / backs"):
-        check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(bs_pu=np.float32(0.5)))})
+        check_relay_rules(quick_plant, {"R5": FirmwarePolicy(tables.replace(bs_pu=np.float32(0.5)))})
     with pytest.raises(UserError, match=r"step backstop delay 1 samples, .* backstop_delay_cycles / backstop_grade"):
-        check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(bs_delay=1))})
+        check_relay_rules(quick_plant, {"R5": FirmwarePolicy(tables.replace(bs_delay=1))})
     assert summary["dr_rel"] == 0   # the preset: the decline reset off
     with pytest.raises(UserError, match=r"decline reset ratio 0.85, the config's is 0 \(\[agent\] decline_reset_rel"):
-        check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(dr_rel=np.float32(0.85)))})
+        check_relay_rules(quick_plant, {"R5": FirmwarePolicy(tables.replace(dr_rel=np.float32(0.85)))})
     assert summary["mc_on"] == 1   # the preset: the monotone countdown at every relay
     with pytest.raises(UserError, match=r"countdown flag \(1: on\) 0, the config's is 1 .*monotone_countdown_rel"):
-        check_supervision(quick_plant, {"R5": FirmwarePolicy(tables.replace(mc_on=0))})
+        check_relay_rules(quick_plant, {"R5": FirmwarePolicy(tables.replace(mc_on=0))})
 
 
 def test_model_selection_keeps_the_best_validated_network(quick_plant):
     """With ``select_every``, every check is recorded and the kept network is the one with the
     lowest validation failure rate; re-validating it on the same episodes gives that rate."""
     from nestrelay.config import load_config
-    from trainer.graded import graded_policies
     from trainer.nested import Untrained, training_scenarios, validation_failure
-    from trainer.plant import without_supervision
+    from trainer.setup import without_rules
+    from trainer.teacher import teacher_policies
 
     cfg = load_config()
     ncfg = NestedConfig.from_dict({**cfg.section("nested"), "episodes_per_relay": 96, "select_every": 32,
@@ -159,12 +159,12 @@ def test_model_selection_keeps_the_best_validated_network(quick_plant):
     val = training_scenarios(quick_plant, rng, 48, ["R5"], ncfg)
     val_seed = int(rng.integers(2**31))
     names = quick_plant.section.names
-    assert ncfg.untrained is Untrained.GRADED   # as the preset trains: the other relays act graded
-    graded = graded_policies(quick_plant, **ncfg.guide_settings(labels=False))
-    stand_ins = {i: graded[n] for i, n in enumerate(names) if n != "R5"}
+    assert ncfg.untrained is Untrained.TEACHER   # as the preset trains: the teacher acts for the other relays
+    teachers = teacher_policies(quick_plant, **quick_plant.teacher.settings(learner=False))
+    untrained = {i: teachers[n] for i, n in enumerate(names) if n != "R5"}
     # on the learners' plant: the learners train and validate without the relay rules
-    again = validation_failure(without_supervision(quick_plant), result.agents, val, np.random.default_rng(val_seed),
-                               stand_ins)
+    again = validation_failure(without_rules(quick_plant), result.agents, val, np.random.default_rng(val_seed),
+                               untrained)
     assert again == result.validation["R5"]
 
 

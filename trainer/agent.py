@@ -71,7 +71,7 @@ class AgentConfig:
     ``reset_interlock_v_hold_pu`` (0: off), under which the relay's lowest phase voltage (pu) makes a
     fall no clearing unless a phase voltage has risen by more than ``reset_interlock_v_rise_pu`` over
     the history: the fault still there, the fall the one-cycle DFT's swing on its decaying DC offset
-    (the graded teacher's ``v_hold_pu``); and the step backstop (beyond the paper; ``StepBackstop``) at
+    (the teacher's ``v_hold_pu``); and the step backstop (beyond the paper; ``StepBackstop``) at
     the ``backstop_relays``, on with ``backstop_rise`` > 0: a definite-time trip where the current has
     risen to ``backstop_rise`` times a slow reference (an exponential average over
     ``backstop_memory_cycles``, frozen while picked up) and stayed above ``backstop_drop`` times it for

@@ -15,7 +15,7 @@ class ReplayBatch(NamedTuple):
     """A sampled minibatch: obs (b, n_obs) float32, actions (b,) int64, rewards (b,) float32,
     next_obs (b, n_obs) float32, dones (b,) float32 (1.0 for terminal transitions), steps (b,) float32:
     the transitions' length k (``rewards`` is the discounted sum of k rewards; bootstrap with gamma^k),
-    experts (b,) int64: an expert's action in ``obs`` (the large-margin loss's label; -1: none)."""
+    teacher_actions (b,) int64: the teacher's action in ``obs`` (the large-margin loss's label; -1: none)."""
 
     obs: torch.Tensor
     actions: torch.Tensor
@@ -23,7 +23,7 @@ class ReplayBatch(NamedTuple):
     next_obs: torch.Tensor
     dones: torch.Tensor
     steps: torch.Tensor
-    experts: torch.Tensor
+    teacher_actions: torch.Tensor
 
 
 class ReplayBuffer:
@@ -32,8 +32,8 @@ class ReplayBuffer:
     ``done`` marks a *terminal* transition (the relay tripped): no bootstrapping from ``next_obs``.
     A truncation at the horizon is not terminal; pass done = False for it.
 
-    A transition whose expert label is an action other than 0 (the null action: hold, count down)
-    is a *decision state*: the expert arms or resets there. The buffer keeps their slots in a second
+    A transition whose teacher's label is an action other than 0 (the null action: hold, count down)
+    is a *decision state*: the teacher arms or resets there. The buffer keeps their slots in a second
     ring, so ``indices`` can draw a share of a minibatch from them (a slot overwritten since by a
     transition that is not a decision state is replaced by a uniform draw).
     """
@@ -48,7 +48,7 @@ class ReplayBuffer:
         self.rewards = np.zeros(self.capacity, dtype=np.float32)
         self.dones = np.zeros(self.capacity, dtype=np.float32)
         self.steps = np.ones(self.capacity, dtype=np.float32)
-        self.experts = np.full(self.capacity, -1, dtype=np.int64)   # -1: no expert label
+        self.teacher_actions = np.full(self.capacity, -1, dtype=np.int64)   # -1: no teacher's label
         self.n_written = 0  # transitions written so far (slot = write index % capacity)
         self.decision_slots = np.zeros(self.capacity, dtype=np.int64)  # ring of decision-state slots
         self.n_decisions = 0  # decision states written so far (the ring holds the last `capacity`)
@@ -79,7 +79,7 @@ class ReplayBuffer:
         """``k`` entries drawn uniformly with replacement from those ``ring`` holds."""
         return ring[rng.integers(0, min(n_pushed, len(ring)), size=k)]
 
-    def add(self, obs, act, rew, next_obs, done, steps=1, expert=-1) -> None:
+    def add(self, obs, act, rew, next_obs, done, steps=1, teacher_action=-1) -> None:
         obs = np.asarray(obs, dtype=np.float32).reshape(-1, self.n_obs)
         next_obs = np.asarray(next_obs, dtype=np.float32).reshape(-1, self.n_obs)
         k = obs.shape[0]
@@ -87,12 +87,12 @@ class ReplayBuffer:
         rew = np.broadcast_to(np.asarray(rew, dtype=np.float32).reshape(-1), (k,))
         done = np.broadcast_to(np.asarray(done, dtype=np.float32).reshape(-1), (k,))
         steps = np.broadcast_to(np.asarray(steps, dtype=np.float32).reshape(-1), (k,))
-        expert = np.broadcast_to(np.asarray(expert, dtype=np.int64).reshape(-1), (k,))
+        teacher_action = np.broadcast_to(np.asarray(teacher_action, dtype=np.int64).reshape(-1), (k,))
         if next_obs.shape[0] != k:
             raise ValueError(f"obs has {k} rows but next_obs has {next_obs.shape[0]}")
         if k > self.capacity:  # only the newest `capacity` survive
-            obs, act, rew, next_obs, done, steps, expert = (
-                a[-self.capacity:] for a in (obs, act, rew, next_obs, done, steps, expert))
+            obs, act, rew, next_obs, done, steps, teacher_action = (
+                a[-self.capacity:] for a in (obs, act, rew, next_obs, done, steps, teacher_action))
             k = self.capacity
         idx = (self.pos + np.arange(k)) % self.capacity
         self.obs[idx] = obs
@@ -101,8 +101,8 @@ class ReplayBuffer:
         self.next_obs[idx] = next_obs
         self.dones[idx] = done
         self.steps[idx] = steps
-        self.experts[idx] = expert
-        slots = idx[expert > 0]
+        self.teacher_actions[idx] = teacher_action
+        slots = idx[teacher_action > 0]
         if len(slots):
             self.n_decisions = self._push(self.decision_slots, self.n_decisions, slots)
         self.n_written += k
@@ -118,7 +118,7 @@ class ReplayBuffer:
         k = round(decision_share * batch)
         if k and self.n_decisions:
             pick = self._draw(rng, self.decision_slots, self.n_decisions, k)
-            live = self.experts[pick] > 0          # not overwritten since by a non-decision transition
+            live = self.teacher_actions[pick] > 0          # not overwritten since by a non-decision transition
             idx[:k] = np.where(live, pick, idx[:k])
         return idx
 
@@ -131,7 +131,7 @@ class ReplayBuffer:
             torch.from_numpy(self.next_obs[idx]),
             torch.from_numpy(self.dones[idx]),
             torch.from_numpy(self.steps[idx]),
-            torch.from_numpy(self.experts[idx]),
+            torch.from_numpy(self.teacher_actions[idx]),
         )
 
 

@@ -5,8 +5,8 @@ and failure rules) on ``n`` episodes of one relay's zone and class, drawn with `
 and run with ``seed`` (noise: one stream per episode), so a trace of one episode alone reproduces
 the episode that ``versus`` listed.
 
-* ``versus``: the failures of every bank (the learned policies, their graded teacher:
-  ``trainer/graded.py`` with the config's ``[nested] guide_*`` settings) by (relay, kind), and the
+* ``versus``: the failures of every bank (the learned policies, their teacher:
+  ``trainer/teacher.py`` with the config's ``[teacher]`` settings) by (relay, kind), and the
   episodes that only the first bank fails, with the fault's resistance, type and inception.
 * ``trace``: per sample of one episode, the watched relay's action, its teacher's action on the same
   observation, its newest phase currents and voltages (pu of the observation), its breaker and
@@ -25,18 +25,18 @@ import numpy as np
 from emulator.plant.scenarios import EvalClass, Scenarios
 from trainer.evaluate import EvalConfig, _batched, episode_noise, episode_row, kind_counts
 from trainer.failures import episode_failed
-from trainer.plant import Plant
+from trainer.setup import Setup
 from trainer.sim import FeederSim
 
 
-def zone_scenarios(plant: Plant, relay: str, cls: EvalClass, n: int, seed: int) -> Scenarios:
+def zone_scenarios(plant: Setup, relay: str, cls: EvalClass, n: int, seed: int) -> Scenarios:
     """``n`` episodes of ``cls`` for ``relay`` (its zone's faults, its backup cases, ...)."""
     if relay not in plant.section.names:
         raise ValueError(f"unknown relay {relay!r} (expected one of {', '.join(plant.section.names)})")
     return plant.sampler.sample(np.random.default_rng(seed), n, cls=cls, relay=relay)
 
 
-def versus(plant: Plant, banks: dict, scen: Scenarios, cfg: EvalConfig, seed: int, listed: int = 40) -> dict:
+def versus(plant: Setup, banks: dict, scen: Scenarios, cfg: EvalConfig, seed: int, listed: int = 40) -> dict:
     """Failures of each bank on the same episodes; the episodes only the first bank fails (at most
     ``listed`` of them) with their fault and every bank's trip steps."""
     names = plant.section.names
@@ -55,7 +55,7 @@ def versus(plant: Plant, banks: dict, scen: Scenarios, cfg: EvalConfig, seed: in
             f"only_{first}": int(only.sum()), "listed": rows}
 
 
-def trace(plant: Plant, bank, teacher: Callable, scen: Scenarios, cfg: EvalConfig, seed: int, episode: int,
+def trace(plant: Setup, bank, teacher: Callable, scen: Scenarios, cfg: EvalConfig, seed: int, episode: int,
           watch: str, lo: int = 0, hi: int = 100) -> dict:
     """Samples ``lo``..``hi - 1`` of ``episode`` of ``scen``, run alone with its own noise stream as
     ``versus`` runs it. The trace runs to ``hi`` even where the evaluation ends the episode (settled:

@@ -28,13 +28,13 @@ Update (one gradient step, repeated ``gradient_steps`` times every ``train_every
   policy is preserved and every suboptimal action's gap to it grows to about ``1 / (1 - alpha)`` times
   its true value, so fewer small errors in the Q-values (int8 quantization) flip the argmax;
 - loss ``mean((Q_online(s, a) - y)^2)`` (MSE); one Adam step;
-- with ``expert_weight = lam > 0`` (beyond the paper: the large-margin loss of DQfD, Hester et al.
-  2018, "Deep Q-learning from demonstrations"), transitions stored with an expert's action ``a_E``
-  (``observe(..., expert=)``; -1: none) add ``lam / b * sum (max_a [Q_online(s, a) + l (a != a_E)]
-  - Q_online(s, a_E))`` over the batch's labelled rows, ``l = expert_margin``: the expert's action
+- with ``teacher_weight = lam > 0`` (beyond the paper: the large-margin loss of DQfD, Hester et al.
+  2018, "Deep Q-learning from demonstrations"), transitions stored with the teacher's action ``a_E``
+  (``observe(..., teacher_action=)``; -1: none) add ``lam / b * sum (max_a [Q_online(s, a) + l (a != a_E)]
+  - Q_online(s, a_E))`` over the batch's labelled rows, ``l = teacher_margin``: the teacher's action
   must lead every other by ``l`` in Q, while the TD term keeps the values consistent with the reward;
 - with ``decision_share = s > 0`` (beyond the paper), a share ``s`` of each minibatch is drawn from
-  the buffer's decision states, the transitions whose expert label arms or resets
+  the buffer's decision states, the transitions whose teacher's label arms or resets
   (``ReplayBuffer.indices``); the rest, and every minibatch with ``s = 0``, uniformly;
 - soft target update after every gradient step: ``theta_target <- theta_target + tau (theta - theta_target)``;
 
@@ -146,13 +146,13 @@ class DQNConfig:
     action_gap_alpha: float = 0.0
     """Advantage learning's alpha in [0, 1) (0: the paper's double DQN target; see the module
     docstring)."""
-    expert_weight: float = 0.0
-    """Weight lambda of the large-margin loss on expert-labelled transitions (0: off, the paper's
+    teacher_weight: float = 0.0
+    """Weight lambda of the large-margin loss on teacher-labelled transitions (0: off, the paper's
     loss; see the module docstring)."""
-    expert_margin: float = 0.0
-    """The margin l (Q units) by which the expert's action must lead every other action."""
+    teacher_margin: float = 0.0
+    """The margin l (Q units) by which the teacher's action must lead every other action."""
     decision_share: float = 0.0
-    """Share of each minibatch drawn from the buffer's decision states, the transitions whose expert
+    """Share of each minibatch drawn from the buffer's decision states, the transitions whose teacher's
     label arms or resets (beyond the paper; 0: uniform sampling; ``ReplayBuffer.indices``). The
     states that decide coordination are a few percent of a stage's transitions."""
     qat: bool = False
@@ -186,7 +186,7 @@ class DQNConfig:
         for key in ("eps_start", "eps_end"):
             if not 0 <= num(key) <= 1:
                 raise ValueError(f"[dqn] {key} must be in [0, 1], got {getattr(self, key)!r}")
-        for key in ("expert_weight", "expert_margin"):
+        for key in ("teacher_weight", "teacher_margin"):
             if not num(key) >= 0:
                 raise ValueError(f"[dqn] {key} must be >= 0, got {getattr(self, key)!r}")
         if not 0 <= num("decision_share") <= 1:
@@ -266,7 +266,7 @@ class DQNAgent:
         self._x = np.zeros((C, 2 * b, self.n_obs), np.float32)   # [obs; next_obs] of each candidate's batch
         self._batch = {"actions": np.zeros((C, b), np.int64), "rewards": np.zeros((C, b), np.float32),
                        "dones": np.zeros((C, b), np.float32), "steps": np.ones((C, b), np.float32),
-                       "experts": np.full((C, b), -1, np.int64)}
+                       "teacher_actions": np.full((C, b), -1, np.int64)}
         self._cache_key = None
 
     # ---------------------------------------------------------------- memory layout
@@ -412,13 +412,13 @@ class DQNAgent:
         return np.where(explore, rand, a)
 
     # ---------------------------------------------------------------- learning
-    def observe(self, obs, act, rew, next_obs, done, steps=1, expert=-1, candidate: int = 0) -> None:
+    def observe(self, obs, act, rew, next_obs, done, steps=1, teacher_action=-1, candidate: int = 0) -> None:
         """Store a transition or a batch of them in ``candidate``'s buffer (``done``: terminal, no
-        bootstrap; ``steps``: the transitions' length k, bootstrapped with gamma^k; ``expert``: an
-        expert's action in ``obs``, the large-margin loss's label, -1 for none)."""
+        bootstrap; ``steps``: the transitions' length k, bootstrapped with gamma^k; ``teacher_action``: the
+        teacher's action in ``obs``, the large-margin loss's label, -1 for none)."""
         c = candidate
         o = self.normalizer.apply(obs).reshape(-1, self.n_obs)
-        self.buffers[c].add(o, act, rew, self.normalizer.apply(next_obs), done, steps, expert)
+        self.buffers[c].add(o, act, rew, self.normalizer.apply(next_obs), done, steps, teacher_action)
         self.transitions[c] += o.shape[0]
 
     def augment(self, obs: np.ndarray, next_obs: np.ndarray, candidate: int = 0) -> None:
@@ -439,7 +439,7 @@ class DQNAgent:
         loss. The targets are kept in ``last_target`` ((1, b) float32)."""
         self._single("updates")
         x = np.concatenate([batch.obs.numpy(), batch.next_obs.numpy()])[None]
-        cols = (batch.actions, batch.rewards, batch.dones, batch.steps, batch.experts)
+        cols = (batch.actions, batch.rewards, batch.dones, batch.steps, batch.teacher_actions)
         return float(self._step(x, *(t.numpy()[None] for t in cols), np.ones(1, bool))[0])
 
     def update(self, calls=1):
@@ -465,7 +465,7 @@ class DQNAgent:
                 self.augment(x[cand, :b], x[cand, b:], cand)
                 for name in bt:
                     np.take(getattr(buf, name), idx, out=bt[name][cand])
-            step = self._step(x, bt["actions"], bt["rewards"], bt["dones"], bt["steps"], bt["experts"], active)
+            step = self._step(x, bt["actions"], bt["rewards"], bt["dones"], bt["steps"], bt["teacher_actions"], active)
             losses[active] = step[active]
         if self.n_cand == 1:
             return None if np.isnan(losses[0]) else float(losses[0])
@@ -473,13 +473,13 @@ class DQNAgent:
 
     # ---------------------------------------------------------------- the gradient step
     def _step(self, x: np.ndarray, actions: np.ndarray, rewards: np.ndarray, dones: np.ndarray,
-              steps: np.ndarray, experts: np.ndarray, active: np.ndarray) -> np.ndarray:
+              steps: np.ndarray, teacher_actions: np.ndarray, active: np.ndarray) -> np.ndarray:
         """One gradient step of the ``active`` candidates; x: (C, 2b, n_obs) = [obs; next_obs] (normalized),
         the rest (C, b). Returns the losses (C,) (the inactive candidates' are meaningless)."""
         with one_blas_thread():
-            return self._np_step(x, actions, rewards, dones, steps, experts, active)
+            return self._np_step(x, actions, rewards, dones, steps, teacher_actions, active)
 
-    def _np_step(self, x, actions, rewards, dones, steps, experts, active) -> np.ndarray:
+    def _np_step(self, x, actions, rewards, dones, steps, teacher_actions, active) -> np.ndarray:
         c = self.cfg
         C, b = x.shape[0], x.shape[1] // 2
         cand, rows = np.arange(C)[:, None], np.arange(b)[None, :]
@@ -501,17 +501,17 @@ class DQNAgent:
         # backward of mean((q - y)^2) through the online network (the first b rows only)
         delta = np.zeros((C, b, self.n_act), dtype=np.float32)
         delta[cand, rows, actions] = diff * np.float32(2.0 / b)
-        if c.expert_weight:
-            lc, lr = np.nonzero(experts >= 0)
+        if c.teacher_weight:
+            lc, lr = np.nonzero(teacher_actions >= 0)
             if len(lc):   # large-margin loss: d/dQ = +lam/b at the margin-augmented argmax, -lam/b at a_E
-                q_l, a_e = q_all[lc, lr], experts[lc, lr]
+                q_l, a_e = q_all[lc, lr], teacher_actions[lc, lr]
                 k = np.arange(len(lc))
-                aug = q_l + np.float32(c.expert_margin)
+                aug = q_l + np.float32(c.teacher_margin)
                 aug[k, a_e] = q_l[k, a_e]
                 a_max = aug.argmax(axis=1)
                 excess = aug[k, a_max] - q_l[k, a_e]
-                loss += c.expert_weight * np.bincount(lc, excess.astype(np.float64), minlength=C) / b
-                w = np.float32(c.expert_weight / b)
+                loss += c.teacher_weight * np.bincount(lc, excess.astype(np.float64), minlength=C) / b
+                w = np.float32(c.teacher_weight / b)
                 delta[lc, lr, a_max] += w
                 delta[lc, lr, a_e] -= w
         n_layers = len(online)

@@ -11,11 +11,11 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from trainer.plant import Plant
+from trainer.setup import Setup
 from trainer.sim import FeederSim
 
 
-def observation_space(plant: Plant, relay: str) -> spaces.Box:
+def observation_space(plant: Setup, relay: str) -> spaces.Box:
     """Per-unit magnitudes bounded by twice the ADC full scale, breaker 0/1, counter 0..counter_max."""
     c = plant.calibration
     r = plant.section.names.index(relay)
@@ -48,7 +48,7 @@ class RelayEnv(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, plant: Plant, relay: str, policies: dict | None = None, n_steps: int | None = None):
+    def __init__(self, plant: Setup, relay: str, policies: dict | None = None, n_steps: int | None = None):
         self.plant = plant
         self.relay = relay
         self.r = plant.section.names.index(relay)
@@ -95,7 +95,7 @@ class RelayParallelEnv(ParallelEnv):
 
     metadata = {"name": "nestrelay_section_v0", "render_modes": []}
 
-    def __init__(self, plant: Plant, n_steps: int | None = None):
+    def __init__(self, plant: Setup, n_steps: int | None = None):
         self.plant = plant
         self.possible_agents = list(plant.section.names)
         self.n_steps = n_steps or plant.episode_steps

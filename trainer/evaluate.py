@@ -33,7 +33,7 @@ from emulator.plant.types import FaultType
 from emulator.plant.waveforms import EpisodeNoise
 from trainer import baselines as bl
 from trainer.failures import EpisodeRecord, Failure, classify, episode_failed, wilson_interval
-from trainer.plant import Plant
+from trainer.setup import Setup
 from trainer.sim import FeederSim
 
 CLASSES = {"local_fault": EvalClass.LOCAL_FAULT, "backup": EvalClass.BACKUP,
@@ -70,7 +70,7 @@ class CallableBank:
     """Policies as callables ``obs (B, 26) float32 -> actions (B,)`` (e.g. the C firmware via cffi);
     relays without a policy hold (null action)."""
 
-    def __init__(self, plant: Plant, policies: dict[str, Callable]):
+    def __init__(self, plant: Setup, policies: dict[str, Callable]):
         self.names = plant.section.names
         self.policies = policies
 
@@ -97,17 +97,17 @@ def greedy_policy(net, normalizer) -> Callable:
 class RLBank(CallableBank):
     """Greedy float policies: ``policies[relay] = (QNetwork, ObsNormalizer)``; missing relays hold."""
 
-    def __init__(self, plant: Plant, policies: dict):
+    def __init__(self, plant: Setup, policies: dict):
         super().__init__(plant, {r: greedy_policy(net, norm) for r, (net, norm) in policies.items()})
 
 
-def _max_phase_current_a(plant: Plant, sim: FeederSim) -> np.ndarray:
+def _max_phase_current_a(plant: Setup, sim: FeederSim) -> np.ndarray:
     """Largest phase current (B, R) in A from the front-end magnitudes."""
     return sim.mag[:, :, :3].max(axis=2) * plant.calibration.i_nom_a[None, :]
 
 
 class ThresholdBank:
-    def __init__(self, plant: Plant, pickups_a: np.ndarray, delay_steps: np.ndarray):
+    def __init__(self, plant: Setup, pickups_a: np.ndarray, delay_steps: np.ndarray):
         self.plant, self.pickups, self.delay = plant, pickups_a, delay_steps
 
     def reset(self, B: int) -> None:
@@ -118,7 +118,7 @@ class ThresholdBank:
 
 
 class InverseTimeRelays:
-    def __init__(self, plant: Plant, pickups_a: np.ndarray, td: np.ndarray, cfg: bl.BaselineConfig):
+    def __init__(self, plant: Setup, pickups_a: np.ndarray, td: np.ndarray, cfg: bl.BaselineConfig):
         self.plant, self.pickups, self.td, self.cfg = plant, pickups_a, td, cfg
         self.dt = 1.0 / (plant.samples_per_cycle * plant.f_hz)
 
@@ -139,7 +139,7 @@ class RunResult:
     backstop_tripped: np.ndarray   # (B, R) bool: the relay's trip was its step backstop's (section 4a)
 
 
-def run_episodes(plant: Plant, bank, scen: Scenarios, horizon_steps: int, settle_steps: int,
+def run_episodes(plant: Setup, bank, scen: Scenarios, horizon_steps: int, settle_steps: int,
                  noise_seed: int, ids: np.ndarray | None = None) -> RunResult:
     """Run the episodes of ``scen`` with ``bank`` deciding for every relay. Episode ``b``'s noise is
     stream ``ids[b]`` (default ``0 .. B-1``) of ``noise_seed``; each episode ends as the module says."""
@@ -161,7 +161,7 @@ def run_episodes(plant: Plant, bank, scen: Scenarios, horizon_steps: int, settle
     return RunResult(rec, classify(rec), sim.open_step.copy(), n + 1, sim.backstop_tripped.copy())
 
 
-def episode_noise(plant: Plant, seed: int, ids) -> EpisodeNoise:
+def episode_noise(plant: Setup, seed: int, ids) -> EpisodeNoise:
     """The waveform noise of episodes ``ids`` of a draw with noise seed ``seed``: one stream per
     episode over every relay's six channels, from the pre-fault cycle (sample -N) on."""
     return EpisodeNoise(seed, ids, 6 * len(plant.section.names), first_sample=-plant.samples_per_cycle)
@@ -190,7 +190,7 @@ def _batched(plant, bank, scen, cfg: EvalConfig, seed: int) -> RunResult:
                      np.concatenate([p.backstop_tripped for p in parts]))
 
 
-def class_scenarios(plant: Plant, cls: EvalClass, n: int, seed: int,
+def class_scenarios(plant: Setup, cls: EvalClass, n: int, seed: int,
                     trend_range=None) -> tuple[Scenarios, np.ndarray]:
     """``n`` episodes of a class spread evenly over the relays that have it; (scenarios, relay index)."""
     names = plant.section.names
@@ -204,7 +204,7 @@ def class_scenarios(plant: Plant, cls: EvalClass, n: int, seed: int,
 
 
 # ------------------------------------------------------------------------------------ settings
-def current_study(plant: Plant, n: int, seed: int) -> dict:
+def current_study(plant: Setup, n: int, seed: int) -> dict:
     """Pre-fault and post-fault largest phase currents (A) per relay from ``n`` local-fault episodes
     each (the paper's pdfs of Fig. 3d): the steady values the front end settles to."""
     out = {}
@@ -220,7 +220,7 @@ def current_study(plant: Plant, n: int, seed: int) -> dict:
     return out
 
 
-def threshold_settings(plant: Plant, study: dict, bcfg: bl.BaselineConfig) -> tuple[np.ndarray, np.ndarray]:
+def threshold_settings(plant: Setup, study: dict, bcfg: bl.BaselineConfig) -> tuple[np.ndarray, np.ndarray]:
     names = plant.section.names
     pick = np.array([bl.crossing_pickup(study[r]["pre_a"], study[r]["post_a"]) for r in names])
     delay = np.array([int(round(plant.section.relays[r].height * bcfg.threshold_delay_cycles
@@ -232,7 +232,7 @@ RF_STUDY_OHM = (0.0, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 3000.0)
 LINE_FRACTIONS = (0.02, 0.25, 0.5, 0.75, 0.98)
 
 
-def zone_fault_study(plant: Plant, relay: str) -> tuple:
+def zone_fault_study(plant: Setup, relay: str) -> tuple:
     """The fault study of one primary zone: every bus of the zone and points along its lines, every
     fault type the point allows, Rf over ``RF_STUDY_OHM``, at the lightest and the heaviest load.
     Returns (FaultBatch, load_mult (n, n_loads), trend (n,))."""
@@ -259,7 +259,7 @@ def zone_fault_study(plant: Plant, relay: str) -> tuple:
     return fb, np.repeat(levels[:, None], len(plant.feeder.loads), axis=1), trend
 
 
-def inverse_time_settings(plant: Plant, bcfg: bl.BaselineConfig) -> tuple[np.ndarray, np.ndarray]:
+def inverse_time_settings(plant: Setup, bcfg: bl.BaselineConfig) -> tuple[np.ndarray, np.ndarray]:
     """Pickups from the load study (``pickup_margin`` over the largest load current at the heaviest
     load), time dials coordinated on each primary zone's fault study (``zone_fault_study``): every
     relay's current for the same faults."""
@@ -299,7 +299,7 @@ def kind_counts(kinds: np.ndarray, names: list[str] | None = None) -> dict:
     return {f"{relay} {name}": n for q, relay in enumerate(names) for name, n in kind_counts(kinds[:, q]).items()}
 
 
-def fault_at(plant: Plant, scen: Scenarios, b: int) -> str:
+def fault_at(plant: Setup, scen: Scenarios, b: int) -> str:
     """Where episode ``b``'s fault sits: ``"bus 838"``, ``"line L30 at 0.42"`` or ``"none"``."""
     f = scen.faults
     kind = int(f.kind[b])
@@ -312,7 +312,7 @@ def fault_at(plant: Plant, scen: Scenarios, b: int) -> str:
     raise ValueError(f"fault kind {kind} of episode {b} is none of 0 (none), 1 (bus), 2 (line)")
 
 
-def episode_row(plant: Plant, scen: Scenarios, res: RunResult, b: int) -> dict:
+def episode_row(plant: Setup, scen: Scenarios, res: RunResult, b: int) -> dict:
     """Episode ``b`` of a run: its failures by relay, its fault and every relay's trip step (-1: none)."""
     names = plant.section.names
     return {"episode": int(b),
@@ -322,7 +322,7 @@ def episode_row(plant: Plant, scen: Scenarios, res: RunResult, b: int) -> dict:
             "trip_step": res.record.trip_step[b].tolist()}
 
 
-def table_draw(plant: Plant, cname: str, n: int, seed: int) -> tuple[Scenarios, np.ndarray, int]:
+def table_draw(plant: Setup, cname: str, n: int, seed: int) -> tuple[Scenarios, np.ndarray, int]:
     """Table V's ``n`` episodes of class ``cname`` drawn and run with evaluation seed ``seed``:
     (scenarios, relay due to trip, the class's seed: ``seed`` + 1000 per class in ``CLASSES`` order)."""
     if cname not in CLASSES:
@@ -332,7 +332,7 @@ def table_draw(plant: Plant, cname: str, n: int, seed: int) -> tuple[Scenarios, 
     return scen, who, s
 
 
-def failure_rates(plant: Plant, banks: dict, cfg: EvalConfig, seed: int, progress: bool = True,
+def failure_rates(plant: Setup, banks: dict, cfg: EvalConfig, seed: int, progress: bool = True,
                   keep: dict | None = None, listed: int = 20) -> dict:
     """Table V: ``{class: {method: {rate, ci, n, per_relay, kinds, backstop_trips, listed}}}`` on
     identical episodes; ``listed``: the first ``listed`` failed episodes (``episode_row``, with the
@@ -358,13 +358,13 @@ def failure_rates(plant: Plant, banks: dict, cfg: EvalConfig, seed: int, progres
     return out
 
 
-def level_floor(plant: Plant, kept: dict, over: float, peak_pu: np.ndarray) -> dict:
+def level_floor(plant: Setup, kept: dict, over: float, peak_pu: np.ndarray) -> dict:
     """The faults no overcurrent element sees by its current's level once it rides through a load
     ``over`` (0.15: +15%, the robustness sweep's top) above the training's peak. For the classes with a
     relay due to trip (local fault, backup), from the episodes ``failure_rates`` kept: the share whose
     steady fault current at that relay (``who``; every breaker closed) is below ``1 + over`` times its
     normal-operation peak ``peak_pu`` ((R,), pu of the relay's nominal current;
-    ``trainer.graded.normal_peak_pu``). A floor under any such relay's failure rate, not a result."""
+    ``trainer.teacher.normal_peak_pu``). A floor under any such relay's failure rate, not a result."""
     names = plant.section.names
     out: dict = {"over_pct": round(100 * over, 6)}
     for cname in ("local_fault", "backup"):
@@ -380,7 +380,7 @@ def level_floor(plant: Plant, kept: dict, over: float, peak_pu: np.ndarray) -> d
     return out
 
 
-def response_times(plant: Plant, kept: dict, methods: list[str]) -> tuple[dict, dict]:
+def response_times(plant: Setup, kept: dict, methods: list[str]) -> tuple[dict, dict]:
     """Inception -> trip command and -> breaker open (ms), by role, from the local-fault (primary)
     and backup-class episodes, overall and ``per_relay`` (the relay due to trip: the zone's owner,
     or the backup). Returns (statistics, the trip-time samples for histograms)."""
@@ -412,7 +412,7 @@ def _stats(x: np.ndarray) -> dict:
             "max": round(float(x.max()), 3), "n": int(x.size)}
 
 
-def robustness(plant: Plant, banks: dict, cfg: EvalConfig, seed: int, relay: str = "R5",
+def robustness(plant: Setup, banks: dict, cfg: EvalConfig, seed: int, relay: str = "R5",
                progress: bool = True) -> dict:
     """Failure rate of ``relay``'s scenarios (local fault, remote fault, no fault in equal parts) as
     the load grows past the training range: peak load (trend only at the top, widened by x%) and
@@ -439,7 +439,7 @@ def robustness(plant: Plant, banks: dict, cfg: EvalConfig, seed: int, relay: str
     return out
 
 
-def security(plant: Plant, banks: dict, cfg: EvalConfig, seed: int, hours: float,
+def security(plant: Setup, banks: dict, cfg: EvalConfig, seed: int, hours: float,
              progress: bool = True) -> dict:
     """False trips per hour of normal operation: ``hours`` of simulated time split over parallel
     segments, load drifting (a bounded random walk of the trend and the local multipliers, re-drawn

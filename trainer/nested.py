@@ -5,8 +5,8 @@ stage, the relays being trained explore epsilon-greedily and learn; relays train
 act greedily with their learned policies and, with ``freeze_trained = false`` (the algorithm box),
 keep learning too, while ``freeze_trained = true`` (the prose, our default) freezes them; relays not
 yet trained take the null action 0 (countdown of an idle counter: they never trip). With
-``untrained = "graded"`` (beyond the paper) they act by the hand-written graded policy instead
-(trainer/graded.py), so a learner meets upstream relays that clear faults: the dead line after an
+``untrained = "teacher"`` (beyond the paper) they act by the hand-written teacher instead
+(trainer/teacher.py), so a learner meets upstream relays that clear faults: the dead line after an
 upstream breaker opens, which idle upstream relays never show.
 
 Relays of earlier stages that keep learning explore at ``eps_end``; the stage's learners follow the
@@ -15,7 +15,7 @@ exploration schedule.
 Model selection (beyond the paper, ``candidates`` / ``select_every``): a stage trains ``candidates``
 independent learners, stacked into one network per relay (trainer/dqn.py) over one simulation of
 ``candidates`` x ``parallel_envs`` episodes, each candidate on its own block of episodes (the relays of
-earlier stages, the stand-ins and the teacher's labels computed once over all blocks); every
+earlier stages, the teacher for the untrained ones and its labels computed once over all blocks); every
 ``select_every`` episodes (and at the end) the learners act greedily on ``select_episodes`` fixed
 validation episodes of the stage's mix (every candidate alone on the same episodes and noise), and
 the network with the lowest failure rate of those episodes (any relay failing; the later network on a
@@ -31,8 +31,8 @@ n-step returns, trainer/buffers.py). A learner's episode ends at its trip (termi
 episode horizon (truncation, bootstrapped); with ``tail_cycles`` (beyond the paper) it is truncated
 earlier, ``tail_cycles`` after the episode's last event (``FeederSim.learning_window``), where the rest
 of the episode is stationary (the learning curves then sum the rewards of that window).
-With ``[dqn] expert_weight > 0`` (beyond the paper) every transition a learner stores is labelled with
-the graded policy's action in its observation, in every episode (DAgger-style: the expert labels the
+With ``[dqn] teacher_weight > 0`` (beyond the paper) every transition a learner stores is labelled with
+the teacher's action in its observation, in every episode (DAgger-style: the teacher labels the
 states the learner itself visits), and DQN's large-margin loss pulls the greedy policy toward it.
 A learner listed in ``phase_rotation`` (beyond the paper; three-phase relays only, ``check_plant``) trains
 on phase-rotated copies of its sampled transitions too (symmetry augmentation, trainer/dqn.py).
@@ -51,7 +51,7 @@ import dataclasses
 import enum
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
@@ -62,18 +62,18 @@ from emulator.plant.scenarios import EvalClass, Scenarios
 from trainer.buffers import NStepAccumulator
 from trainer.dqn import DQNAgent, DQNConfig
 from trainer.failures import classify, episode_failed
-from trainer.graded import Arm, graded_policies, graded_settings, pickup_mults
 from trainer.networks import ObsNormalizer
 from trainer.observation import phase_rotations
-from trainer.plant import Plant, build_plant, without_supervision
+from trainer.setup import Setup, build_setup, without_rules
 from trainer.sim import FeederSim
+from trainer.teacher import Arm, pickup_mults, teacher_policies, teacher_settings
 
 
 class Untrained(enum.Enum):
     """How the relays of later stages act while a stage trains."""
 
     NULL = "null"        # the paper: the null action 0, never a trip
-    GRADED = "graded"    # the hand-written graded policy (trainer/graded.py)
+    TEACHER = "teacher"  # the hand-written teacher (trainer/teacher.py)
 
 
 @dataclass(frozen=True)
@@ -117,24 +117,8 @@ class NestedConfig:
     # augmentation by cyclic phase rotations, three-phase relays only (trainer/dqn.py,
     # trainer.observation.phase_rotations)
     phase_rotation: tuple[str, ...] = ()
-    # the relays not trained yet (beyond the paper: "graded"; the paper: "null", see Untrained)
+    # the relays not trained yet (beyond the paper: "teacher"; the paper: "null", see Untrained)
     untrained: Untrained = Untrained.NULL
-    # the graded policy's pickup (beyond the paper; None: its reset rule's default, trainer.graded.DEFAULTS;
-    # 0: no pickup), in times the largest normal-operation phase current the relay sees
-    guide_pickup_mult: float | None = None
-    # ... per relay ({relay: multiplier}, over guide_pickup_mult; empty: none)
-    guide_pickup_mult_relay: dict = field(default_factory=dict)
-    # ... per relay for its own learner's labels and demonstrations only ({relay: multiplier}, over
-    # guide_pickup_mult_relay; empty: none): as the stand-in of the relay, untrained, beside the
-    # learners of earlier stages (untrained = "graded") it keeps the pickup above (docs section 9)
-    label_pickup_mult_relay: dict = field(default_factory=dict)
-    # more of the graded policy's settings (beyond the paper; None: the rule's default): the decline's
-    # fraction ``rel``, the voltage hold ``v_hold_pu`` (0: off), the arming rule ``arm`` (trainer.graded.Arm)
-    # and the pickup's drop-out ratio ``dropout`` (1: resets at the pickup)
-    guide_rel: float | None = None
-    guide_v_hold_pu: float | None = None
-    guide_arm: str | None = None
-    guide_dropout: float | None = None
 
     @classmethod
     def from_dict(cls, d: dict) -> NestedConfig:
@@ -158,25 +142,6 @@ class NestedConfig:
                      "select_episodes"):
             if getattr(cfg, name) < 1:
                 raise ValueError(f"nested.{name} must be >= 1, got {getattr(cfg, name)}")
-        p = cfg.guide_pickup_mult
-        if p is not None and (isinstance(p, bool) or not isinstance(p, (int, float)) or not 0 <= p < float("inf")):
-            raise ValueError(f"nested.guide_pickup_mult must be a number >= 0 (0: no pickup), got {p!r}")
-        for key in ("guide_pickup_mult_relay", "label_pickup_mult_relay"):
-            per = getattr(cfg, key)
-            if not isinstance(per, dict) or not all(
-                    isinstance(r, str) and not isinstance(m, bool) and isinstance(m, (int, float))
-                    and 0 <= m < float("inf") for r, m in per.items()):
-                raise ValueError(f"nested.{key} must be a table of relay names to numbers >= 0 "
-                                 f"(0: no pickup), got {per!r}")
-        if cfg.guide_rel is not None and not 0 < cfg.guide_rel <= 1:
-            raise ValueError(f"nested.guide_rel must be in (0, 1], got {cfg.guide_rel!r}")
-        if cfg.guide_v_hold_pu is not None and not 0 <= cfg.guide_v_hold_pu < float("inf"):
-            raise ValueError(f"nested.guide_v_hold_pu must be >= 0 (0: off), got {cfg.guide_v_hold_pu!r}")
-        if cfg.guide_dropout is not None and not 0 < cfg.guide_dropout <= 1:
-            raise ValueError(f"nested.guide_dropout must be in (0, 1], got {cfg.guide_dropout!r}")
-        if cfg.guide_arm is not None and cfg.guide_arm not in {a.value for a in Arm}:
-            raise ValueError(f"nested.guide_arm must be one of {', '.join(a.value for a in Arm)}, "
-                             f"got {cfg.guide_arm!r}")
         if not cfg.tail_cycles >= 0:
             raise ValueError(f"nested.tail_cycles must be >= 0, got {cfg.tail_cycles}")
         if cfg.select_every < 0:
@@ -202,15 +167,6 @@ class NestedConfig:
             raise ValueError("nested.mix_local + mix_remote + mix_none must be > 0 (the episodes every relay "
                              "has; a leaf has no backup or outer ones)")
         return cfg
-
-    def guide_settings(self, labels: bool = True) -> dict:
-        """The graded policy's settings the config chooses (for ``trainer.graded.graded_policies``;
-        None: the rule's default): as the teacher of each relay's own learner (``labels``: its labels
-        and demonstrations), else as the stand-in of a relay not trained yet."""
-        per = {**self.guide_pickup_mult_relay, **(self.label_pickup_mult_relay if labels else {})}
-        return {"pickup_mult": self.guide_pickup_mult, "pickup_mult_relay": per,
-                "rel": self.guide_rel,
-                "v_hold_pu": self.guide_v_hold_pu, "arm": self.guide_arm, "dropout": self.guide_dropout}
 
 
 @dataclass
@@ -245,7 +201,7 @@ class NestedResult:
         return dataclasses.replace(self, agents={r: a.without_replay() for r, a in self.agents.items()})
 
 
-def through_fault_peak_pu(plant: Plant, rng: np.random.Generator, episodes: int, relay_index: int) -> float:
+def through_fault_peak_pu(plant: Setup, rng: np.random.Generator, episodes: int, relay_index: int) -> float:
     """The largest phase current (pu) relay ``relay_index`` measures in null-action episodes of
     ``episodes`` local faults in each of its downstream relays' zones (children, grandchildren, ...;
     the evaluation's fault distribution): the through-fault current it must see fall when the
@@ -264,7 +220,7 @@ def through_fault_peak_pu(plant: Plant, rng: np.random.Generator, episodes: int,
     return peak
 
 
-def fit_normalizer(plant: Plant, rng: np.random.Generator, episodes: int, relay_index: int) -> ObsNormalizer:
+def fit_normalizer(plant: Setup, rng: np.random.Generator, episodes: int, relay_index: int) -> ObsNormalizer:
     """Normalization of one relay's observation from null-action episodes of the training mix: the
     mean and spread of normal operation (samples before any fault), the magnitudes' spread floored
     at ``norm_std_floor_i_pu`` (currents; with ``through_fault_clip_frac`` raised to keep the relay's
@@ -284,7 +240,7 @@ def fit_normalizer(plant: Plant, rng: np.random.Generator, episodes: int, relay_
                                     agent.std_floors(through), agent.obs_clip, agent.input_levels)
 
 
-def training_scenarios(plant: Plant, rng: np.random.Generator, n: int, learners: list[str],
+def training_scenarios(plant: Setup, rng: np.random.Generator, n: int, learners: list[str],
                        cfg: NestedConfig):
     """``n`` training episodes focused on the stage's learners (a learner per episode, uniformly):
     the configured mix of its local, backup-zone, remote, no-fault and outer scenarios. In backup-zone
@@ -328,24 +284,24 @@ def training_scenarios(plant: Plant, rng: np.random.Generator, n: int, learners:
     return Scenarios.concat(parts).subset(rng.permutation(n))
 
 
-def stages_for(plant: Plant, together: bool) -> list[list[str]]:
+def stages_for(plant: Setup, together: bool) -> list[list[str]]:
     return [list(g) for g in plant.section.groups] if together else [[r] for r in plant.section.order]
 
 
-def validation_scenarios(plant: Plant, rng: np.random.Generator, stage: list[str], cfg: NestedConfig) -> Scenarios:
+def validation_scenarios(plant: Setup, rng: np.random.Generator, stage: list[str], cfg: NestedConfig) -> Scenarios:
     """A stage's ``select_episodes`` validation episodes, drawn from the stage's training mix."""
     return training_scenarios(plant, rng, cfg.select_episodes, stage, cfg)
 
 
-def validation_failure(plant: Plant, agents: dict[str, DQNAgent], scen: Scenarios,
-                       rng: np.random.Generator, stand_ins: dict[int, Callable] | None = None) -> float:
+def validation_failure(plant: Setup, agents: dict[str, DQNAgent], scen: Scenarios,
+                       rng: np.random.Generator, untrained: dict[int, Callable] | None = None) -> float:
     """Fraction of the validation episodes ``scen`` that fail (any relay failing, as the evaluation
-    counts them), every trained relay acting greedily, untrained ones by ``stand_ins`` (relay index:
-    policy) or else the null action, over the training episode length.
+    counts them), every trained relay acting greedily, untrained ones by ``untrained`` (relay index:
+    policy; the teacher) or else the null action, over the training episode length.
 
     Every relay counts, not only the stage's learners: a learner too slow for a fault in its own zone
-    is not blamed by the failure rules when an upstream stand-in backs it up before the primary
-    deadline (the stand-in's FP_EARLY_BACKUP). Counting learners only, a learner that never trips
+    is not blamed by the failure rules when an upstream teacher backs it up before the primary
+    deadline (the teacher's FP_EARLY_BACKUP). Counting learners only, a learner that never trips
     validated at 0 there and was kept."""
     names = plant.section.names
     sim = FeederSim(plant, plant.episode_steps, rng)
@@ -355,35 +311,37 @@ def validation_failure(plant: Plant, agents: dict[str, DQNAgent], scen: Scenario
         actions = np.zeros((len(scen), len(names)), dtype=np.int64)
         for r in acting:
             actions[:, r] = agents[names[r]].greedy(obs[:, r])
-        for r, policy in (stand_ins or {}).items():
+        for r, policy in (untrained or {}).items():
             actions[:, r] = policy(obs[:, r])
         obs = sim.step(actions).obs
     return float(episode_failed(classify(sim.record())).mean())
 
 
-def check_plant(plant: Plant, cfg: NestedConfig) -> None:
+def check_plant(plant: Setup, cfg: NestedConfig) -> None:
     """The config's relay names and teacher settings against ``plant`` (a ValueError naming the key)."""
     names = plant.section.names
-    for key in ("phase_rotation", "guide_pickup_mult_relay", "label_pickup_mult_relay"):
-        unknown = sorted(set(getattr(cfg, key)) - set(names))
+    for key, values in (("nested.phase_rotation", cfg.phase_rotation),
+                        ("teacher.pickup_mult_relay", plant.teacher.pickup_mult_relay),
+                        ("teacher.learner_pickup_mult_relay", plant.teacher.learner_pickup_mult_relay)):
+        unknown = sorted(set(values) - set(names))
         if unknown:
-            raise ValueError(f"nested.{key}: unknown relay {unknown[0]!r} (the section's: {', '.join(names)})")
+            raise ValueError(f"{key}: unknown relay {unknown[0]!r} (the section's: {', '.join(names)})")
     single = [r for r in cfg.phase_rotation if len(plant.section.relays[r].phases) < 3]
     if single:
         raise ValueError(f"nested.phase_rotation: relay {single[0]!r} is not three-phase (its phases cannot rotate)")
-    for labels in (True, False):
-        _, s = graded_settings(plant, **cfg.guide_settings(labels))
+    for learner in (True, False):
+        _, s = teacher_settings(plant, **plant.teacher.settings(learner))
         if s["arm"] in (Arm.LEVEL, Arm.LEVEL_UPSTREAM) and not all(pickup_mults(s, names)):
-            raise ValueError(f'nested.guide_arm = "{s["arm"].value}" needs a pickup at every relay '
-                             "(guide_pickup_mult, guide_pickup_mult_relay and label_pickup_mult_relay > 0)")
+            raise ValueError(f'teacher.arm = "{s["arm"].value}" needs a pickup at every relay '
+                             "(pickup_mult, pickup_mult_relay and learner_pickup_mult_relay > 0)")
 
 
-def train_nested(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, seed: int,
+def train_nested(plant: Setup, dqn: DQNConfig, cfg: NestedConfig, seed: int,
                  progress: bool = True, only: list[str] | None = None) -> NestedResult:
     """Run the nested schedule; ``only`` restricts it to the stages holding these relays (a leaf
     relay can be trained alone: its stage does not depend on the others)."""
     check_plant(plant, cfg)
-    plant = without_supervision(plant)   # the learners train without the relay rules (docs section 4a)
+    plant = without_rules(plant)   # the learners train without the relay rules (docs section 4a)
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
@@ -394,13 +352,13 @@ def train_nested(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, seed: int,
     curves: dict[str, RelayCurve] = {}
     validation: dict[str, float] = {}
     history: dict[str, list] = {}
-    # the graded policy (its reset rule by the tick), where demonstrations, labels or stand-ins need it
-    needed = dqn.expert_weight > 0 or cfg.untrained is Untrained.GRADED
-    guides = graded_policies(plant, **cfg.guide_settings()) if needed else {}
-    stand_ins = {}   # the graded policy as the stand-in of a relay not trained yet
-    if cfg.untrained is Untrained.GRADED:
-        stand_ins = (graded_policies(plant, **cfg.guide_settings(labels=False)) if cfg.label_pickup_mult_relay
-                     else guides)
+    # the teacher (its reset rule by the tick), where the learners' labels or the relays not trained yet need it
+    needed = dqn.teacher_weight > 0 or cfg.untrained is Untrained.TEACHER
+    teachers = teacher_policies(plant, **plant.teacher.settings()) if needed else {}
+    for_untrained = {}   # the teacher acting for a relay not trained yet
+    if cfg.untrained is Untrained.TEACHER:
+        for_untrained = (teacher_policies(plant, **plant.teacher.settings(learner=False))
+                         if plant.teacher.learner_pickup_mult_relay else teachers)
 
     for stage in stages:
         val_scen, val_seed = None, 0
@@ -408,7 +366,7 @@ def train_nested(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, seed: int,
             val_scen = validation_scenarios(plant, rng, stage, cfg)
             val_seed = int(rng.integers(2**31))
         trained, stage_curves, score, checks = _train_stage(plant, dqn, cfg, rng, stage, agents, val_scen, val_seed,
-                                                            progress, "+".join(stage), guides, stand_ins)
+                                                            progress, "+".join(stage), teachers, for_untrained)
         agents.update(trained)
         curves.update(stage_curves)
         for r in stage:
@@ -422,14 +380,14 @@ def blocks(x: np.ndarray, n: int) -> np.ndarray:
     return x.reshape(n, -1, *x.shape[1:])
 
 
-def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random.Generator, stage: list[str],
+def _train_stage(plant: Setup, dqn: DQNConfig, cfg: NestedConfig, rng: np.random.Generator, stage: list[str],
                  trained: dict[str, DQNAgent], val_scen: Scenarios | None, val_seed: int, progress: bool,
-                 label: str, guides: dict[str, Callable],
-                 stand_in_guides: dict[str, Callable]) -> tuple[dict, dict, float, list]:
+                 label: str, teachers: dict[str, Callable],
+                 for_untrained: dict[str, Callable]) -> tuple[dict, dict, float, list]:
     """Train the ``candidates`` candidates of a stage's learners together, with the relays of earlier
-    stages in ``trained`` (``guides``: the graded policy per relay as its learner's teacher, for guided
-    episodes and expert labels; ``stand_in_guides``: as the stand-in of a relay not trained yet, empty
-    for untrained = "null"). Candidate c's episodes are rows ``c * b .. (c + 1) * b - 1`` of every batch
+    stages in ``trained`` (``teachers``: the teacher per relay, labelling its learner's transitions;
+    ``for_untrained``: the teacher acting for a relay not trained yet, empty for untrained = "null").
+    Candidate c's episodes are rows ``c * b .. (c + 1) * b - 1`` of every batch
     of ``b`` episodes per candidate. With ``select_every``, the learners' networks are validated every
     ``select_every`` episodes (and at the end) and the best snapshot of each candidate is kept; with
     ``select_patience`` the stage ends early (module docstring). Returns (the best candidate's learner
@@ -457,21 +415,21 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
     best_snap: list[dict | None] = [None] * C
     checks: list[tuple[int, int, float]] = []
     stage_best, stage_best_ep = np.inf, 0   # the best score over the candidates and where it was first reached
-    labels = dqn.expert_weight > 0   # the learners' transitions carry the graded policy's action
-    stand_ins = {i: stand_in_guides[n] for i, n in enumerate(names) if n not in agents and n in stand_in_guides}
+    labels = dqn.teacher_weight > 0   # the learners' transitions carry the teacher's action
+    untrained = {i: for_untrained[n] for i, n in enumerate(names) if n not in agents and n in for_untrained}
 
     def store(r: int, parts: list[tuple]) -> None:
         """Candidate c's transitions ``parts[c]`` into its buffer, the teacher labelling all at once."""
         agent = agents[names[r]]
-        experts = [-1] * len(parts)
+        teacher_actions = [-1] * len(parts)
         if labels and r in learners and any(parts):
             full = [t for t in parts if t]
-            lab = guides[names[r]](np.concatenate([t[0] for t in full]))
+            lab = teachers[names[r]](np.concatenate([t[0] for t in full]))
             cuts = np.cumsum([len(t[0]) if t else 0 for t in parts])[:-1]
-            experts = np.split(lab, cuts)
-        for c, (t, e) in enumerate(zip(parts, experts, strict=True)):
+            teacher_actions = np.split(lab, cuts)
+        for c, (t, e) in enumerate(zip(parts, teacher_actions, strict=True)):
             if t:
-                agent.observe(*t, expert=e, candidate=c)
+                agent.observe(*t, teacher_action=e, candidate=c)
 
     def validate() -> None:
         nonlocal stage_best, stage_best_ep
@@ -480,7 +438,7 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
         # each candidate alone on the same episodes and noise (the candidates compete on equal terms)
         scores = np.array([validation_failure(plant, {**agents, **{names[r]: agents[names[r]].candidate(c)
                                                                    for r in learners}},
-                                              val_scen, np.random.default_rng(val_seed), stand_ins)
+                                              val_scen, np.random.default_rng(val_seed), untrained)
                            for c in range(C)])
         for c, score in enumerate(scores):
             checks.append((c, done_eps, float(score)))
@@ -517,7 +475,7 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
             for r in updating:
                 agent = agents[names[r]]
                 actions[:, r] = agent.act(blocks(obs[:, r], agent.n_cand), eps[r], rng).reshape(-1)
-            for r, policy in stand_ins.items():
+            for r, policy in untrained.items():
                 actions[:, r] = policy(obs[:, r])
             res = sim.step(actions)
             done = res.done
@@ -568,12 +526,12 @@ def _train_stage(plant: Plant, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
 
 
 def train_seed(config, seed: int) -> NestedResult:
-    """The nested training of ``config`` (a validated configuration: ``build_plant``'s and its [dqn] and
+    """The nested training of ``config`` (a validated configuration: ``build_setup``'s and its [dqn] and
     [nested] tables) at ``seed``, built from the config alone, its products on one thread, without
     progress bars; the result without its replay buffers. One task of ``train_seeds``."""
     torch.set_num_threads(1)
     with one_blas_thread():
-        plant = build_plant(config)
+        plant = build_setup(config)
         result = train_nested(plant, DQNConfig.from_mapping(config.section("dqn")),
                               NestedConfig.from_dict(config.section("nested")), seed, progress=False)
     return result.without_replay()

@@ -24,7 +24,7 @@ def i_max_pu(mag_pu) -> np.ndarray:
 
 def voltage_released(v_pu, v_old_pu, v_hold_pu, v_rise_pu) -> np.ndarray:
     """(B,) bool: where a fall of the current may be a clearing by the voltage (section 4a's voltage
-    hold, the graded teacher's ``v_hold_pu``): the hold off (``v_hold_pu`` 0), the lowest present phase
+    hold, the teacher's ``v_hold_pu``): the hold off (``v_hold_pu`` 0), the lowest present phase
     voltage of ``v_pu`` (B, 3) at or above ``v_hold_pu`` (absent phases are 0 and left out; none
     present: released), or a phase voltage risen from ``v_old_pu`` (B, 3) by more than ``v_rise_pu``.
     Computed in the inputs' dtype (the interlock's float32)."""

@@ -18,6 +18,7 @@ docs/relay_agent.md section 7; the episode record feeds the failure classifier
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -29,9 +30,11 @@ from trainer.counter import CounterMachine
 from trainer.failures import EpisodeRecord
 from trainer.frontend import FrontEnd
 from trainer.observation import History, build_observation
-from trainer.plant import Plant
 from trainer.relay_rules import ResetInterlock, StepBackstop, decline_reset, monotone_countdown, supervise
 from trainer.rewards import reward
+
+if TYPE_CHECKING:   # the set-up is passed in (an annotation only): trainer.setup runs this simulator
+    from trainer.setup import Setup
 
 
 @dataclass
@@ -46,7 +49,7 @@ class StepResult:
 class FeederSim:
     """B episodes of the relay section in lockstep. ``reset(scen)`` then ``step(...)`` ``n_steps`` times."""
 
-    def __init__(self, plant: Plant, n_steps: int, rng: np.random.Generator):
+    def __init__(self, plant: Setup, n_steps: int, rng: np.random.Generator):
         self.plant = plant
         self.n_steps = int(n_steps)
         self.rng = rng

@@ -1,7 +1,7 @@
 """`nestrelay diagnose --policies runs/x --relay R2 --class backup`: learners against their teacher.
 
 Runs ``--episodes`` episodes of one relay's cases (``--class``) with the learned policies and with
-their graded teacher (trainer/graded.py, the config's ``[nested] guide_*`` settings) and prints the
+their teacher (trainer/teacher.py, the config's ``[teacher]`` settings) and prints the
 failures of each and the episodes only the learners fail. With ``--trace E --watch R3`` it prints
 episode E of the same draw sample by sample instead (trainer/diagnose.py). ``--table`` (without
 ``--relay``) prints Table V of the learned policies and their int8 firmware alone, on the evaluation's
@@ -56,16 +56,15 @@ def run(args):
     import torch
 
     from nestrelay.pipeline import (
-        build_plant_or_fail,
+        build_setup_or_fail,
         eval_config,
         load_policies,
-        nested_config,
         policies_folder,
         write_json,
     )
     from trainer import diagnose
     from trainer.evaluate import CLASSES, CallableBank, RLBank, table_draw
-    from trainer.graded import graded_policies
+    from trainer.teacher import teacher_policies
 
     torch.set_num_threads(1)
     config = load_config(args.config, args.seed)
@@ -76,13 +75,13 @@ def run(args):
         raise UserError(f"--from {args.lo} --to {args.hi}: need 0 <= from < to")
     if args.table == (args.relay is not None):
         raise UserError("give --relay (the learners against their teacher) or --table (Table V), not both")
-    plant = build_plant_or_fail(config)
+    plant = build_setup_or_fail(config)
     seed = 100 + int(config.data["nested"]["seed"])
     learned = RLBank(plant, {r: (net, norm) for r, (net, norm, _) in load_policies(policies, plant).items()})
     if args.table and args.trace is None:
         return _table(args, config, plant, learned, policies, seed)
     ecfg = eval_config(config)
-    teachers = graded_policies(plant, **nested_config(config, plant).guide_settings())
+    teachers = teacher_policies(plant, **plant.teacher.settings())
     try:
         if args.table:
             if args.watch is None:

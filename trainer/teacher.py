@@ -1,6 +1,7 @@
-"""A hand-written graded counter policy in the RL relay's own observation and action space.
+"""The teacher: a hand-written graded counter policy in the RL relay's own observation and action space.
 
-Not a method of the comparison: a yardstick for what the observation (docs/relay_agent.md section 3)
+It labels the learners' transitions and acts for the relays not trained yet (trainer/nested.py). Not
+a method of the comparison: a yardstick for what the observation (docs/relay_agent.md section 3)
 and the 11-action counter (section 4) allow, written as a protection engineer would grade
 definite-time relays, with the counter as the timer:
 
@@ -26,41 +27,43 @@ definite-time relays, with the counter as the timer:
     With ``v_hold_pu`` (0: off, the default) the decline counts only where the relay's voltage is
     not held down: a falling current under a depressed, flat voltage is the DFT's swing on the fault's
     decaying DC offset (up to ~15% in three samples), not a clearing, which recovers the voltage.
-    The ``[nested] guide_*`` keys choose these settings for training (docs/experiments.md has what
+    The ``[teacher]`` keys choose these settings for training (docs/experiments.md has what
     each measured).
 
 ``delta`` per relay is ``delta_mult`` times the 99.9th percentile of the per-sample change of the
-current magnitudes in normal operation (noise and ADC quantization).
+current magnitudes in normal operation (noise and ADC quantization; ``Calibration.i_step_pu``).
 
 With ``pickup_mult`` (the DECLINE rule's default 1.5; 0: off, the FLAT rule's default) the relay
 has a pickup, as an overcurrent element does: ``pickup_mult`` times the largest phase current seen
-in normal operation (``normal_peak_pu``). It arms only above the pickup and resets (drops out) when
-the current is at or below ``dropout`` times it (the drop-out ratio; 1, the default: at the pickup;
-an overcurrent element's 0.95 keeps a fault whose current hovers at the pickup from chattering).
+in normal operation (``Calibration.i_peak_pu``, trainer/setup.py). It arms only above the pickup
+and resets (drops out) when the current is at or below ``dropout`` times it (the drop-out ratio; 1,
+the default: at the pickup; an overcurrent element's 0.95 keeps a fault whose current hovers at the
+pickup from chattering).
 ``pickup_mult_relay`` ({relay: multiplier}, default none) sets it per relay over ``pickup_mult``: an
 upstream relay's pickup can sit closer to its load than a leaf's, whose robustness to load growth the
 evaluation sweeps.
 A policy that learns from this one then never needs to tell a noise-level rise from a fault's
 start, a distinction finer than its int8 input grid (docs/relay_agent.md section 3a), and a counter
 armed in normal operation is reset instead of running out. Run it through the evaluation classes
-with ``python -m trainer.graded --config configs/product.toml --episodes 300``; the rule follows the
+with ``nestrelay teacher --config configs/product.toml --episodes 300``; the rule follows the
 config's tick unless ``--reset`` names one.
 """
 
 from __future__ import annotations
 
-import argparse
 import enum
-import json
+import math
 from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from emulator.plant.scenarios import EvalClass
 from trainer.frontend import N_CHANNELS
-from trainer.plant import Plant
 from trainer.relay_rules import voltage_released
-from trainer.sim import FeederSim
+
+if TYPE_CHECKING:   # the set-up is only passed through (an annotation): no import circle with it
+    from trainer.setup import Setup
 
 
 class ResetRule(enum.Enum):
@@ -85,43 +88,85 @@ DEFAULTS = {
 }
 
 
+@dataclass(frozen=True)
+class TeacherConfig:
+    """The config's ``[teacher]``: per reset rule (``flat``, ``decline``) the counter value by the
+    relay's height in the tree (leaves first) and the arming rise in multiples of the normal-operation
+    change per sample; and the settings the trainer's teacher uses (over the rule's ``DEFAULTS``, see
+    ``teacher_settings``): the pickup ``pickup_mult`` (x the normal-operation peak; 0: none), per relay
+    ``pickup_mult_relay``, and ``learner_pickup_mult_relay`` per relay where the teacher labels that
+    relay's own learner (not where it acts for the relay not trained yet), the decline's ``rel``, the
+    voltage hold ``v_hold_pu`` (0: off), the arming rule ``arm`` and the drop-out ratio ``dropout``."""
+
+    flat_counters: tuple[int, ...] = (1, 5, 9, 9)
+    flat_delta_mult: float = 5.0
+    decline_counters: tuple[int, ...] = (1, 5, 7, 9)
+    decline_delta_mult: float = 3.0
+    pickup_mult: float = 1.5
+    pickup_mult_relay: dict = field(default_factory=dict)
+    learner_pickup_mult_relay: dict = field(default_factory=dict)
+    rel: float = 0.9
+    v_hold_pu: float = 0.0
+    arm: str = "step"
+    dropout: float = 1.0
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TeacherConfig:
+        known = {f for f in cls.__dataclass_fields__}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"teacher: unknown key {unknown[0]!r}")
+        d = dict(d)
+        for key in ("flat_counters", "decline_counters"):
+            if key in d:
+                d[key] = tuple(d[key])
+        cfg = cls(**d)
+        for rule in ("flat", "decline"):
+            counters, mult = getattr(cfg, f"{rule}_counters"), getattr(cfg, f"{rule}_delta_mult")
+            if not counters or not all(isinstance(c, int) and c >= 1 for c in counters):
+                raise ValueError(f"teacher: {rule}_counters must be a non-empty list of counter values >= 1, "
+                                 f"got {list(counters)}")
+            if not (math.isfinite(mult) and mult >= 0):
+                raise ValueError(f"teacher: {rule}_delta_mult must be a finite number >= 0, got {mult}")
+        p = cfg.pickup_mult
+        if isinstance(p, bool) or not isinstance(p, int | float) or not 0 <= p < float("inf"):
+            raise ValueError(f"teacher: pickup_mult must be a number >= 0 (0: no pickup), got {p!r}")
+        for key in ("pickup_mult_relay", "learner_pickup_mult_relay"):
+            per = getattr(cfg, key)
+            if not isinstance(per, dict) or not all(
+                    isinstance(r, str) and not isinstance(m, bool) and isinstance(m, int | float)
+                    and 0 <= m < float("inf") for r, m in per.items()):
+                raise ValueError(f"teacher: {key} must be a table of relay names to numbers >= 0 "
+                                 f"(0: no pickup), got {per!r}")
+        if not 0 < cfg.rel <= 1:
+            raise ValueError(f"teacher: rel must be in (0, 1], got {cfg.rel!r}")
+        if not 0 <= cfg.v_hold_pu < float("inf"):
+            raise ValueError(f"teacher: v_hold_pu must be >= 0 (0: off), got {cfg.v_hold_pu!r}")
+        if not 0 < cfg.dropout <= 1:
+            raise ValueError(f"teacher: dropout must be in (0, 1], got {cfg.dropout!r}")
+        if cfg.arm not in {a.value for a in Arm}:
+            raise ValueError(f"teacher: arm must be one of {', '.join(a.value for a in Arm)}, got {cfg.arm!r}")
+        return cfg
+
+    def for_rule(self, rule: str) -> dict:
+        """``{"counters", "delta_mult"}`` of the reset rule named ``rule``."""
+        return {"counters": getattr(self, f"{rule}_counters"), "delta_mult": getattr(self, f"{rule}_delta_mult")}
+
+    def settings(self, learner: bool = True) -> dict:
+        """The settings this config chooses (for ``teacher_policies``): as the teacher of each relay's
+        own learner (``learner``: its labels, with ``learner_pickup_mult_relay``), else acting for a
+        relay not trained yet."""
+        per = {**self.pickup_mult_relay, **(self.learner_pickup_mult_relay if learner else {})}
+        return {"pickup_mult": self.pickup_mult, "pickup_mult_relay": per, "rel": self.rel,
+                "v_hold_pu": self.v_hold_pu, "arm": self.arm, "dropout": self.dropout}
+
+
 def rule_for_tick(tick: int) -> ResetRule:
     """The reset rule a counter unit of ``tick`` samples allows: FLAT at 1, DECLINE above."""
     return ResetRule.FLAT if tick == 1 else ResetRule.DECLINE
 
 
-def normal_currents_pu(plant: Plant, episodes: int | None = None) -> np.ndarray:
-    """(T, B, R, 3) phase current magnitudes (pu) of the no-fault episodes of ``plant.normal`` (its
-    episode count unless ``episodes`` is given)."""
-    run = plant.normal
-    rng = np.random.default_rng(run.seed)
-    sim = FeederSim(plant, run.samples, rng)
-    sim.reset(plant.sampler.sample(rng, run.episodes if episodes is None else episodes, cls=EvalClass.NO_FAULT))
-    mags = []
-    for _ in range(run.samples):
-        sim.step()
-        mags.append(sim.mag[:, :, :3].copy())             # (B, R, 3)
-    return np.stack(mags)
-
-
-def noise_delta_pu(currents: np.ndarray, mult: float) -> np.ndarray:
-    """(R,) ``mult`` times the 99.9th percentile of |i(n) - i(n-1)| (pu) over ``normal_currents_pu``."""
-    d = np.abs(np.diff(currents, axis=0))                 # (T - 1, B, R, 3)
-    out = np.empty(currents.shape[2])
-    for r in range(len(out)):
-        v = d[:, :, r][d[:, :, r] > 0]                    # absent phases are exactly 0
-        out[r] = np.percentile(v, 99.9) if len(v) else 0.0
-    return mult * out
-
-
-def normal_peak_pu(currents: np.ndarray, skip: int) -> np.ndarray:
-    """(R,) the largest phase current magnitude (pu) of each relay over ``normal_currents_pu`` (the
-    no-fault episodes span the scenario's load range), past the first ``skip`` samples (the DFT's
-    first cycle)."""
-    return currents[skip:].max(axis=(0, 1, 3))
-
-
-def graded_policy(height: int, delta_pu: float, counters: tuple[int, ...], rule: ResetRule, *,
+def teacher_policy(height: int, delta_pu: float, counters: tuple[int, ...], rule: ResetRule, *,
                   stop_samples: int = 2, rel: float = 0.9, history: int = 4,
                   counter_max: int = 9, pickup_pu: float | None = None, v_hold_pu: float = 0.0,
                   v_rise_pu: float = 0.02, arm: Arm = Arm.STEP, dropout: float = 1.0) -> Callable:
@@ -188,7 +233,7 @@ def graded_policy(height: int, delta_pu: float, counters: tuple[int, ...], rule:
     return act
 
 
-def graded_settings(plant: Plant, rule: ResetRule | None = None, **given) -> tuple[ResetRule, dict]:
+def teacher_settings(plant: Setup, rule: ResetRule | None = None, **given) -> tuple[ResetRule, dict]:
     """The rule (None: by the plant's tick, ``rule_for_tick``) and its settings: ``DEFAULTS[rule]`` and
     the config's counters and arming rise for it (``plant.teacher``), with the ``given`` ones that are
     not None (``pickup_mult`` 0: no pickup; ``v_hold_pu`` 0: off)."""
@@ -196,7 +241,7 @@ def graded_settings(plant: Plant, rule: ResetRule | None = None, **given) -> tup
     base = {**DEFAULTS[rule], **plant.teacher.for_rule(rule.value)}
     unknown = set(given) - set(base)
     if unknown:
-        raise ValueError(f"unknown graded setting {sorted(unknown)[0]!r}")
+        raise ValueError(f"unknown teacher setting {sorted(unknown)[0]!r}")
     settings = {**base, **{k: v for k, v in given.items() if v is not None}}
     settings["counters"] = tuple(settings["counters"])
     settings["pickup_mult_relay"] = dict(settings["pickup_mult_relay"])
@@ -217,74 +262,21 @@ def pickup_mults(settings: dict, names: list[str]) -> list[float]:
     return mult
 
 
-def graded_policies(plant: Plant, rule: ResetRule | None = None, stop_samples: int = 2,
+def teacher_policies(plant: Setup, rule: ResetRule | None = None, stop_samples: int = 2,
                     **given) -> dict[str, Callable]:
-    """Every relay's graded policy, for ``trainer.evaluate.CallableBank`` (settings: ``graded_settings``)."""
-    rule, s = graded_settings(plant, rule, **given)
+    """Every relay's teacher, for ``trainer.evaluate.CallableBank`` (settings: ``teacher_settings``)."""
+    rule, s = teacher_settings(plant, rule, **given)
     agent = plant.agent
     if any(not 1 <= c <= agent.counter_max for c in s["counters"]):
         raise ValueError(f"counters must be 1..{agent.counter_max}, got {s['counters']}")
     names = plant.section.names
     mult = pickup_mults(s, names)
-    currents = normal_currents_pu(plant)
-    delta = noise_delta_pu(currents, s["delta_mult"])
-    peak = plant.calibration.i_peak_pu       # normal_peak_pu of the same currents (trainer.plant)
-    return {r: graded_policy(plant.section.relays[r].height, float(delta[i]), s["counters"], rule,
+    delta = s["delta_mult"] * plant.calibration.i_step_pu    # the normal run's change per sample
+    peak = plant.calibration.i_peak_pu                       # and its peak (trainer.setup)
+    return {r: teacher_policy(plant.section.relays[r].height, float(delta[i]), s["counters"], rule,
                              stop_samples=stop_samples, rel=s["rel"], history=agent.history,
                              counter_max=agent.counter_max,
                              pickup_pu=float(mult[i] * peak[i]) if mult[i] else None,
                              v_hold_pu=s["v_hold_pu"], v_rise_pu=s["v_rise_pu"], arm=s["arm"],
                              dropout=s["dropout"])
             for i, r in enumerate(names)}
-
-
-def main(argv: list[str] | None = None) -> int:
-    from nestrelay.config import load_config
-    from nestrelay.pipeline import build_plant_or_fail
-    from trainer.evaluate import CLASSES, CallableBank, EvalConfig, _batched, class_scenarios, kind_counts
-    from trainer.failures import episode_failed
-    from trainer.nested import NestedConfig
-
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default="configs/product.toml")
-    ap.add_argument("--episodes", type=int, default=300, help="episodes per class")
-    ap.add_argument("--reset", choices=[r.value for r in ResetRule], default=None,
-                    help="reset rule (default: flat at tick 1, decline at tick > 1)")
-    ap.add_argument("--delta-mult", type=float, default=None, help="default: the rule's DEFAULTS")
-    ap.add_argument("--counters", default=None, help="counter value by tree height, e.g. 1,5,7,9")
-    ap.add_argument("--stop-samples", type=int, default=2, help="flat rule: samples without a rise")
-    ap.add_argument("--rel", type=float, default=None, help="decline rule: fraction of the earlier current")
-    ap.add_argument("--pickup-mult", type=float, default=None,
-                    help="pickup over the normal-operation peak current (0: none; unset here: the config's "
-                         "[nested] guide_* keys, else the rule's DEFAULTS, for this and the settings below)")
-    ap.add_argument("--v-hold-pu", type=float, default=None,
-                    help="decline rule: no clearing below this voltage unless it recovers (0: off)")
-    ap.add_argument("--arm", choices=[a.value for a in Arm], default=None, help="arming rule")
-    ap.add_argument("--dropout", type=float, default=None, help="pickup's drop-out ratio (1: at the pickup)")
-    args = ap.parse_args(argv)
-    config = load_config(args.config)
-    plant = build_plant_or_fail(config)
-    names = plant.section.names
-    cli = {"delta_mult": args.delta_mult, "pickup_mult": args.pickup_mult, "rel": args.rel,
-           "v_hold_pu": args.v_hold_pu, "arm": args.arm, "dropout": args.dropout,
-           "counters": tuple(int(v) for v in args.counters.split(",")) if args.counters else None}
-    given = {**NestedConfig.from_dict(config.section("nested")).guide_settings(),
-             **{k: v for k, v in cli.items() if v is not None}}
-    rule, settings = graded_settings(plant, ResetRule(args.reset) if args.reset else None, **given)
-    bank = CallableBank(plant, graded_policies(plant, rule, args.stop_samples, **settings))
-    out = {"config": args.config, "config_sha256": config.sha256, "episodes_per_class": args.episodes,
-           "tick": plant.agent.tick, "reset": rule.value, "stop_samples": args.stop_samples,
-           **{k: (v.value if isinstance(v, Arm) else v) for k, v in settings.items()}, "classes": {}}
-    for c, (cname, cls) in enumerate(CLASSES.items()):
-        seed = 777 + c
-        scen, who = class_scenarios(plant, cls, args.episodes, seed)
-        res = _batched(plant, bank, scen, EvalConfig(episodes_per_class=args.episodes, batch=500), seed)
-        failed = episode_failed(res.kinds)
-        out["classes"][cname] = {"seed": seed, "failure_rate": round(float(failed.mean()), 4),
-                                 "kinds": kind_counts(res.kinds, names)}
-    print(json.dumps(out, indent=2))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

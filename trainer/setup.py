@@ -1,20 +1,21 @@
-"""The plant as the trainer sees it: feeder, solver, relay section, scenario sampler, relay calibration.
+"""The training set-up over the plant: feeder, solver, relay section, scenario sampler, the relays'
+configs and calibration (``Setup``). The plant itself is emulator/plant/.
 
-``build_plant(config)`` assembles everything from a validated config (nestrelay/config.py). The
+``build_setup(config)`` assembles everything from a validated config (nestrelay/config.py). The
 calibration follows docs/relay_agent.md section 6: per relay, the nominal voltage of its bus, its
-base-case load current, ADC full scales that keep the largest bolted fault current on scale, and the
-largest phase current of normal operation, which sets the overcurrent supervision (section 4a).
+base-case load current, ADC full scales that keep the largest bolted fault current on scale, and, from
+a run of normal operation (``normal_currents_pu``), the largest phase current, which sets the relay
+rules' levels (section 4a), and the change per sample, which sets the teacher's arming rise.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from emulator.plant.feeder import Feeder
-from emulator.plant.scenarios import ScenarioConfig, ScenarioSampler
+from emulator.plant.scenarios import EvalClass, ScenarioConfig, ScenarioSampler
 from emulator.plant.section import RelaySection, derive_section
 from emulator.plant.solver import PlantSolver
 from emulator.plant.types import FaultBatch, FaultType
@@ -22,6 +23,8 @@ from emulator.plant.waveforms import WaveformConfig, current_full_scale, voltage
 from trainer.agent import AgentConfig
 from trainer.frontend import k_channel
 from trainer.rewards import RewardConfig
+from trainer.sim import FeederSim
+from trainer.teacher import TeacherConfig
 
 
 @dataclass(frozen=True)
@@ -42,6 +45,7 @@ class Calibration:
     bs_delay_steps: np.ndarray  # (R,) int64 step backstop delay (samples, graded by height)
     dr_rel: np.ndarray         # (R,) float32 decline reset ratio decline_reset_rel at its relays (0: off)
     mc_on: np.ndarray          # (R,) bool monotone countdown at the monotone_countdown_relays
+    i_step_pu: np.ndarray      # (R,) 99.9th percentile of a phase current's change per sample (pu), normal operation
 
     def as_dict(self) -> dict:
         return {k: np.asarray(getattr(self, k)).tolist() for k in self.__dataclass_fields__}
@@ -69,37 +73,8 @@ class NormalRun:
         return run
 
 
-@dataclass(frozen=True)
-class TeacherConfig:
-    """The config's ``[teacher]`` (trainer/graded.py): per reset rule (``flat``, ``decline``), the
-    counter value by the relay's height in the tree (leaves first) and the arming rise in multiples of
-    the normal-operation change per sample."""
-
-    flat_counters: tuple[int, ...]
-    flat_delta_mult: float
-    decline_counters: tuple[int, ...]
-    decline_delta_mult: float
-
-    @classmethod
-    def from_dict(cls, d: dict) -> TeacherConfig:
-        cfg = cls(tuple(d["flat_counters"]), d["flat_delta_mult"], tuple(d["decline_counters"]),
-                  d["decline_delta_mult"])
-        for rule in ("flat", "decline"):
-            counters, mult = getattr(cfg, f"{rule}_counters"), getattr(cfg, f"{rule}_delta_mult")
-            if not counters or not all(isinstance(c, int) and c >= 1 for c in counters):
-                raise ValueError(f"teacher: {rule}_counters must be a non-empty list of counter values >= 1, "
-                                 f"got {list(counters)}")
-            if not (math.isfinite(mult) and mult >= 0):
-                raise ValueError(f"teacher: {rule}_delta_mult must be a finite number >= 0, got {mult}")
-        return cfg
-
-    def for_rule(self, rule: str) -> dict:
-        """``{"counters", "delta_mult"}`` of the reset rule named ``rule``."""
-        return {"counters": getattr(self, f"{rule}_counters"), "delta_mult": getattr(self, f"{rule}_delta_mult")}
-
-
 @dataclass
-class Plant:
+class Setup:
     feeder: Feeder
     solver: PlantSolver
     section: RelaySection
@@ -192,12 +167,45 @@ def calibrate(feeder: Feeder, solver: PlantSolver, section: RelaySection, scenar
                                     waveform.samples_per_cycle), 0.0)
     return Calibration(v_nom, i_nom, i_max, present, fs, nominal, k, np.zeros(R), np.zeros(R, np.float32),
                        np.zeros(R, np.float32), np.zeros(R, np.float32), np.ones(R, np.int64), np.zeros(R, np.float32),
-                       np.zeros(R, bool))
+                       np.zeros(R, bool), np.zeros(R))
 
 
-def supervision_calibration(plant: Plant) -> Calibration:
-    """``plant.calibration`` with the normal-operation peak current (``trainer.graded.normal_peak_pu``
-    of ``normal_currents_pu``: the run of ``plant.normal``), the supervision level
+def normal_currents_pu(plant: Setup, episodes: int | None = None) -> np.ndarray:
+    """(T, B, R, 3) phase current magnitudes (pu) of the no-fault episodes of ``plant.normal`` (its
+    episode count unless ``episodes`` is given)."""
+    run = plant.normal
+    rng = np.random.default_rng(run.seed)
+    sim = FeederSim(plant, run.samples, rng)
+    sim.reset(plant.sampler.sample(rng, run.episodes if episodes is None else episodes, cls=EvalClass.NO_FAULT))
+    mags = []
+    for _ in range(run.samples):
+        sim.step()
+        mags.append(sim.mag[:, :, :3].copy())             # (B, R, 3)
+    return np.stack(mags)
+
+
+def normal_step_pu(currents: np.ndarray) -> np.ndarray:
+    """(R,) the 99.9th percentile of |i(n) - i(n-1)| (pu) over ``normal_currents_pu``: noise and ADC
+    quantization, which the teacher's arming rise must clear."""
+    d = np.abs(np.diff(currents, axis=0))                 # (T - 1, B, R, 3)
+    out = np.empty(currents.shape[2])
+    for r in range(len(out)):
+        v = d[:, :, r][d[:, :, r] > 0]                    # absent phases are exactly 0
+        out[r] = np.percentile(v, 99.9) if len(v) else 0.0
+    return out
+
+
+def normal_peak_pu(currents: np.ndarray, skip: int) -> np.ndarray:
+    """(R,) the largest phase current magnitude (pu) of each relay over ``normal_currents_pu`` (the
+    no-fault episodes span the scenario's load range), past the first ``skip`` samples (the DFT's
+    first cycle)."""
+    return currents[skip:].max(axis=(0, 1, 3))
+
+
+def rules_calibration(plant: Setup) -> Calibration:
+    """``plant.calibration`` with the normal-operation peak current (``normal_peak_pu`` of
+    ``normal_currents_pu``: the run of ``plant.normal``) and change per sample (``normal_step_pu``),
+    the supervision level
     ``float32(supervision_mult * i_peak_pu)`` (the multiple per relay from ``supervision_mult_relay``
     where it names the relay) and the reset interlock's
     ``float32(reset_interlock_mult * i_peak_pu)``, and the step backstop's
@@ -209,17 +217,16 @@ def supervision_calibration(plant: Plant) -> Calibration:
     relay that is not in the section."""
     from dataclasses import replace
 
-    from trainer.graded import normal_currents_pu, normal_peak_pu
-
     agent, names = plant.agent, plant.section.names
     for key in ("supervision_mult_relay", "backstop_relays", "decline_reset_relays", "monotone_countdown_relays"):
         unknown = sorted(set(getattr(agent, key)) - set(names))
         if unknown:
             raise ValueError(f"[agent] {key} names {unknown[0]!r}, not a relay of the section ({', '.join(names)})")
-    peak = normal_peak_pu(normal_currents_pu(plant), plant.samples_per_cycle).astype(np.float64)
+    currents = normal_currents_pu(plant)
+    peak = normal_peak_pu(currents, plant.samples_per_cycle).astype(np.float64)
     on = np.array([agent.backstop_rise > 0 and r in agent.backstop_relays for r in names])
     delay = np.array([agent.bs_delay_steps(plant.section.relays[r].height, plant.samples_per_cycle) for r in names])
-    return replace(plant.calibration, i_peak_pu=peak,
+    return replace(plant.calibration, i_peak_pu=peak, i_step_pu=normal_step_pu(currents),
                    sup_pu=(np.array([agent.supervision_mult_relay.get(r, agent.supervision_mult) for r in names])
                            * peak).astype(np.float32),
                    il_pu=(agent.reset_interlock_mult * peak).astype(np.float32),
@@ -230,7 +237,7 @@ def supervision_calibration(plant: Plant) -> Calibration:
                    mc_on=np.array([r in agent.monotone_countdown_relays for r in names], bool))
 
 
-def without_supervision(plant: Plant) -> Plant:
+def without_rules(plant: Setup) -> Setup:
     """``plant`` with its supervision, reset interlock and step backstop levels, its decline reset
     ratio and its monotone countdown at 0 (off; doc section 4a), everything else shared."""
     from dataclasses import replace
@@ -241,7 +248,7 @@ def without_supervision(plant: Plant) -> Plant:
                                               mc_on=np.zeros_like(cal.mc_on)))
 
 
-def build_plant(config) -> Plant:
+def build_setup(config) -> Setup:
     """Everything the trainer needs from a validated ``nestrelay.config.Config``."""
     from emulator.feeders import feeder_path
 
@@ -260,8 +267,8 @@ def build_plant(config) -> Plant:
     sampler = ScenarioSampler(section, feeder.lines, feeder.bus_names,
                               {b.name: b.phases for b in feeder.buses}, len(feeder.loads), scenario, steps)
     cal = calibrate(feeder, solver, section, scenario, waveform, relay_lines)
-    plant = Plant(feeder, solver, section, sampler, scenario, waveform, agent, rewards, spc,
+    plant = Setup(feeder, solver, section, sampler, scenario, waveform, agent, rewards, spc,
                   float(d["sampling"]["frequency_hz"]), steps, cal, relay_lines,
                   NormalRun.from_dict(d["calibration"], spc), TeacherConfig.from_dict(d["teacher"]))
-    plant.calibration = supervision_calibration(plant)
+    plant.calibration = rules_calibration(plant)
     return plant
