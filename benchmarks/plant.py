@@ -61,8 +61,7 @@ def run(quick: bool = False, config=None, seed=None) -> dict:
     t0 = time.perf_counter()
     feeder = Feeder.from_dss(fcfg.get("dss", "ieee34"))
     import_s = time.perf_counter() - t0
-    relay_lines = dict(fcfg.get("relay_lines", {"R1": "L19", "R2": "L30", "R3": "L17", "R4": "L20",
-                                                  "R5": "L31"}))
+    relay_lines = dict(fcfg["relay_lines"])   # the merged config's (the feeder's relays and their lines)
     n = 2000 if quick else 20000
     n_dss = 100 if quick else 500
     ls, lm, fb, open_relay = sample_episodes(

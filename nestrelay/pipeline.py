@@ -149,8 +149,10 @@ def run_training(config, out: Path, seeds: int | None = None, progress: bool = T
     write_json(out / "learning_curves.json", {"seeds": seed_list, "config_sha256": config.sha256,
                                                "freeze_trained": ncfg.freeze_trained, "relays": curves})
     from nestrelay.report import plot_learning_curves
+    from trainer.evaluate import feeder_end_relay
 
-    plot_learning_curves(curves, out / "learning_curves.png", seed_list)
+    end = feeder_end_relay(plant.section)   # the relay farthest downstream, and the relay above it
+    plot_learning_curves(curves, out / "learning_curves.png", seed_list, (end, plant.section.relays[end].parent))
     training = {
         "wall_s": round(float(np.mean([r.wall_s for r in results])), 2),
         "wall_s_per_seed": [round(r.wall_s, 2) for r in results],
@@ -246,7 +248,8 @@ def run_evaluation(config, policies_dir: Path, out: Path, episodes: int | None =
                            "p95": round(float(np.percentile(v, 95)), 3)} for k, v in d.items()}
                    for r, d in study.items()}
     out.mkdir(parents=True, exist_ok=True)
-    rp.plot_current_pdfs(study, dict(zip(names, th_pick, strict=True)), out / "current_pdfs.png")
+    rp.plot_current_pdfs(study, dict(zip(names, th_pick, strict=True)), out / "current_pdfs.png",
+                         (ev.feeder_end_relay(plant.section), ev.most_upstream_relay(plant.section)))
     rp.plot_robustness(robustness, out / "robustness.png")
     rp.plot_response_histograms(samples, out / "response_times.png")
     horizon = ecfg.horizon_cycles

@@ -32,8 +32,8 @@ def _save(fig, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def plot_current_pdfs(study: dict, pickups: dict, path: Path, relays=("R5", "R3")) -> None:
-    """Pre-fault and post-fault current pdfs with the threshold pickup (the paper's Fig. 3d)."""
+def plot_current_pdfs(study: dict, pickups: dict, path: Path, relays) -> None:
+    """Pre-fault and post-fault current pdfs of ``relays`` with the threshold pickup (the paper's Fig. 3d)."""
     plt = _plt()
     relays = [r for r in relays if r in study]
     fig, axes = plt.subplots(1, len(relays), figsize=(5.2 * len(relays), 3.6), squeeze=False)
@@ -140,10 +140,12 @@ def emulator_lines(e: dict) -> list[str]:
     return lines
 
 
-def plot_learning_curves(curves: dict, path: Path, seeds: list[int]) -> None:
+def plot_learning_curves(curves: dict, path: Path, seeds: list[int], relays) -> None:
+    """Episodic reward and failure rate of ``relays[0]`` and the reward of ``relays[1]``."""
     plt = _plt()
-    panels = [("R5", "reward", "R5: episodic reward"), ("R5", "failure_rate", "R5: failure rate"),
-              ("R4", "reward", "R4: episodic reward")]
+    first, second = relays
+    panels = [(first, "reward", f"{first}: episodic reward"), (first, "failure_rate", f"{first}: failure rate"),
+              (second, "reward", f"{second}: episodic reward")]
     panels = [p for p in panels if p[0] in curves]
     fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.6), squeeze=False)
     for ax, (relay, what, title) in zip(axes[0], panels, strict=True):

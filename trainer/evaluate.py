@@ -412,13 +412,33 @@ def _stats(x: np.ndarray) -> dict:
             "max": round(float(x.max()), 3), "n": int(x.size)}
 
 
-def robustness(plant: Setup, banks: dict, cfg: EvalConfig, seed: int, relay: str = "R5",
+def _depth(section, relay: str) -> int:
+    """The relays above ``relay`` in the relay tree."""
+    depth = 0
+    while (relay := section.relays[relay].parent) is not None:
+        depth += 1
+    return depth
+
+
+def feeder_end_relay(section) -> str:
+    """The relay farthest downstream: the leaf with the most relays above it (the first name on a tie)."""
+    return min(section.names, key=lambda r: (-_depth(section, r), r))
+
+
+def most_upstream_relay(section) -> str:
+    """The relay nearest the source (the first name on a tie)."""
+    return min(section.names, key=lambda r: (_depth(section, r), r))
+
+
+def robustness(plant: Setup, banks: dict, cfg: EvalConfig, seed: int, relay: str | None = None,
                progress: bool = True) -> dict:
-    """Failure rate of ``relay``'s scenarios (local fault, remote fault, no fault in equal parts) as
+    """Failure rate of ``relay``'s scenarios (None: the feeder-end relay, ``feeder_end_relay``; local
+    fault, remote fault, no fault in equal parts) as
     the load grows past the training range: peak load (trend only at the top, widened by x%) and
     mean load (the whole range shifted up by x%), policies and settings untouched. Per point and
     method also which relay failed how (``kinds``: ``{"R1 FP_NO_FAULT": n}``, see ``kind_counts``)."""
     out = {}
+    relay = feeder_end_relay(plant.section) if relay is None else relay
     n = max(30, cfg.episodes_per_class // 5)
     classes = [EvalClass.LOCAL_FAULT, EvalClass.REMOTE_FAULT, EvalClass.NO_FAULT]
     for sweep, fn in (("peak_load", peak_trend_range), ("mean_load", mean_trend_range)):
