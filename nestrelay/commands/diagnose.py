@@ -59,6 +59,7 @@ def run(args):
         build_setup_or_fail,
         eval_config,
         load_policies,
+        nested_config,
         policies_folder,
         write_json,
     )
@@ -81,6 +82,7 @@ def run(args):
     if args.table and args.trace is None:
         return _table(args, config, plant, learned, policies, seed)
     ecfg = eval_config(config)
+    nested_config(config, plant)   # the config's relay names and teacher settings against the section
     teachers = teacher_policies(plant, **plant.teacher.settings())
     try:
         if args.table:
