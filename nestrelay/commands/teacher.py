@@ -19,12 +19,29 @@ FIRST_SEED = 777       # the classes' episodes are drawn with seeds 777, 778, 77
 BATCH = 500            # episodes simulated in lockstep (only speed changes)
 
 
-def add_arguments(parser):
-    from trainer.teacher import Arm, ResetRule
+class _Values:
+    """The values of an enum of trainer.teacher as argparse choices, looked up on first use: building
+    the parser (and so ``nestrelay --help``) must not import numpy."""
 
+    def __init__(self, enum_name: str):
+        self.enum_name = enum_name
+
+    def _values(self) -> list[str]:
+        from trainer import teacher
+
+        return [m.value for m in getattr(teacher, self.enum_name)]
+
+    def __contains__(self, value) -> bool:
+        return value in self._values()
+
+    def __iter__(self):
+        return iter(self._values())
+
+
+def add_arguments(parser):
     parser.add_argument("--episodes", type=int, default=300, help="episodes per class")
-    parser.add_argument("--reset", choices=[r.value for r in ResetRule], default=None,
-                        help="reset rule (default: flat at tick 1, decline at tick > 1)")
+    parser.add_argument("--reset", choices=_Values("ResetRule"), default=None, metavar="RULE",
+                        help="reset rule: %(choices)s (default: flat at tick 1, decline at tick > 1)")
     parser.add_argument("--delta-mult", type=float, default=None, help="arming rise (default: the config's)")
     parser.add_argument("--counters", default=None, help="counter value by tree height, e.g. 1,5,7,9")
     parser.add_argument("--stop-samples", type=int, default=2, help="flat rule: samples without a rise")
@@ -34,7 +51,7 @@ def add_arguments(parser):
                              "[teacher] keys, for this and the settings below)")
     parser.add_argument("--v-hold-pu", type=float, default=None,
                         help="decline rule: no clearing below this voltage unless it recovers (0: off)")
-    parser.add_argument("--arm", choices=[a.value for a in Arm], default=None, help="arming rule")
+    parser.add_argument("--arm", choices=_Values("Arm"), default=None, metavar="ARM", help="arming rule: %(choices)s")
     parser.add_argument("--dropout", type=float, default=None, help="pickup's drop-out ratio (1: at the pickup)")
 
 
