@@ -232,7 +232,7 @@ def test_a_learner_pickup_leaves_the_teacher_of_untrained_relays_alone(quick_pla
     ncfg = NestedConfig.from_dict({**cfg.section("nested"), "episodes_per_relay": 16, "select_every": 0,
                                    "untrained": "teacher"})
     for how, extra in (("none", {}), ("label", {"learner_pickup_mult_relay": {"R4": 0}}),
-                       ("guide", {"pickup_mult_relay": {"R4": 0}}),
+                       ("both", {"pickup_mult_relay": {"R4": 0}}),
                        ("own", {"learner_pickup_mult_relay": {"R5": 0}})):
         plant = dataclasses.replace(quick_plant, teacher=dataclasses.replace(quick_plant.teacher, **extra))
         agent = train_nested(plant, dqn, ncfg, seed=2, progress=False, only=["R5"]).agents["R5"]
@@ -242,7 +242,7 @@ def test_a_learner_pickup_leaves_the_teacher_of_untrained_relays_alone(quick_pla
         return a[0] == b[0] and all(torch.equal(x, y) for x, y in zip(a[1], b[1], strict=True))
 
     assert same(nets["none"], nets["label"])
-    assert not same(nets["none"], nets["guide"])   # R4, its backup, without a pickup: other backup trips
+    assert not same(nets["none"], nets["both"])   # R4, its backup, without a pickup: other backup trips
     assert not same(nets["none"], nets["own"])     # R5's own teacher without a pickup: other labels
 
 

@@ -128,7 +128,7 @@ rfw_status_t rfw_init(rfw_state_t *st, const rfw_tables_t *t);
 
 /* Start an episode: fill the ring with the pre-fault cycle codes[0..n_samples-1] = samples
  * n0 - N .. n0 - 1 in time order (n_samples must equal N = samples_per_cycle; n0 = 0 is the doc's
- * n = -N .. -1, the same convention as trainer/relay.py FrontEnd.prefill), fill the history with the
+ * n = -N .. -1, the same convention as trainer/frontend.py FrontEnd.prefill), fill the history with the
  * magnitudes of that ring, set the reset interlock's and the step backstop's references to their
  * largest phase current (not held, not picked up, its timer 0), reset the counter machine. The next
  * rfw_step is sample n0. */

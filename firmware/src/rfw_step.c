@@ -63,7 +63,7 @@ static int rfw_voltage_released(const rfw_tables_t *t, const float pu[RFW_N_CH],
  *     falling = i < il_rel * i_old and rfw_voltage_released
  *     held = il_pu > 0 and i >= il_pu and not falling and (held before or i >= il_rise * ref)
  * then, where not held, ref = ref + il_k * (i - ref). float32: each product and sum rounded (the
- * build has -ffp-contract=off), as trainer.relay.ResetInterlock. */
+ * build has -ffp-contract=off), as trainer.relay_rules.ResetInterlock. */
 static int rfw_interlock_step(rfw_state_t *st, const rfw_tables_t *t, const float pu[RFW_N_CH],
                               const float pu_old[RFW_N_CH])
 {
@@ -83,7 +83,7 @@ static int rfw_interlock_step(rfw_state_t *st, const rfw_tables_t *t, const floa
  *     timer  = min(timer + 1, bs_delay) where picked, else 0
  * then, where not picked, ref = ref + bs_k * (i - ref). Returns whether it fires: picked and timer >=
  * bs_delay. float32: each product and sum rounded (-ffp-contract=off), as
- * trainer.relay.StepBackstop. The int32 timer stops at INT32_MAX (a bs_delay beyond it never fires,
+ * trainer.relay_rules.StepBackstop. The int32 timer stops at INT32_MAX (a bs_delay beyond it never fires,
  * 2^31 samples: days at any supported rate). */
 static int rfw_backstop_step(rfw_state_t *st, const rfw_tables_t *t, const float pu[RFW_N_CH])
 {
