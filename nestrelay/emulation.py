@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from nestrelay.errors import UserError
-from nestrelay.pipeline import build_plant_or_fail, eval_config, typed_section
+from nestrelay.pipeline import build_setup_or_fail, eval_config, typed_section
 
 CLASS_NAMES = ("local_fault", "backup", "remote_fault", "no_fault")
 
@@ -154,7 +154,7 @@ def run_emulation(config, policies_dir: Path, out: Path, classes=CLASS_NAMES, ep
             raise UserError(f"--log {log_path}: is a folder")
     out.mkdir(parents=True, exist_ok=True)
     keys, keys_file = load_keys(keys_path, names, out)
-    plant = build_plant_or_fail(config)
+    plant = build_setup_or_fail(config)
     if plant.section.names != names:
         raise RuntimeError(f"the section's relays {plant.section.names} are not the config's {names}")
     bank = firmware_bank(plant, int8)     # checks the tables hold the plant's section 4a rules

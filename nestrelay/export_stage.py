@@ -18,8 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
+from export.common import ExportError
 from nestrelay.errors import UserError
-from nestrelay.pipeline import build_plant_or_fail, load_policies, staged_output, write_atomic, write_json
+from nestrelay.pipeline import build_setup_or_fail, load_policies, staged_output, write_atomic, write_json
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -81,7 +82,7 @@ def build_firmware() -> str:
 
 def relay_rules(plant, relay: str):
     """The section 4a rules (docs/relay_agent.md) the plant applies at ``relay``, as its tables hold them
-    (``export.ctables.RelayRules``): the export writes them, ``check_supervision`` compares them."""
+    (``export.ctables.RelayRules``): the export writes them, ``check_relay_rules`` compares them."""
     from export.ctables import RelayRules
 
     i, c, a, spc = plant.section.names.index(relay), plant.calibration, plant.agent, plant.samples_per_cycle
@@ -92,7 +93,7 @@ def relay_rules(plant, relay: str):
                       dr_rel=c.dr_rel[i], mc_on=int(c.mc_on[i]))
 
 
-# what each rule is and the [agent] config keys that set it, for check_supervision's error line
+# what each rule is and the [agent] config keys that set it, for check_relay_rules's error line
 _RULES_SAID = {"sup_pu": ("supervision level", " pu", "supervision_mult / supervision_mult_relay"),
                "il_pu": ("reset interlock level", " pu", "reset_interlock_mult"),
                "il_rel": ("reset interlock ratio", "", "reset_interlock_rel"),
@@ -151,7 +152,7 @@ def run_export(config, policies_dir: Path, out: Path, progress: bool = True, par
     from export.pipeline import build_export_manifest, export_policy
 
     torch.set_num_threads(1)
-    plant = build_plant_or_fail(config)
+    plant = build_setup_or_fail(config)
     loaded = load_policies(policies_dir, plant)
     seed = int(config.data["nested"]["seed"])
     episodes = 48
@@ -172,8 +173,8 @@ def run_export(config, policies_dir: Path, out: Path, progress: bool = True, par
         try:
             arts = export_policy(relay, net, norm, calib, np.array(cal["k_ch"]), plant.samples_per_cycle,
                                  plant.agent.tick, prov, parity_obs_raw=par, rules=relay_rules(plant, relay))
-        except UserError:  # ExportError is one: already one clear line
-            raise
+        except ExportError as exc:  # already one clear line
+            raise UserError(str(exc)) from None
         except Exception as exc:  # onnx/onnxruntime failures: one line naming the relay
             raise UserError(f"export of {relay} failed: {str(exc).splitlines()[0]}") from None
         summary = json.loads(arts[f"summary_{relay}.json"])
@@ -206,7 +207,7 @@ def run_export(config, policies_dir: Path, out: Path, progress: bool = True, par
 class FirmwarePolicy:
     """One relay's exported table set run by the C firmware's policy: obs (n, 26) float32 -> actions
     (n,). Its tables hold the relay's section 4a rules (docs/relay_agent.md; ``relay_rules``), which
-    the simulator applies from the plant (``check_supervision`` compares them)."""
+    the simulator applies from the plant (``check_relay_rules`` compares them)."""
 
     tables: object   # firmware.rfw.Tables
 
@@ -221,7 +222,7 @@ class FirmwarePolicy:
 
 
 
-def check_supervision(plant, policies: Mapping[str, FirmwarePolicy]) -> None:
+def check_relay_rules(plant, policies: Mapping[str, FirmwarePolicy]) -> None:
     """UserError unless every firmware policy's tables hold the plant's supervision level, reset
     interlock, step backstop and decline reset: the evaluation applies the plant's (``FeederSim.step``), a
     relay the ones in its tables."""
@@ -236,10 +237,10 @@ def check_supervision(plant, policies: Mapping[str, FirmwarePolicy]) -> None:
 
 def firmware_bank(plant, policies: Mapping[str, FirmwarePolicy]):
     """The evaluation's bank (``trainer.evaluate.CallableBank``) of the firmware policies, once their
-    tables are shown to hold the plant's supervision level (``check_supervision``)."""
+    tables are shown to hold the plant's supervision level (``check_relay_rules``)."""
     from trainer.evaluate import CallableBank
 
-    check_supervision(plant, policies)
+    check_relay_rules(plant, policies)
     return CallableBank(plant, policies)
 
 
@@ -280,7 +281,7 @@ def load_firmware_policies(folder: Path) -> dict[str, FirmwarePolicy]:
             raise UserError(f"export artifact {path}: cannot read it ({exc.strerror})") from None
         try:
             verify_artifact(manifest, name, data[name])
-        except UserError as exc:          # ExportError: the hash differs
+        except ExportError as exc:        # the hash differs
             raise UserError(f"{folder}: {exc} (changed since the export)") from None
     out = {}
     for relay in sorted(manifest["parity"]):
@@ -302,7 +303,7 @@ def load_firmware_policies(folder: Path) -> dict[str, FirmwarePolicy]:
                             "export again")
         try:
             tables = _tables_from_qdq(data[qdq_name], summary)[0]
-        except UserError as exc:
+        except (UserError, ExportError) as exc:
             raise UserError(f"{folder / qdq_name}: {exc}") from None
         except Exception as exc:  # noqa: BLE001 - onnx, numpy and the table builder: a bad model or summary
             raise UserError(f"{folder / qdq_name} with {summ_name}: not a table set the firmware takes "

@@ -70,12 +70,12 @@ def policies_folder(arg: str) -> Path:
     return folder
 
 
-def build_plant_or_fail(config):
+def build_setup_or_fail(config):
     from emulator.plant.types import PlantError
-    from trainer.plant import build_plant
+    from trainer.setup import build_setup
 
     try:
-        return build_plant(config)
+        return build_setup(config)
     except (PlantError, ValueError) as exc:   # the feeder file's, or a config section's own check
         raise UserError(f"{config.path}: {str(exc).splitlines()[0]}") from None
 
@@ -194,7 +194,7 @@ def run_training(config, out: Path, seeds: int | None = None, progress: bool = T
     torch.set_num_threads(1)
     dqn = dqn_config(config)        # the sections' ranges before the plant is built (seconds) ...
     nested_config(config)
-    plant = build_plant_or_fail(config)
+    plant = build_setup_or_fail(config)
     ncfg = nested_config(config, plant)   # ... then their relay names against it
     n_seeds = seeds or ncfg.seeds
     seed_list = [ncfg.seed + k for k in range(n_seeds)]
@@ -204,7 +204,9 @@ def run_training(config, out: Path, seeds: int | None = None, progress: bool = T
         results = [train_nested(plant, dqn, ncfg, seed_list[0], progress=progress)]
     curves = learning_curves(results, plant.section.names)
     from nestrelay.report import plot_learning_curves
+    from trainer.evaluate import feeder_end_relay
 
+    end = feeder_end_relay(plant.section)   # the relay farthest downstream, and the relay above it
     training = {
         "wall_s": round(float(np.mean([r.wall_s for r in results])), 2),
         "wall_s_per_seed": [round(r.wall_s, 2) for r in results],
@@ -219,7 +221,7 @@ def run_training(config, out: Path, seeds: int | None = None, progress: bool = T
         save_policies(tmp, plant, results[0], config)
         write_json(tmp / "learning_curves.json", {"seeds": seed_list, "config_sha256": config.sha256,
                                                    "freeze_trained": ncfg.freeze_trained, "relays": curves})
-        plot_learning_curves(curves, tmp / "learning_curves.png", seed_list)
+        plot_learning_curves(curves, tmp / "learning_curves.png", seed_list, (end, plant.section.relays[end].parent))
         write_json(tmp / "training.json", training)
     return training
 
@@ -278,7 +280,7 @@ def _worker_banks(spec: BankSpec):
 
         torch.set_num_threads(1)
         _WORKER_STATE.clear()
-        plant = build_plant_or_fail(spec.config)
+        plant = build_setup_or_fail(spec.config)
         _WORKER_STATE[key] = (plant, build_banks(spec, plant))
     return _WORKER_STATE[key]
 
@@ -338,7 +340,7 @@ def run_evaluation(config, policies_dir: Path, out: Path, episodes: int | None =
     torch.set_num_threads(1)
     ecfg = eval_config(config, episodes)     # the sections' ranges before the plant is built (seconds)
     bcfg = baseline_config(config)
-    plant = build_plant_or_fail(config)
+    plant = build_setup_or_fail(config)
     seed = int(config.data["nested"]["seed"])
     study = ev.current_study(plant, ecfg.pdf_episodes, seed + 7)
     spec = BankSpec(config, str(policies_dir), int8, ev.threshold_settings(plant, study, bcfg),
@@ -388,7 +390,8 @@ def run_evaluation(config, policies_dir: Path, out: Path, episodes: int | None =
                            "p95": round(float(np.percentile(v, 95)), 3)} for k, v in d.items()}
                    for r, d in study.items()}
     out.mkdir(parents=True, exist_ok=True)
-    rp.plot_current_pdfs(study, dict(zip(names, th_pick, strict=True)), out / "current_pdfs.png")
+    rp.plot_current_pdfs(study, dict(zip(names, th_pick, strict=True)), out / "current_pdfs.png",
+                         (ev.feeder_end_relay(plant.section), ev.most_upstream_relay(plant.section)))
     rp.plot_robustness(robustness, out / "robustness.png")
     rp.plot_response_histograms(samples, out / "response_times.png")
     horizon = ecfg.horizon_cycles

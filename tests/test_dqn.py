@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import copy
-import dataclasses
 import json
 from pathlib import Path
 
@@ -14,7 +13,7 @@ import torch
 from trainer.buffers import NStepAccumulator, ReplayBatch, ReplayBuffer
 from trainer.dqn import DQNAgent, DQNConfig
 from trainer.networks import ObsNormalizer, QNetwork, load_checkpoint, save_checkpoint
-from trainer.relay import phase_rotations
+from trainer.observation import phase_rotations
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -49,13 +48,13 @@ class TorchReference:
                 gap = q_t.max(dim=1).values - q_t.gather(1, batch.actions.unsqueeze(1)).squeeze(1)
                 y = y - c.action_gap_alpha * gap
         loss = F.mse_loss(q_all.gather(1, batch.actions.unsqueeze(1)).squeeze(1), y)
-        labelled = batch.experts >= 0
-        if c.expert_weight and labelled.any():
-            q_l, a_e = q_all[labelled], batch.experts[labelled]
-            margin = torch.full_like(q_l, float(c.expert_margin))
+        labelled = batch.teacher_actions >= 0
+        if c.teacher_weight and labelled.any():
+            q_l, a_e = q_all[labelled], batch.teacher_actions[labelled]
+            margin = torch.full_like(q_l, float(c.teacher_margin))
             margin.scatter_(1, a_e.unsqueeze(1), 0.0)
             excess = (q_l + margin).max(dim=1).values - q_l.gather(1, a_e.unsqueeze(1)).squeeze(1)
-            loss = loss + c.expert_weight * excess.sum() / q_all.shape[0]
+            loss = loss + c.teacher_weight * excess.sum() / q_all.shape[0]
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
@@ -167,65 +166,6 @@ def _current_samples(seed: int, n: int = 2000):
     x[:, :24] = rng.normal(1.0, 0.1, (n, 24))
     mask = np.tile([True] * 3 + [False] * 3, 4)
     return rng, x, np.ones(n, bool), mask, np.concatenate([mask, [False, False]])   # breaker, counter
-
-
-def test_normalizer_current_range_from_zero():
-    """fit_normal(from_zero=mask): the masked magnitudes' range [mean - clip std, mean + clip std]
-    becomes [0, top]: zero current on -clip, the same top on +clip, twice the resolution; the other
-    features keep their fit."""
-    rng, x, normal, mask, full = _current_samples(5)
-    centred = ObsNormalizer.fit_normal(x, normal, 24, 1.0, 24.0, 127)
-    z = ObsNormalizer.fit_normal(x, normal, 24, 1.0, 24.0, 127, from_zero=mask)
-    top = centred.mean[full].astype(np.float64) + 24.0 / centred.inv_std[full]
-    probe = np.ones((2, 26), np.float32)
-    probe[0, full], probe[1, full] = top, 0.0
-    y = z.apply(probe)
-    assert np.allclose(y[1, full], -24.0) and np.allclose(y[0, full], 24.0, atol=z.step / 2)
-    assert np.allclose(centred.inv_std[full] * 2, z.inv_std[full], rtol=0.05)   # twice the resolution
-    assert np.array_equal(z.mean[~full], centred.mean[~full])
-    assert np.array_equal(z.inv_std[~full], centred.inv_std[~full])
-    assert z.step == centred.step
-    with pytest.raises(ValueError, match="from_zero"):
-        ObsNormalizer.fit_normal(x, normal, 24, 1.0, 24.0, from_zero=mask[:6])
-    with pytest.raises(ValueError, match="finite clip"):
-        ObsNormalizer.fit_normal(x, normal, 24, 1.0, np.inf, from_zero=mask)
-
-
-def test_normalizer_shift_puts_zero_current_at_input_zero(tmp_path):
-    """fit_normal(shift_from_zero=True): the from_zero magnitudes get ``shift = clip`` (``levels`` grid
-    steps), so zero current is input 0 and the top 2 clip; invert undoes it; the codes (input minus
-    shift) are from_zero's. A shift off the grid, or without from_zero, is refused. save_checkpoint
-    folds the shift into the first bias: the loaded policy has no shift and the same Q-values."""
-    rng, x, normal, mask, full = _current_samples(6)
-    z = ObsNormalizer.fit_normal(x, normal, 24, 1.0, 24.0, 127, from_zero=mask)
-    s = ObsNormalizer.fit_normal(x, normal, 24, 1.0, 24.0, 127, from_zero=mask, shift_from_zero=True)
-    assert np.array_equal(s.shift[full], np.full(12, np.float32(127) * s.step)) and not s.shift[~full].any()
-    assert np.array_equal(s.shift_steps()[full], np.full(12, 127.0))
-    probe = rng.normal(1.0, 3.0, (50, 26)).astype(np.float32)
-    probe[0, :24] = 0.0
-    y = s.apply(probe)
-    assert np.allclose(y[0, full], 0.0, atol=1e-5)
-    assert np.array_equal(np.rint(y / s.step) - s.shift_steps(), np.rint(z.apply(probe) / z.step))   # the codes
-    np.testing.assert_allclose(s.invert(y), z.invert(z.apply(probe)), rtol=1e-6)
-    free = ObsNormalizer.fit_normal(x, normal, 24, 1.0, 24.0, 0, from_zero=mask, shift_from_zero=True)
-    assert np.array_equal(free.shift[full], np.full(12, np.float32(24.0)))   # no grid: the clip
-    with pytest.raises(ValueError, match="needs from_zero"):
-        ObsNormalizer.fit_normal(x, normal, 24, 1.0, 24.0, 127, shift_from_zero=True)
-    with pytest.raises(ValueError, match="whole grid steps"):
-        ObsNormalizer(z.mean, z.inv_std, z.clip, z.step, np.full(26, 0.5 * z.step, np.float32))
-    with pytest.raises(ValueError, match="shift"):
-        ObsNormalizer(z.mean, z.inv_std, z.clip, z.step, np.zeros(25, np.float32))
-    for net in (QNetwork(), _qat_net(4, (30.0, 60.0))):
-        if net.qat:
-            net.in_scale.fill_(float(s.step))
-        save_checkpoint(tmp_path / "R4", net, s, {})
-        net2, s2, _ = load_checkpoint(tmp_path / "R4")
-        assert not s2.shift.any() and np.array_equal(s2.mean, s.mean) and s2.step == s.step
-        with torch.no_grad():
-            q_shift = net(torch.from_numpy(s.apply(probe))).numpy()
-            q_fold = net2(torch.from_numpy(s2.apply(probe))).numpy()
-        np.testing.assert_allclose(q_fold, q_shift, rtol=1e-4, atol=1e-4)
-        assert np.array_equal(q_fold.argmax(1), q_shift.argmax(1))
 
 
 def test_checkpoint_round_trip(tmp_path):
@@ -588,103 +528,35 @@ def test_buffer_sampling():
 
 
 def test_decision_share_draws_from_the_arm_and_reset_states():
-    """``decision_share``: that share of a minibatch comes from the transitions whose expert label is
+    """``decision_share``: that share of a minibatch comes from the transitions whose teacher's label is
     not the null action, the rest uniformly; 0 draws exactly what ``rng.integers`` alone draws; a
     decision slot overwritten by a plain transition is never drawn as a decision."""
     buf = ReplayBuffer(100, 3)
-    experts = np.where(np.arange(60) % 20 == 5, 10, np.where(np.arange(60) % 20 == 7, 3, 0))  # 6 decisions
-    experts[:3] = -1                                            # unlabelled rows are no decisions
-    buf.add(*_rows(0, 60), expert=experts)
+    teacher_actions = np.where(np.arange(60) % 20 == 5, 10, np.where(np.arange(60) % 20 == 7, 3, 0))  # 6 decisions
+    teacher_actions[:3] = -1                                            # unlabelled rows are no decisions
+    buf.add(*_rows(0, 60), teacher_action=teacher_actions)
     assert buf.n_decisions == 6
-    dec = set(np.flatnonzero(experts > 0).tolist())
+    dec = set(np.flatnonzero(teacher_actions > 0).tolist())
     idx = buf.indices(np.random.default_rng(1), 4000, 0.25)
     assert set(idx[:1000].tolist()) == dec                      # the first quarter: decisions only
     assert 0.05 < np.isin(idx[1000:], list(dec)).mean() < 0.15  # the rest uniform (6 of 60)
     assert np.array_equal(buf.indices(np.random.default_rng(2), 64),
                           np.random.default_rng(2).integers(0, 60, size=64))
     b = buf.sample(np.random.default_rng(3), 32, 1.0)
-    assert set((b.experts.numpy() > 0).tolist()) == {True}
+    assert set((b.teacher_actions.numpy() > 0).tolist()) == {True}
     small = ReplayBuffer(8, 3)
-    small.add(*_rows(0, 4), expert=np.array([0, 10, 0, 0]))    # slot 1 holds a decision
+    small.add(*_rows(0, 4), teacher_action=np.array([0, 10, 0, 0]))    # slot 1 holds a decision
     small.add(*_rows(4, 6))                                     # ...overwritten (slots 4-7, 0, 1)
     idx = small.indices(np.random.default_rng(4), 200, 1.0)
-    assert np.all(small.experts[idx] <= 0) and len(set(idx.tolist())) > 4   # stale: uniform draws
+    assert np.all(small.teacher_actions[idx] <= 0) and len(set(idx.tolist())) > 4   # stale: uniform draws
     # the agent's minibatch: the one decision row, 8 times
     agent = DQNAgent(DQNConfig(learning_starts=8, batch_size=8, buffer_size=64, gradient_steps=1,
-                               decision_share=1.0, expert_weight=1.0), 3, 11, seed=0)
-    agent.observe(*_rows(0, 16), expert=np.where(np.arange(16) == 3, 10, 0))
+                               decision_share=1.0, teacher_weight=1.0), 3, 11, seed=0)
+    agent.observe(*_rows(0, 16), teacher_action=np.where(np.arange(16) == 3, 10, 0))
     assert agent.update() is not None
     y = agent.last_target[0]
     assert np.all(y == y[0]) and y[0] == pytest.approx(1.5)   # row 3: reward 1.5, terminal
 
-
-def test_mistake_share_draws_from_the_recent_mistakes():
-    """``mistake_share``: the share after the decision share comes from the last ``mistake_capacity``
-    transitions stored as mistakes; one overwritten since, or pushed out of the ring, is never drawn;
-    shares over the batch are refused."""
-    buf = ReplayBuffer(100, 3, mistake_capacity=3)
-    buf.add(*_rows(0, 40), expert=np.where(np.arange(40) == 2, 10, 0), mistake=np.isin(np.arange(40), [5, 9]))
-    buf.add(*_rows(40, 20), mistake=np.isin(np.arange(20), [0, 3]))   # writes 40, 43: 5 drops out
-    assert buf.n_mistakes == 4 and sorted(buf.mistake_writes.tolist()) == [9, 40, 43]
-    idx = buf.indices(np.random.default_rng(1), 400, 0.25, 0.5)
-    assert set(idx[:100].tolist()) == {2} and set(idx[100:300].tolist()) == {9, 40, 43}
-    assert np.array_equal(buf.indices(np.random.default_rng(2), 64, 0.0, 0.0),
-                          np.random.default_rng(2).integers(0, 60, size=64))
-    with pytest.raises(ValueError, match="exceed the batch"):
-        buf.indices(np.random.default_rng(3), 8, 0.5, 0.75)
-    small = ReplayBuffer(8, 3, mistake_capacity=4)
-    small.add(*_rows(0, 4), mistake=np.array([False, True, False, False]))   # slot 1 holds a mistake
-    small.add(*_rows(4, 6))                                                  # ...overwritten (write 9)
-    idx = small.indices(np.random.default_rng(4), 200, 0.0, 1.0)
-    assert len(set(idx.tolist())) > 4                                        # stale: uniform draws
-    with pytest.raises(ValueError, match="mistake_capacity"):
-        ReplayBuffer(8, 3, mistake_capacity=-1)
-
-
-def test_an_agent_stores_as_mistakes_the_labels_its_greedy_action_misses():
-    """With ``mistake_share`` an agent marks the labelled transitions whose greedy action (its network
-    as it is when they are stored) is not the label; unlabelled ones never; without it, no ring."""
-    cfg = DQNConfig(learning_starts=8, batch_size=8, buffer_size=64, mistake_share=0.5, expert_weight=1.0)
-    agent = DQNAgent(cfg, 3, 11, seed=0)
-    obs = np.random.default_rng(0).normal(size=(16, 3)).astype(np.float32)
-    g = agent.greedy(obs)
-    expert = np.where(np.arange(16) % 2 == 0, g, (g + 1) % 11)   # odd rows: the label differs
-    expert[1] = -1                                               # unlabelled: no mistake
-    agent.observe(obs, g, np.zeros(16), obs, np.zeros(16, bool), expert=expert)
-    assert sorted(agent.buffer.mistake_writes[:agent.buffer.n_mistakes].tolist()) == list(range(3, 16, 2))
-    assert agent.update() is not None
-    off = DQNAgent(DQNConfig(learning_starts=8, batch_size=8, buffer_size=64), 3, 11, seed=0)
-    off.observe(obs, g, np.zeros(16), obs, np.zeros(16, bool), expert=expert)
-    assert len(off.buffer.mistake_writes) == 0 and off.buffer.n_mistakes == 0
-
-
-def test_weight_ema_averages_the_online_weights_after_every_step():
-    """``weight_ema``: after every gradient step the average moves (1 - d_n) of the way to the online
-    weights, d_n = min(d, (1 + n) / (10 + n)); off, none."""
-    cfg = DQNConfig(learning_starts=8, batch_size=8, buffer_size=64, gradient_steps=1, weight_ema=0.9)
-    obs = np.random.default_rng(0).normal(size=(16, 3)).astype(np.float32)
-    agent = DQNAgent(cfg, 3, 11, seed=0)
-    agent.observe(obs, np.arange(16) % 11, np.ones(16), obs, np.zeros(16, bool))
-    expect = [p.detach().clone() for p in agent.q.parameters()]
-    for n in range(30):
-        assert agent.update() is not None
-        d = min(0.9, (1 + n) / (10 + n))
-        expect = [e + (1 - d) * (p.detach() - e) for e, p in zip(expect, agent.q.parameters(), strict=True)]
-    snap = agent.average_snapshot()
-    for (name, p), e in zip(agent.q.named_parameters(), expect, strict=True):
-        torch.testing.assert_close(snap[name], e, rtol=1e-5, atol=1e-6)
-        assert not torch.equal(snap[name], p.detach())           # the average lags the online weights
-    qat = DQNAgent(dataclasses.replace(cfg, qat=True), 3, 11, seed=0)   # the ranges are the online network's
-    qat.observe(obs, np.arange(16) % 11, np.ones(16), obs, np.zeros(16, bool))
-    qat.update()
-    assert qat.q.act_max.max() > 0 and torch.equal(qat.average_snapshot()["act_max"], qat.q.act_max)
-    with pytest.raises(ValueError, match="weight_ema"):
-        DQNAgent(DQNConfig(), 3, 11).average_snapshot()
-
-
-# --------------------------------------------------------------------------------------------------
-# Config, schedule, update gating
-# --------------------------------------------------------------------------------------------------
 
 def test_config_matches_paper_and_validates():
     from nestrelay.config import load_config
@@ -694,7 +566,7 @@ def test_config_matches_paper_and_validates():
     # Table IV, plus advantage learning, the large-margin loss, the longer replay buffer, the
     # decision-state share and quantization-aware training as the preset sets them (the defaults,
     # 0, 10,000, 0 and false, are the paper's target, loss, buffer, uniform sampling and float training)
-    beyond = {k: d[k] for k in ("action_gap_alpha", "expert_weight", "expert_margin", "buffer_size",
+    beyond = {k: d[k] for k in ("action_gap_alpha", "teacher_weight", "teacher_margin", "buffer_size",
                                 "decision_share", "qat")}
     assert cfg == DQNConfig(**beyond) and cfg.hidden == (128, 64) and DQNConfig().buffer_size == 10000
     assert DQNConfig().decision_share == 0.0 and cfg.decision_share > 0
@@ -703,14 +575,9 @@ def test_config_matches_paper_and_validates():
                     ({"double_dqn": 1}, "double_dqn"), ({"train_every": 1.5}, "train_every"),
                     ({"learning_rate": float("nan")}, "learning_rate"),
                     ({"action_gap_alpha": 1.0}, "action_gap_alpha"), ({"action_gap_alpha": -0.1}, "action_gap_alpha"),
-                    ({"expert_weight": -1.0}, "expert_weight"), ({"expert_margin": float("inf")}, "expert_margin"),
+                    ({"teacher_weight": -1.0}, "teacher_weight"), ({"teacher_margin": float("inf")}, "teacher_margin"),
                     ({"qat": 1}, "qat"), ({"qat": "true"}, "qat"),
-                    ({"decision_share": 1.5}, "decision_share"), ({"decision_share": -0.1}, "decision_share"),
-                    ({"decision_share": 0.5, "mistake_share": 0.75}, "mistake_share"),
-                    ({"mistake_share": -0.1}, "mistake_share"), ({"mistake_memory": 0}, "mistake_memory"),
-                    ({"weight_ema": 1.0}, "weight_ema"), ({"weight_ema": -0.5}, "weight_ema"),
-                    ({"lr_end": 0.0}, "lr_end"), ({"lr_decay_episodes": -1}, "lr_decay_episodes"),
-                    ({"lr_decay_episodes": 2.5}, "lr_decay_episodes")]:
+                    ({"decision_share": 1.5}, "decision_share"), ({"decision_share": -0.1}, "decision_share")]:
         with pytest.raises(ValueError, match=key):
             DQNConfig(**kw)
     with pytest.raises(ValueError, match="nope"):
@@ -737,33 +604,6 @@ def test_epsilon_schedule():
     assert agent.epsilon(5) == pytest.approx(0.55)
     assert agent.epsilon(10) == pytest.approx(0.1) and agent.epsilon(1000) == pytest.approx(0.1)
     assert DQNAgent(DQNConfig(eps_decay_episodes=0), seed=0).epsilon(0) == 0.02
-
-
-def test_learning_rate_schedule_steps_as_the_reference():
-    """set_episode: linear from learning_rate to lr_end over lr_decay_episodes, then flat; constant
-    without a decay; the agent steps with the rate set (the autograd reference's networks after decayed
-    steps)."""
-    cfg = DQNConfig(learning_rate=1e-3, lr_end=1e-4, lr_decay_episodes=10)
-    agent = DQNAgent(cfg, seed=0)
-    assert agent.lr == 1e-3 and agent.set_episode(0) == 1e-3
-    assert agent.set_episode(5) == pytest.approx(5.5e-4) and agent.lr == pytest.approx(5.5e-4)
-    assert agent.set_episode(10) == pytest.approx(1e-4) and agent.set_episode(10**9) == pytest.approx(1e-4)
-    assert DQNAgent(DQNConfig(learning_rate=2e-3), seed=0).set_episode(500) == 2e-3   # no decay: constant
-    a_np = DQNAgent(cfg, seed=3)
-    a_th = TorchReference(a_np)
-    a_ref = DQNAgent(cfg, seed=3)   # the same steps at the initial rate
-    rng = np.random.default_rng(0)
-    for k in range(20):
-        b = ReplayBatch(*(torch.cat([t] * 8) for t in _batch(rng, 4)))
-        a_np.set_episode(k)
-        a_np.train_step(b)
-        a_th.train_step(b, lr=a_np.lr)
-        a_ref.train_step(b)
-    assert a_th.optimizer.param_groups[0]["lr"] == pytest.approx(1e-4)
-    _assert_same_networks(a_np, a_th)
-    # a smaller rate took other steps than the constant one
-    pairs = zip(a_np.q.parameters(), a_ref.q.parameters(), strict=True)
-    assert max(float((p - q).detach().abs().max()) for p, q in pairs) > 1e-5
 
 
 def test_update_gating_and_act():
@@ -834,38 +674,38 @@ def test_td_target_by_hand(double, alpha):
 
 def test_large_margin_loss_by_hand():
     lam, margin = 2.5, 3.0
-    agent = DQNAgent(DQNConfig(expert_weight=lam, expert_margin=margin), seed=1)
+    agent = DQNAgent(DQNConfig(teacher_weight=lam, teacher_margin=margin), seed=1)
     plain = DQNAgent(DQNConfig(), seed=1)
     batch = _batch(np.random.default_rng(2))
     with torch.no_grad():
         q = agent.q(batch.obs).numpy().astype(np.float64)
     excess = 0.0
-    for i, a_e in enumerate(batch.experts.numpy()):
+    for i, a_e in enumerate(batch.teacher_actions.numpy()):
         if a_e >= 0:   # max_a [Q(s, a) + l (a != a_E)] - Q(s, a_E)
             excess += max(q[i, a] + (margin if a != a_e else 0.0) for a in range(11)) - q[i, a_e]
     assert excess > 0
     loss, loss_td = agent.train_step(batch), plain.train_step(batch)
     assert loss == pytest.approx(loss_td + lam * excess / 4, rel=1e-5)
     # labels only where given: with every label -1 the loss is the TD loss
-    unlabelled = batch._replace(experts=torch.full((4,), -1, dtype=torch.int64))
-    again = DQNAgent(DQNConfig(expert_weight=lam, expert_margin=margin), seed=1)
+    unlabelled = batch._replace(teacher_actions=torch.full((4,), -1, dtype=torch.int64))
+    again = DQNAgent(DQNConfig(teacher_weight=lam, teacher_margin=margin), seed=1)
     assert again.train_step(unlabelled) == pytest.approx(loss_td, rel=1e-6)
 
 
-def test_large_margin_loss_moves_the_greedy_action_to_the_expert():
-    agent = DQNAgent(DQNConfig(expert_weight=10.0, expert_margin=1.0, learning_starts=32, gamma=0.0),
+def test_large_margin_loss_moves_the_greedy_action_to_the_teachers():
+    agent = DQNAgent(DQNConfig(teacher_weight=10.0, teacher_margin=1.0, learning_starts=32, gamma=0.0),
                      seed=0)
     rng = np.random.default_rng(0)
     obs = rng.normal(size=(64, 26)).astype(np.float32)
-    expert = (obs[:, 0] > 0).astype(np.int64) * 9 + 1   # set 1 or set 10 by the sign of feature 0
-    agent.observe(obs, np.zeros(64, np.int64), np.zeros(64), obs, np.ones(64, bool), expert=expert)
+    teacher_action = (obs[:, 0] > 0).astype(np.int64) * 9 + 1   # set 1 or set 10 by the sign of feature 0
+    agent.observe(obs, np.zeros(64, np.int64), np.zeros(64), obs, np.ones(64, bool), teacher_action=teacher_action)
     for _ in range(400):
         agent.update()
-    assert (agent.greedy(obs) == expert).mean() > 0.95
+    assert (agent.greedy(obs) == teacher_action).mean() > 0.95
 
 
 def test_numpy_step_matches_torch_autograd_and_adam():
-    cfg = DQNConfig(learning_rate=1e-3, expert_weight=0.5, expert_margin=0.8)
+    cfg = DQNConfig(learning_rate=1e-3, teacher_weight=0.5, teacher_margin=0.8)
     a_np = DQNAgent(cfg, seed=3)
     a_th = TorchReference(a_np)
     rng = np.random.default_rng(0)
@@ -895,7 +735,7 @@ def test_numpy_step_matches_torch_with_qat(one_thread):
     ranges move identically (moving average of the batch maxima) and the target network copies them."""
     from trainer.networks import fake_quant_weight
 
-    cfg = DQNConfig(learning_rate=1e-3, expert_weight=0.5, expert_margin=0.8, action_gap_alpha=0.5, qat=True)
+    cfg = DQNConfig(learning_rate=1e-3, teacher_weight=0.5, teacher_margin=0.8, action_gap_alpha=0.5, qat=True)
     a_np = DQNAgent(cfg, seed=3)
     a_th = TorchReference(a_np)
     rng = np.random.default_rng(0)
@@ -1105,14 +945,15 @@ def test_stacked_candidates_train_as_they_would_alone(one_thread):
     norm = ObsNormalizer(np.zeros(26), np.full(26, 0.5), 6.0, 6.0 / 127)
     rng = np.random.default_rng(0)
     obs = rng.normal(0, 4, (600, 26)).astype(np.float32)
-    expert = np.where(rng.random(600) < 0.5, rng.integers(0, 11, 600), -1)
+    teacher_action = np.where(rng.random(600) < 0.5, rng.integers(0, 11, 600), -1)
     act, rew, done = rng.integers(0, 11, 600), rng.normal(size=600), rng.random(600) < 0.05
     kw = {"normalizer": norm, "symmetries": phase_rotations(4)}
     stacked = DQNAgent(cfg, seed=[5, 9], **kw)
     alone = [DQNAgent(cfg, seed=s, **kw) for s in (5, 9)]
     for c, a in enumerate(alone):
         for agent, cand in ((a, 0), (stacked, c)):
-            agent.observe(obs[:300], act[:300], rew[:300], obs[1:301], done[:300], expert=expert[:300], candidate=cand)
+            agent.observe(obs[:300], act[:300], rew[:300], obs[1:301], done[:300],
+                          teacher_action=teacher_action[:300], candidate=cand)
     for calls in [(3, 5), (0, 2), (4, 4), (1, 0)] * 4:
         losses = stacked.update(np.array(calls))
         for a, n in zip(alone, calls, strict=True):

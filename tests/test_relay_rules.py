@@ -1,4 +1,5 @@
-"""The relay agent's rules (trainer/relay.py) against docs/relay_agent.md."""
+"""The relay agent's parts (trainer/frontend.py, observation.py, counter.py, breaker.py, rewards.py and
+agent.py) against docs/relay_agent.md."""
 
 from __future__ import annotations
 
@@ -10,20 +11,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from trainer import relay
-from trainer.relay import (
-    AgentConfig,
-    Breaker,
-    CounterMachine,
-    FrontEnd,
-    History,
-    RewardConfig,
-    build_observation,
-    dft_coefficients,
-    k_channel,
-    magnitude_pu,
-    reward,
-)
+from trainer.agent import AgentConfig
+from trainer.breaker import Breaker
+from trainer.counter import CounterMachine
+from trainer.frontend import FrontEnd, dft_coefficients, k_channel, magnitude_pu
+from trainer.observation import History, build_observation
+from trainer.rewards import BACKUP, MAIN, OUTSIDE, RewardConfig, reward
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -321,7 +314,7 @@ def test_history_and_observation_layout():
 # Rewards
 # --------------------------------------------------------------------------------------------------
 
-O, M, BK = relay.OUTSIDE, relay.MAIN, relay.BACKUP
+O, M, BK = OUTSIDE, MAIN, BACKUP
 REWARD_CASES = [
     # fault_present, zone, primary_failed, trip, expected
     (False, O, False, True, -150.0), (False, O, False, False, 3.0),
@@ -403,8 +396,6 @@ def test_configs_match_paper_toml():
     assert AgentConfig.from_mapping({"obs_clip": 12, "norm_std_floor_i_pu": 0.1}).obs_clip == 12
     floors = AgentConfig(norm_std_floor_i_pu=2.0, norm_std_floor_v_pu=0.5, history=2).std_floors()
     assert floors.tolist() == [2.0, 2.0, 2.0, 0.5, 0.5, 0.5] * 2
-    assert AgentConfig().from_zero() is None
-    assert AgentConfig(current_from_zero=True, history=2).from_zero().tolist() == ([True] * 3 + [False] * 3) * 2
 
 
 @pytest.mark.parametrize("kw,key", [
@@ -455,8 +446,6 @@ def test_configs_match_paper_toml():
     ({"monotone_countdown_relays": [1]}, "monotone_countdown_relays"),
     ({"decline_reset_rel": 1.0}, "decline_reset_rel"),
     ({"decline_reset_rel": -0.1}, "decline_reset_rel"), ({"decline_reset_rel": True}, "decline_reset_rel"),
-    ({"current_from_zero": 1}, "current_from_zero"), ({"current_from_zero": "true"}, "current_from_zero"),
-    ({"current_zero_input": 1}, "current_zero_input"), ({"current_zero_input": True}, "needs current_from_zero"),
 ])
 def test_agent_config_validation(kw, key):
     with pytest.raises(ValueError, match=key):

@@ -18,27 +18,23 @@ docs/relay_agent.md section 7; the episode record feeds the failure classifier
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from emulator.plant.scenarios import Scenarios
 from emulator.plant.section import Zone
 from emulator.plant.stepper import PlantStepper
+from trainer.breaker import Breaker
+from trainer.counter import CounterMachine
 from trainer.failures import EpisodeRecord
-from trainer.plant import Plant
-from trainer.relay import (
-    Breaker,
-    CounterMachine,
-    FrontEnd,
-    History,
-    ResetInterlock,
-    StepBackstop,
-    build_observation,
-    decline_reset,
-    monotone_countdown,
-    reward,
-    supervise,
-)
+from trainer.frontend import FrontEnd
+from trainer.observation import History, build_observation
+from trainer.relay_rules import ResetInterlock, StepBackstop, decline_reset, monotone_countdown, supervise
+from trainer.rewards import reward
+
+if TYPE_CHECKING:   # the set-up is passed in (an annotation only): trainer.setup runs this simulator
+    from trainer.setup import Setup
 
 
 @dataclass
@@ -53,7 +49,7 @@ class StepResult:
 class FeederSim:
     """B episodes of the relay section in lockstep. ``reset(scen)`` then ``step(...)`` ``n_steps`` times."""
 
-    def __init__(self, plant: Plant, n_steps: int, rng: np.random.Generator):
+    def __init__(self, plant: Setup, n_steps: int, rng: np.random.Generator):
         self.plant = plant
         self.n_steps = int(n_steps)
         self.rng = rng
@@ -156,7 +152,7 @@ class FeederSim:
     def step(self, actions: np.ndarray | None = None, trips: np.ndarray | None = None) -> StepResult:
         """Advance one sample. ``actions`` (B, R) int, chosen on the current observation, feed the counter
         machines through section 4a's rules where the calibration has them on: the monotone countdown,
-        the decline reset, the overcurrent supervision and the reset interlock (``trainer.relay``; the
+        the decline reset, the overcurrent supervision and the reset interlock (``trainer.relay_rules``; the
         caller's array is not changed), the step backstop tripping beside them; ``trips`` (B, R) bool,
         where given, are direct trip decisions (conventional relays) and bypass them all."""
         B, R, n = self.B, self.R, self.n
@@ -190,9 +186,6 @@ class FeederSim:
         if cost:
             arm = (actions >= 1) & (actions <= self.plant.agent.counter_max)
             rew -= np.float32(cost) * (arm & ~present[:, None])
-        cost = self.plant.reward.armed_cost
-        if cost:
-            rew -= np.float32(cost) * (self.counter.active.reshape(B, R) & ~present[:, None])
         rew *= live
         self.trip_step[trip & (self.trip_step < 0)] = n
         self.breaker.command(trip.reshape(B * R), n, self.stuck)

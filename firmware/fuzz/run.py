@@ -155,14 +155,14 @@ def untrained_export(folder: Path) -> Path:
     so the same tables every time), made once in ``folder``; returns its export folder."""
     from nestrelay.config import load_config
     from nestrelay.export_stage import export_untrained
-    from trainer.plant import build_plant
+    from trainer.setup import build_setup
 
     export = folder / "export"
     if not (export / "manifest.json").exists():
         shutil.rmtree(folder, ignore_errors=True)
         folder.mkdir(parents=True)
         config = load_config()
-        export_untrained(config, build_plant(config), folder)
+        export_untrained(config, build_setup(config), folder)
     return export
 
 
