@@ -24,6 +24,12 @@ class Clock(enum.Enum):
         raise EmulatorError(f"unknown clock {text!r} (expected one of {', '.join(c.value for c in cls)})")
 
 
+# The faults and attacks of the injection campaign nestrelay demo runs (emulator/inject.py)
+DEMO_INJECT = ("loss=0.05", "corrupt=0.01", "breaker-fail=0.05", "silent=R4", "noise=0.01", "saturation=0.8",
+               "delay=2", "forge", "replay", "stale", "flood", "masquerade")
+_TEXT_LISTS = ("demo_inject",)
+
+
 @dataclass(frozen=True)
 class EmulatorConfig:
     bitrate: int = 500_000             # CAN bit rate, bit/s
@@ -37,6 +43,8 @@ class EmulatorConfig:
     episode_gap_ms: float = 10.0       # idle bus time between episodes run back to back
     demo_episodes: int = 50            # nestrelay demo: episodes per Table V class through the emulator
     attack_period_ms: float = 5.0      # an injected attack's frames: one (a flood: a burst) every this long
+    demo_inject_episodes: int = 3      # nestrelay demo's injection campaign: episodes per fault class per injection
+    demo_inject: tuple[str, ...] = DEMO_INJECT   # ... and its injections (``--inject`` texts), one run each
 
     @classmethod
     def from_dict(cls, d: Mapping) -> EmulatorConfig:
@@ -44,8 +52,14 @@ class EmulatorConfig:
         unknown = sorted(set(d) - names)
         if unknown:
             raise EmulatorError(f"emulator: unknown key {unknown[0]!r}")
-        cfg = cls(**dict(d))
+        cfg = cls(**{k: tuple(v) if k in _TEXT_LISTS and isinstance(v, list) else v for k, v in d.items()})
+        for key in _TEXT_LISTS:
+            v = getattr(cfg, key)
+            if not isinstance(v, tuple) or not all(isinstance(x, str) for x in v):
+                raise EmulatorError(f"emulator.{key}: expected a list of strings, got {v!r}")
         for f in fields(cls):
+            if f.name in _TEXT_LISTS:
+                continue
             v = getattr(cfg, f.name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
                 raise EmulatorError(f"emulator.{f.name}: expected a number, got {v!r}")
@@ -59,8 +73,9 @@ class EmulatorConfig:
             raise EmulatorError(f"emulator.episode_gap_ms: must be >= 0, got {cfg.episode_gap_ms}")
         if int(cfg.trip_burst) != cfg.trip_burst or cfg.trip_burst < 1:
             raise EmulatorError(f"emulator.trip_burst: an integer >= 1, got {cfg.trip_burst}")
-        if int(cfg.demo_episodes) != cfg.demo_episodes or cfg.demo_episodes < 1:
-            raise EmulatorError(f"emulator.demo_episodes: an integer >= 1, got {cfg.demo_episodes}")
+        for key in ("demo_episodes", "demo_inject_episodes"):
+            if int(getattr(cfg, key)) != getattr(cfg, key) or getattr(cfg, key) < 1:
+                raise EmulatorError(f"emulator.{key}: an integer >= 1, got {getattr(cfg, key)}")
         if int(cfg.heartbeat_timeout) != cfg.heartbeat_timeout or cfg.heartbeat_timeout < 1:
             raise EmulatorError(f"emulator.heartbeat_timeout: an integer >= 1, got {cfg.heartbeat_timeout}")
         return cfg

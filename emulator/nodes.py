@@ -30,21 +30,30 @@ class Runtime(Protocol):
     def breaker_opened(self, relay: int, t_s: float) -> None: ...
 
 
+HEARTBEAT_GRACE = 0.5        # periods a heartbeat may be late (bus latency, a HIL process's jitter) before it is missed
+
+
 class HeartbeatWatch:
-    """Notices a relay gone silent: no heartbeat for ``timeout`` periods (counted once per episode)."""
+    """Notices a relay gone silent: no heartbeat for ``timeout`` periods (``detected``: counted once
+    per silence); ``missed`` counts every heartbeat more than ``HEARTBEAT_GRACE`` periods overdue."""
 
     def __init__(self, hb_id: int, period_s: float, timeout: int):
-        self.hb_id, self.limit_s = hb_id, period_s * timeout
+        self.hb_id, self.period_s, self.limit_s = hb_id, period_s, period_s * timeout
         self.detected = 0
+        self.missed = 0
 
     def reset(self, t_s: float) -> None:
-        self.last_s, self.silent = t_s, False
+        self.last_s, self.silent, self._counted = t_s, False, 0
 
     def seen(self, frame: can.Message, t_s: float) -> None:
         if frame.arbitration_id == self.hb_id:
-            self.last_s, self.silent = t_s, False
+            self.last_s, self.silent, self._counted = t_s, False, 0
 
     def check(self, t_s: float) -> None:
+        overdue = int((t_s - self.last_s) / self.period_s - HEARTBEAT_GRACE)
+        if overdue > self._counted:
+            self.missed += overdue - self._counted
+            self._counted = overdue
         if not self.silent and t_s - self.last_s > self.limit_s:
             self.silent = True
             self.detected += 1

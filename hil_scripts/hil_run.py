@@ -11,10 +11,17 @@ breakers act on valid trip frames only. A monitor thread logs every frame (candu
 Reported (JSON on stdout and in ``--out``/hil.json): faults cleared by primary and backup, uncleared;
 trip-frame latency across processes (relay's send -> breaker's receive: p50, p99, max) and every
 frame's latency to the monitor by kind; the relays' lateness on their samples (jitter: p50, p99,
-max) and deadline misses (a sample handled more than one sample period late; the plant's too).
+max) and deadline misses (a sample handled more than one sample period late; the plant's too); every
+listener's heartbeat watch (breakers watch their relay, relays the relays downstream): heartbeats
+missed and silences noticed.
+
+``--inject silent=RELAY`` kills that relay's process (SIGKILL) at the first fault's inception, or
+``--kill-at S`` seconds after the first sample: it takes no more samples and sends nothing, so its
+faults are left to the relay upstream, and its breaker and that relay count its missing heartbeats.
 
     .venv/bin/python hil_scripts/hil_run.py --policies runs/x --bus udp_multicast --episodes 10
     .venv/bin/python hil_scripts/hil_run.py --policies runs/x --bus socketcan --channel vcan0   (in the VM)
+    .venv/bin/python hil_scripts/hil_run.py --policies runs/x --episodes 6 --inject silent=R4
 """
 
 from __future__ import annotations
@@ -73,7 +80,29 @@ def _bus(kind: str, channel):
     return open_bus(BusKind.parse(kind), channel)
 
 
-def relay_process(r, name, arrays, keys_file, names, cfg, t0, pipe, kind, channel):
+def _watches(codec, watched, cfg, t_s):
+    """Heartbeat watches of the relays ``watched`` (indices), started at ``t_s``. The HIL bus runs
+    continuously, so a listener's watch runs for the whole run (the co-simulation restarts its own
+    with every episode)."""
+    from emulator.can.codec import FrameKind
+    from emulator.nodes import HeartbeatWatch
+
+    out = [HeartbeatWatch(codec.frame_id(FrameKind.HEARTBEAT, r), cfg.heartbeat_ms / 1e3, cfg.heartbeat_timeout)
+           for r in watched]
+    for w in out:
+        w.reset(t_s)
+    return out
+
+
+def _watch_report(watches, watched) -> list:
+    return [{"relay": int(r), "missed": w.missed, "detected": w.detected} for r, w in zip(watched, watches,
+                                                                                          strict=True)]
+
+
+def relay_process(r, name, arrays, keys_file, names, cfg, t0, pipe, kind, channel, children):
+    """Relay ``r``: its firmware on the plant's samples (through ``pipe``), trip frames and heartbeats
+    on the bus (from its first episode on, every ``heartbeat_ms``, with its firmware's last output),
+    and a watch on the heartbeats of the relays downstream (``children``)."""
     from emulator.can.codec import Codec
     from emulator.can.secoc import KeyStore, Sealer
     from emulator.nodes import RelayNode
@@ -83,14 +112,18 @@ def relay_process(r, name, arrays, keys_file, names, cfg, t0, pipe, kind, channe
     fw = Firmware(Tables.from_arrays(arrays))
     bus = _bus(kind, channel)
     rt = ProcRuntime(bus, t0)
-    node = RelayNode(r, name, Codec.default(), Sealer(r, keys), cfg, rt)
+    codec = Codec.default()
+    node = RelayNode(r, name, codec, Sealer(r, keys), cfg, rt)
+    watches: list = []
     late, trips = [], []
     hb_s = cfg.heartbeat_ms / 1e3
 
-    def beat(t, ep):
-        if ep == node._episode and fw.last is not None:
+    def beat(t):
+        if fw.last is not None:
             node.heartbeat(rt.now(), fw.last)
-            rt.at(t + hb_s, lambda tt: beat(tt, ep))
+        for w in watches:
+            w.check(rt.now())
+        rt.at(t + hb_s, beat)
 
     while True:
         if pipe.poll(rt.run_due()):
@@ -104,17 +137,23 @@ def relay_process(r, name, arrays, keys_file, names, cfg, t0, pipe, kind, channe
                     node.trip(rt.now(), fw.last.backstop)
             elif m[0] == "reset":
                 fw.prefill(m[1], 0)
-                fw.last = None
                 node.reset()
-                ep = node._episode
-                rt.at(rt.now() + hb_s, lambda tt, ep=ep: beat(tt, ep))
+                if node._episode == 1:          # the first episode: heartbeats and watches start
+                    watches = _watches(codec, children, cfg, rt.now())
+                    rt.at(rt.now() + hb_s, beat)
             elif m[0] == "stop":
-                pipe.send({"sent": rt.sent, "late": late, "trips": trips})
+                pipe.send({"sent": rt.sent, "late": late, "trips": trips,
+                           "watches": _watch_report(watches, children)})
                 bus.shutdown()
                 return
+        while (frame := bus.recv(timeout=0)) is not None:
+            for w in watches:
+                w.seen(frame, rt.now())
 
 
 def breaker_process(r, keys_file, names, cfg, op_time_s, window_s, t0, pipe, kind, channel):
+    """Breaker ``r``: acts on valid trip frames from its relay only, and watches its relay's heartbeats
+    from the first episode on."""
     from emulator.can.codec import Codec
     from emulator.can.secoc import KeyStore, Sealer, Verifier
     from emulator.nodes import BreakerNode
@@ -122,8 +161,16 @@ def breaker_process(r, keys_file, names, cfg, op_time_s, window_s, t0, pipe, kin
     keys = KeyStore.load(keys_file, names)
     bus = _bus(kind, channel)
     rt = ProcRuntime(bus, t0, plant_pipe=pipe)
-    node = BreakerNode(r, f"breaker_{r}", Codec.default(), Sealer(r, keys), Verifier(keys, window_s), op_time_s,
+    codec = Codec.default()
+    node = BreakerNode(r, f"breaker_{r}", codec, Sealer(r, keys), Verifier(keys, window_s), op_time_s,
                        cfg, rt)
+    watches: list = []
+    hb_s = cfg.heartbeat_ms / 1e3
+
+    def check(t):
+        watches[0].check(rt.now())
+        rt.at(t + hb_s, check)
+
     received = []
     while True:
         wait = rt.run_due()
@@ -131,8 +178,12 @@ def breaker_process(r, keys_file, names, cfg, op_time_s, window_s, t0, pipe, kin
             m = pipe.recv()
             if m[0] == "reset":
                 node.reset(m[1], rt.now())
+                if not watches:
+                    watches = _watches(codec, [r], cfg, rt.now())
+                    rt.at(rt.now() + hb_s, check)
             elif m[0] == "stop":
-                pipe.send({"sent": rt.sent, "received": received, "rejected": dict(node.rejected)})
+                pipe.send({"sent": rt.sent, "received": received, "rejected": dict(node.rejected),
+                           "watches": _watch_report(watches, [r])})
                 bus.shutdown()
                 return
         frame = bus.recv(timeout=wait)
@@ -141,6 +192,8 @@ def breaker_process(r, keys_file, names, cfg, op_time_s, window_s, t0, pipe, kin
             if frame.arbitration_id == node.trip_id:
                 received.append((frame.arbitration_id, bytes(frame.data), t))
             node.on_frame(frame, t)
+            for w in watches:
+                w.seen(frame, t)
 
 
 def _stats_ms(x) -> dict:
@@ -180,14 +233,17 @@ def run(args) -> dict:
     scen, who, s = ev.table_draw(plant, args.cls, args.episodes, int(config.data["nested"]["seed"]) + 100)
     ctx = mp.get_context("fork")
     t0 = time.monotonic()
-    relays, breakers, procs = [], [], []
+    silent = silent_relay(args.inject, names)
+    children = [tuple(c for c in range(R) if setup.parents[c] == r) for r in range(R)]
+    relays, breakers, procs, relay_procs = [], [], [], []
     for r, name in enumerate(names):
         a, b = ctx.Pipe()
         p = ctx.Process(target=relay_process, daemon=True,
                         args=(r, name, dict(int8[name].tables.arrays), keys_file, names, cfg, t0, b, args.bus,
-                              args.channel))
+                              args.channel, children[r]))
         relays.append(a)
         procs.append(p)
+        relay_procs.append(p)
         a, b = ctx.Pipe()
         p = ctx.Process(target=breaker_process, args=(r, keys_file, names, cfg, setup.op_steps * dt,
                                                       cfg.freshness_window_ms / 1e3, t0, b, args.bus, args.channel),
@@ -217,12 +273,23 @@ def run(args) -> dict:
     src = setup.stepper
     src.presolve(scen, np.arange(len(scen)))
     misses, episodes = 0, []
+    alive = np.ones(R, dtype=bool)
+    killed_at_s, t_first = None, None
+
+    def kill(t_s):
+        """The silent relay's process killed (SIGKILL): it sends nothing more, and takes no samples."""
+        nonlocal killed_at_s
+        relay_procs[silent].kill()
+        relay_procs[silent].join()
+        alive[silent], killed_at_s = False, t_s
+
     for b in range(len(scen)):
         scen1 = scen.subset(np.array([b]))
         pre = src.reset(scen1, ev.episode_noise(plant, s, [b]), [b])
         stuck = np.asarray(scen1.breaker_fail[0], dtype=bool)
         for r in range(R):
-            relays[r].send(("reset", pre[0, r]))
+            if alive[r]:
+                relays[r].send(("reset", pre[0, r]))
             breakers[r].send(("reset", bool(stuck[r])))
         marker.fault_marker(prt.now(), 0, -1, b)
         time.sleep(0.02)
@@ -252,19 +319,24 @@ def run(args) -> dict:
                 last = min(last, int(src.cleared_step[0]) + setup.settle_steps)
             if src.has_fault[0] and n == f:
                 marker.fault_marker(t_due - dt, int(scen1.faults.ftype[0]), owner, b)
+            t_first = t_due if t_first is None else t_first
+            if silent is not None and killed_at_s is None and (
+                    src.has_fault[0] and n == f if args.kill_at == KILL_AT_FAULT
+                    else t_due - t_first >= float(args.kill_at)):
+                kill(t_due - t_first)
             codes = src.codes(n, n + 1)[0, 0]
-            for r in range(R):
+            for r in np.flatnonzero(alive):
                 relays[r].send(("sample", n, codes[r], bool(closed[r]), t_due))
             n += 1
         episodes.append({"owner": owner, "cleared_step": int(src.cleared_step[0]),
                          "cleared_by": int(src.cleared_by[0]), "stuck": stuck.tolist(),
                          "beyond": bool(owner >= 0 and stuck[src.clears[owner + 1]].all())})
-    time.sleep(0.2)
-    results = []
-    for pipe in (*relays, *breakers):
+    # every listener had time to notice a relay silent since the last episode
+    time.sleep(0.2 if killed_at_s is None else (cfg.heartbeat_timeout + 1) * cfg.heartbeat_ms / 1e3)
+    live = [relays[r] for r in np.flatnonzero(alive)]
+    for pipe in (*live, *breakers):
         pipe.send(("stop",))
-    for pipe in (*relays, *breakers):
-        results.append(pipe.recv())
+    results = [pipe.recv() for pipe in (*live, *breakers)]
     stop.set()
     th.join()
     log.stop()
@@ -272,7 +344,9 @@ def run(args) -> dict:
         p.join(timeout=5)
     bus.shutdown()
     mon.shutdown()
-    rel, brk = results[:R], results[R:]
+    rel, brk = results[:len(live)], results[len(live):]
+    listeners = [(names[r], res) for r, res in zip(np.flatnonzero(alive), rel, strict=True)] \
+        + [(f"breaker_{names[r]}", res) for r, res in enumerate(brk)]
     sent = {(i, d): t for res in results for i, d, t in res["sent"]}
     got = {(i, d): t for i, d, t in seen}
     trip_lat = [t - sent[(i, d)] for res in brk for i, d, t in res["received"] if (i, d) in sent]
@@ -296,7 +370,43 @@ def run(args) -> dict:
         "sample_lateness_ms": _stats_ms(late), "deadline_misses": {
             "plant": misses, "relays": int((late > dt).sum()), "samples": int(late.size)},
         "frames_logged": len(seen), "rejected": [b_["rejected"] for b_ in brk],
+        "silent": None if silent is None else {"relay": names[silent], "kill_at": args.kill_at,
+                                               "killed_at_s": None if killed_at_s is None else round(killed_at_s, 4)},
+        "heartbeat_watches": [{"listener": who, **w, "relay": names[w["relay"]]} for who, res in listeners
+                              for w in res["watches"]],
         "log": str(out / "hil.log")}}
+
+
+KILL_AT_FAULT = "fault"
+
+
+def silent_relay(inject: str | None, names) -> int | None:
+    """The relay ``--inject silent=RELAY`` names (its index), or None; the HIL run injects nothing else."""
+    if inject is None:
+        return None
+    from emulator.config import EmulatorError
+    from emulator.inject import InjectKind, parse_inject
+
+    try:
+        i = parse_inject(inject, names)
+    except EmulatorError as exc:
+        raise SystemExit(f"hil_run: {exc}") from None
+    if i.kind is not InjectKind.SILENT:
+        raise SystemExit(f"hil_run: --inject {inject!r}: the HIL run injects silent=RELAY only (the emulator "
+                         "injects the rest: nestrelay emulate --inject)")
+    return list(names).index(i.value)
+
+
+def kill_at(text: str) -> str:
+    """``--kill-at``: 'fault' or seconds >= 0."""
+    if text == KILL_AT_FAULT:
+        return text
+    try:
+        if float(text) >= 0:
+            return text
+    except ValueError:
+        pass
+    raise argparse.ArgumentTypeError(f"{text!r}: '{KILL_AT_FAULT}' or seconds >= 0")
 
 
 def in_private_netns() -> bool:
@@ -319,6 +429,12 @@ def main(argv=None) -> int:
                    choices=("local_fault", "backup", "remote_fault", "no_fault"))
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--out", default="runs/hil")
+    p.add_argument("--inject", default=None, metavar="silent=RELAY",
+                   help="kill that relay's process mid-run (see --kill-at); its breaker and the relay upstream "
+                        "count its missing heartbeats")
+    p.add_argument("--kill-at", type=kill_at, default=KILL_AT_FAULT,
+                   help="when the silent relay's process is killed: 'fault' (the first fault's inception, the "
+                        "default) or seconds after the first episode's first sample")
     args = p.parse_args(argv)
     if args.bus == "udp_multicast" and not in_private_netns():
         import shlex

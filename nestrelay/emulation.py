@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +23,7 @@ from nestrelay.errors import UserError
 from nestrelay.pipeline import build_plant_or_fail, eval_config, typed_section
 
 CLASS_NAMES = ("local_fault", "backup", "remote_fault", "no_fault")
+LISTED_EPISODES = 20              # uncleared episodes listed per class (their numbers, for diagnosis)
 
 
 def emulator_config(config):
@@ -98,16 +100,62 @@ def _outcome_stats(plant, outcomes) -> dict:
     c["clearing_s"] = [float(ep.open_s[ep.cleared_by] - ep.t_inception_s) for ep in outcomes
                        if ep.owner >= 0 and ep.cleared_step >= 0 and ep.cleared_by >= 0
                        and not math.isnan(ep.open_s[ep.cleared_by])]
-    c["uncleared_episodes"] = c["uncleared_episodes"][:20]
+    c["uncleared_episodes"] = c["uncleared_episodes"][:LISTED_EPISODES]
     return c
+
+
+def trip_wait_stats():
+    """The emulator's bus statistics, with each trip frame's wait for the bus (queued -> start of its
+    transmission) besides its latency: the delay other traffic (a flood) imposes on a trip frame."""
+    from emulator.cosim import BusStats
+
+    class TripWaitStats(BusStats):
+        def __init__(self):
+            super().__init__()
+            self.trip_wait_s: list[float] = []
+
+        def add(self, kind: str, tx) -> None:
+            super().add(kind, tx)
+            if kind == "TRIP":
+                self.trip_wait_s.append(tx.queue_delay_s)
+
+    return TripWaitStats()
+
+
+@dataclass(frozen=True)
+class Loaded:
+    """What every emulator run on one set of policies shares: the plant, the int8 firmware policies and
+    their bank in the evaluation's simulator (``rl_int8``)."""
+
+    plant: object
+    int8: dict
+    bank: object
+
+
+def load_policies_for_emulation(config, policies_dir: Path, plant=None) -> Loaded:
+    """The plant (built from ``config`` unless given) and the export's int8 policies, checked: every
+    relay has tables, and they hold the plant's section 4a rules (``firmware_bank``)."""
+    from nestrelay.export_stage import firmware_bank
+    from nestrelay.pipeline import int8_policies_for
+
+    plant = plant if plant is not None else build_plant_or_fail(config)
+    int8 = int8_policies_for(policies_dir)
+    if int8 is None:
+        raise UserError(f"--policies: no export in {Path(policies_dir) / 'export'} (run nestrelay export first)")
+    missing = [r for r in plant.section.names if r not in int8]
+    if missing:
+        raise UserError(f"{Path(policies_dir) / 'export'}: no firmware tables for {', '.join(missing)}")
+    return Loaded(plant, int8, firmware_bank(plant, int8))
 
 
 def run_emulation(config, policies_dir: Path, out: Path, classes=CLASS_NAMES, episodes: int | None = None,
                   bus: str = "virtual", channel: str | None = None, clock: str = "virtual",
                   log_path: Path | None = None, keys_path: Path | None = None, progress: bool = True,
-                  keep: list | None = None, inject: tuple[str, ...] = ()) -> dict:
+                  keep: list | None = None, inject: tuple[str, ...] = (), loaded: Loaded | None = None,
+                  plots: bool = True) -> dict:
     """Run the classes' episodes in the emulator; returns the report's ``emulator`` section (and appends
-    every episode's ``EpisodeOutcome`` to ``keep`` if given)."""
+    every episode's ``EpisodeOutcome`` to ``keep`` if given). ``loaded``: the plant and policies of an
+    earlier run on the same ``policies_dir`` (a campaign); ``plots``: write ``bus_response_times.png``."""
     import can
     from tqdm.auto import tqdm
 
@@ -115,15 +163,11 @@ def run_emulation(config, policies_dir: Path, out: Path, classes=CLASS_NAMES, ep
     from emulator.config import Clock, EmulatorError
     from emulator.cosim import FeederEmulator
     from emulator.recorder import EpisodeTimes, response_ms, stats_ms, times_from_log
-    from nestrelay.export_stage import firmware_bank
-    from nestrelay.pipeline import int8_policies_for
     from trainer import evaluate as ev
     from trainer.failures import episode_failed
 
-    plant = build_plant_or_fail(config)
     ecfg = eval_config(config, episodes)
     emu = emulator_config(config)
-    names = plant.section.names
     for cname in classes:
         if cname not in CLASS_NAMES:
             raise UserError(f"--class: unknown class {cname!r} (expected one of {', '.join(CLASS_NAMES)}, all)")
@@ -133,6 +177,8 @@ def run_emulation(config, policies_dir: Path, out: Path, classes=CLASS_NAMES, ep
         raise UserError(str(exc)) from None
     from emulator.inject import InjectKind, parse_inject
 
+    plant = loaded.plant if loaded is not None else build_plant_or_fail(config)
+    names = plant.section.names
     try:
         injects = [parse_inject(text, names) for text in inject]
     except EmulatorError as exc:
@@ -140,13 +186,8 @@ def run_emulation(config, policies_dir: Path, out: Path, classes=CLASS_NAMES, ep
     kinds = {i.kind: i.value for i in injects}
     if len(kinds) != len(injects):
         raise UserError("--inject: each kind at most once")
-    int8 = int8_policies_for(policies_dir)
-    if int8 is None:
-        raise UserError(f"--policies: no export in {Path(policies_dir) / 'export'} (run nestrelay export first)")
-    missing = [r for r in names if r not in int8]
-    if missing:
-        raise UserError(f"{Path(policies_dir) / 'export'}: no firmware tables for {', '.join(missing)}")
-    bank = firmware_bank(plant, int8)     # checks the tables hold the plant's section 4a rules
+    loaded = loaded or load_policies_for_emulation(config, policies_dir, plant)
+    int8, bank = loaded.int8, loaded.bank
     out.mkdir(parents=True, exist_ok=True)
     keys, keys_file = load_keys(keys_path, names, out)
     setup = feeder_setup(plant, ecfg, kinds.get(InjectKind.NOISE))
@@ -164,6 +205,7 @@ def run_emulation(config, policies_dir: Path, out: Path, classes=CLASS_NAMES, ep
                                   inject=injects, seed=seed)
     except ValueError as exc:           # EmulatorError, the CAN layer's CanConfigError
         raise UserError(str(exc).splitlines()[0]) from None
+    emulator.stats = trip_wait_stats()
     per_class, outcomes_all, agree_n, agree_eq, mismatched = {}, [], 0, 0, []
     wall = 0.0
     sim_s = 0.0
@@ -202,9 +244,10 @@ def run_emulation(config, policies_dir: Path, out: Path, classes=CLASS_NAMES, ep
                  for o in outcomes_all]
     resp = response_ms(own_times, setup.parents)
     stats = emulator.stats
-    from nestrelay.report import plot_bus_response
+    if plots:
+        from nestrelay.report import plot_bus_response
 
-    plot_bus_response(resp, out / "bus_response_times.png")
+        plot_bus_response(resp, out / "bus_response_times.png")
     totals = {k: sum(c[k] for c in per_class.values()) for k in
               ("faults", "faults_cleared", "cleared_primary", "cleared_backup", "uncleared", "faults_beyond_protection",
                "spurious_trips", "unauthorized_breaker_operations")}
@@ -212,15 +255,20 @@ def run_emulation(config, policies_dir: Path, out: Path, classes=CLASS_NAMES, ep
     rejected = {k: sum(b.rejected[k] for b in emulator.breakers) for k in ("mac", "replay", "stale", "malformed")}
     injected = None
     if injects:
-        flood = stats.latency_s.get("TRIP", []) if InjectKind.FLOOD in kinds else None
         injected = {"kinds": [str(i) for i in injects], **totals,
                     "clearing_time_ms": stats_ms(np.asarray(clearing) * 1e3), "rejected": rejected,
+                    "uncleared_episodes": [{"class": c, "episode": e} for c, d in per_class.items()
+                                           for e in d["uncleared_episodes"]][:LISTED_EPISODES],
+                    "trip_frame_latency_ms": stats_ms(np.asarray(stats.latency_s.get("TRIP", [])) * 1e3),
                     "silent_detected": {"by_breaker": sum(b.watch.detected for b in emulator.breakers),
                                         "by_upstream_relay": sum(w.detected for r in emulator.relays
                                                                  for w in r.watches)},
+                    "missed_heartbeats": {"by_breaker": sum(b.watch.missed for b in emulator.breakers),
+                                          "by_upstream_relay": sum(w.missed for r in emulator.relays
+                                                                   for w in r.watches)},
                     "lost_frames": stats.lost, "corrupted_frames": stats.corrupted}
-        if flood is not None:
-            injected["trip_frame_delay_ms"] = stats_ms(np.asarray(flood) * 1e3)
+        if InjectKind.FLOOD in kinds:
+            injected["trip_frame_delay_ms"] = stats_ms(np.asarray(stats.trip_wait_s) * 1e3)
     span = max(emulator.t_s, 1e-9)
     result = {
         "episodes": len(outcomes_all), **totals,
@@ -236,7 +284,7 @@ def run_emulation(config, policies_dir: Path, out: Path, classes=CLASS_NAMES, ep
                 "frame_latency_ms": {k: stats_ms(np.asarray(v) * 1e3) for k, v in sorted(stats.latency_s.items())},
                 "rejected": rejected},
         "injected": injected,
-        "plots": ["bus_response_times.png"],
+        "plots": ["bus_response_times.png"] if plots else [],
         "bus": bus_kind.value, "channel": emulator.channel, "clock": clock_kind.value,
         "deadline_misses": emulator.deadline_misses, "seed": seed, "config": config.path,
         "config_sha256": config.sha256, "keys": str(keys_file),
@@ -250,3 +298,23 @@ def run_emulation(config, policies_dir: Path, out: Path, classes=CLASS_NAMES, ep
             np.allclose(from_log[r][k], resp[r][k], rtol=0, atol=2e-3) and len(from_log[r][k]) == len(resp[r][k])
             for r in resp for k in ("trip_frame", "breaker_open"))
     return result
+
+
+CAMPAIGN_CLASSES = ("local_fault", "backup")     # the classes with a fault inside the section to clear
+
+
+def run_campaign(config, policies_dir: Path, out: Path, injections, episodes: int, progress: bool = True,
+                 loaded: Loaded | None = None, classes=CAMPAIGN_CLASSES) -> dict:
+    """One emulator run per injection (an ``--inject`` text) on the same ``episodes`` per class of
+    ``classes``: the report's ``injection_campaign`` (one row per injection, its ``emulator.injected``
+    counts). Every fault of a row is counted once: ``faults == cleared_primary + cleared_backup +
+    uncleared + faults_beyond_protection``."""
+    loaded = loaded or load_policies_for_emulation(config, policies_dir)
+    rows = []
+    for text in injections:
+        res = run_emulation(config, policies_dir, out, classes, episodes, progress=progress, inject=(text,),
+                            loaded=loaded, plots=False)
+        rows.append({"inject": text, "episodes": res["episodes"], "wall_s": res["wall_s"],
+                     **{k: v for k, v in res["injected"].items() if k != "kinds"}})
+    return {"classes": list(classes), "episodes_per_class": int(episodes),
+            "seed": int(config.data["nested"]["seed"]) + 100, "rows": rows}

@@ -140,6 +140,32 @@ def emulator_lines(e: dict) -> list[str]:
     return lines
 
 
+def injection_lines(c: dict) -> list[str]:
+    """The report's injection campaign (``nestrelay.emulation.run_campaign``): one row per injection."""
+    classes = " and ".join(x.replace("_", " ") for x in c["classes"])
+    lines = ["## Fault and attack injection (emulator)", "",
+             f"One emulator run per injection on the same {c['episodes_per_class']} episodes per class ({classes}, "
+             f"seed {c['seed']}). Every fault is counted once: faults = cleared by primary + by backup + uncleared "
+             "+ beyond protection (every breaker able to clear it stuck). Clearing time: inception to the breaker "
+             "that cleared it open. Rejected: trip frames the breakers dropped, by kind.", "",
+             "| injection | episodes | faults | cleared by primary | by backup | uncleared | beyond protection | "
+             "spurious trips | unauthorized breaker operations | clearing time median / p95 / max (ms) | "
+             "rejected mac / replay / stale / malformed |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in c["rows"]:
+        t, rej = r["clearing_time_ms"], r["rejected"]
+        lines.append(f"| `{r['inject']}` | {r['episodes']} | {r['faults']} | {r['cleared_primary']} | "
+                     f"{r['cleared_backup']} | {r['uncleared']} | {r['faults_beyond_protection']} | "
+                     f"{r['spurious_trips']} | {r['unauthorized_breaker_operations']} | {t['median']} / {t['p95']} / "
+                     f"{t['max']} | {rej['mac']} / {rej['replay']} / {rej['stale']} / {rej['malformed']} |")
+    for r in c["rows"]:
+        if "trip_frame_delay_ms" in r:
+            d = r["trip_frame_delay_ms"]
+            lines += ["", f"Under `{r['inject']}` a trip frame waited for the bus (queued -> its transmission "
+                          f"starts) median {d['median']} ms, p95 {d['p95']}, max {d['max']} (n {d['n']})."]
+    lines.append("")
+    return lines
+
+
 def plot_learning_curves(curves: dict, path: Path, seeds: list[int]) -> None:
     plt = _plt()
     panels = [("R5", "reward", "R5: episodic reward"), ("R5", "failure_rate", "R5: failure rate"),
@@ -289,6 +315,8 @@ def markdown(report: dict) -> str:
         lines.append("")
     if report.get("emulator"):
         lines += emulator_lines(report["emulator"])
+    if report.get("injection_campaign"):
+        lines += injection_lines(report["injection_campaign"])
     tr = report.get("training")
     if tr:
         lines += ["## Training", "", f"Wall time {tr['wall_s']} s per seed, seeds {tr['seeds']}, "

@@ -2,8 +2,9 @@
 
 Nested training, export of every policy to int8 ONNX and C tables with the firmware built and
 parity-checked, evaluation of RL (float and int8 firmware) against both baselines, the int8 firmware
-on a virtual CAN bus (the emulator, ``[emulator] demo_episodes`` per class), and the report
-(`report.json`, `report.md`, PNG plots) in `runs/demo/` (or --out).
+on a virtual CAN bus (the emulator, ``[emulator] demo_episodes`` per class), a short fault and attack
+injection campaign on it (``[emulator] demo_inject``, ``demo_inject_episodes`` per fault class each),
+and the report (`report.json`, `report.md`, PNG plots) in `runs/demo/` (or --out).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ def add_arguments(parser):
 
 def run(args):
     from nestrelay.commands.emulate import summary_lines
-    from nestrelay.emulation import run_emulation
+    from nestrelay.emulation import emulator_config, load_policies_for_emulation, run_campaign, run_emulation
     from nestrelay.export_stage import load_firmware_policies, run_export
     from nestrelay.pipeline import run_evaluation, run_training, write_atomic, write_json
     from nestrelay.report import markdown
@@ -31,21 +32,30 @@ def run(args):
     progress = not args.no_progress
     t0 = time.perf_counter()
     print(f"[demo] config {config.path}, seed {config.data['nested']['seed']}, output {out}")
-    print("[demo] 1/4 nested training")
+    print("[demo] 1/5 nested training")
     training = run_training(config, out, progress=progress)
     print(f"[demo]     done in {training['wall_s']} s")
-    print("[demo] 2/4 export (ONNX, int8 QDQ, C tables) and firmware build")
+    print("[demo] 2/5 export (ONNX, int8 QDQ, C tables) and firmware build")
     export = run_export(config, out, out / "export", progress=progress)
-    print("[demo] 3/4 evaluation against the threshold and inverse-time baselines")
+    print("[demo] 3/5 evaluation against the threshold and inverse-time baselines")
     int8 = load_firmware_policies(out / "export")
     evaluation = run_evaluation(config, out, out, progress=progress, int8_policies=int8)
-    episodes = int(config.data["emulator"]["demo_episodes"])
-    print(f"[demo] 4/4 the int8 firmware on a virtual CAN bus ({episodes} episodes per class)")
-    emulator = run_emulation(config, out, out, episodes=episodes, log_path=out / "can.log", progress=progress)
+    ecfg = emulator_config(config)
+    print(f"[demo] 4/5 the int8 firmware on a virtual CAN bus ({ecfg.demo_episodes} episodes per class)")
+    loaded = load_policies_for_emulation(config, out)
+    emulator = run_emulation(config, out, out, episodes=ecfg.demo_episodes, log_path=out / "can.log",
+                             progress=progress, loaded=loaded)
     print("\n".join(f"[demo]     {line.strip()}" for line in summary_lines(emulator)))
+    print(f"[demo] 5/5 fault and attack injection: {len(ecfg.demo_inject)} runs of {ecfg.demo_inject_episodes} "
+          "episodes per fault class")
+    t_campaign = time.perf_counter()
+    campaign = run_campaign(config, out, out, ecfg.demo_inject, ecfg.demo_inject_episodes, progress, loaded)
+    campaign["wall_s"] = round(time.perf_counter() - t_campaign, 1)
+    print(f"[demo]     done in {campaign['wall_s']} s")
     report = {**{k: evaluation[k] for k in ("failure_rates", "response_time_ms", "robustness", "security")},
               "training": training, "export": export, "settings": evaluation["settings"],
               "current_study": evaluation["current_study"], "meta": evaluation["meta"], "emulator": emulator,
+              "injection_campaign": campaign,
               "plots": ["learning_curves.png", *evaluation["plots"], *emulator["plots"]],
               "wall_s": round(time.perf_counter() - t0, 1)}
     if (out / "bench.json").exists():   # `nestrelay bench --out` into this folder before

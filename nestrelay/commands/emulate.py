@@ -18,8 +18,8 @@ CLASSES = ("local_fault", "backup", "remote_fault", "no_fault")
 
 def add_arguments(parser):
     parser.add_argument("--policies", required=True, help="folder with the policies and their export/")
-    parser.add_argument("--class", dest="cls", default="all", choices=(*CLASSES, "all"),
-                        help="Table V class to run (default: all)")
+    parser.add_argument("--class", dest="cls", action="append", default=None, choices=(*CLASSES, "all"),
+                        help="Table V class to run (repeatable; default: all)")
     parser.add_argument("--episodes", type=int, default=200, help="episodes per class (default: 200)")
     parser.add_argument("--bus", default="virtual", choices=("virtual", "socketcan", "udp_multicast"),
                         help="python-can interface (default: virtual)")
@@ -41,11 +41,13 @@ def summary_lines(e: dict) -> list[str]:
     def ms(d):
         return "no trip" if not d["n"] else f"median {d['median']} ms, p95 {d['p95']}, max {d['max']} (n {d['n']})"
 
-    a = e["agreement"]
+    a, inj = e["agreement"], e["injected"]
     agree = (f"  agreement with evaluate's rl_int8: {a['episodes_equal']} / {a['episodes_compared']} episodes"
-             if a else f"  injected: {', '.join(e['injected']['kinds'])} (no comparison with evaluate); clearing "
-                       f"time {e['injected']['clearing_time_ms']}; silent relays noticed "
-                       f"{e['injected']['silent_detected']}")
+             if a else f"  injected: {', '.join(inj['kinds'])} (no comparison with evaluate); clearing time "
+                       f"{ms(inj['clearing_time_ms'])}; silent relays noticed {inj['silent_detected']}, missed "
+                       f"heartbeats {inj['missed_heartbeats']}"
+                       + (f"; trip frames' wait for the bus {ms(inj['trip_frame_delay_ms'])}"
+                          if "trip_frame_delay_ms" in inj else ""))
     return [f"emulator: {e['episodes']} episodes on the {e['bus']} bus ({e['clock']} clock), "
             f"realtime factor {e['realtime_factor']}",
             f"  faults {e['faults']}: cleared {e['faults_cleared']} (primary {e['cleared_primary']}, backup "
@@ -69,7 +71,7 @@ def run(args):
     if args.bus == "socketcan" and not args.channel:
         raise UserError("--bus socketcan needs --channel (e.g. vcan0)")
     out = Path(args.out or policies / "emulation")
-    classes = CLASSES if args.cls == "all" else (args.cls,)
+    classes = CLASSES if not args.cls or "all" in args.cls else tuple(dict.fromkeys(args.cls))
     result = run_emulation(config, policies, out, classes, args.episodes, args.bus, args.channel, args.clock,
                            Path(args.log) if args.log else None, Path(args.keys) if args.keys else None,
                            not args.no_progress, inject=tuple(args.inject))

@@ -1,0 +1,99 @@
+"""Fault and attack injection campaigns (nestrelay.emulation.run_campaign): one emulator run per
+injection on the same fault episodes. Under every fault and attack every fault is cleared by its
+primary or its backup or counted beyond protection (every breaker able to clear it stuck), the counts
+add up, and no breaker opens without a valid trip frame from its own relay."""
+
+import json
+import math
+import os
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+# the issue's checks: the equipment's faults, then the attacks on the bus
+CHECKS = ("loss=0.05", "corrupt=0.01", "breaker-fail=0.05", "silent=R4", "noise=0.01", "saturation=0.8", "delay=2",
+          "forge", "replay", "stale", "flood", "masquerade")
+# episodes per fault class per injection of the slow campaign (the measured campaign in
+# emulator/README.md runs 500 per class through the CLI)
+CAMPAIGN_EPISODES = int(os.environ.get("NESTRELAY_CAMPAIGN_EPISODES", "20"))
+FLOOD_TRIP_WAIT_MAX_MS = 1.0      # a trip frame waits for the frame on the bus and other relays' trips, not the flood
+REJECTED_BY = {"forge": "mac", "masquerade": "mac", "replay": "replay", "stale": "stale"}
+
+
+def check_row(row: dict, faults: int) -> None:
+    """The invariants of one injection's counts (``emulator.injected``)."""
+    where = row["inject"]
+    assert row["faults"] == faults, where
+    assert row["faults"] == row["cleared_primary"] + row["cleared_backup"] + row["uncleared"] \
+        + row["faults_beyond_protection"], where
+    assert row["faults_cleared"] == row["cleared_primary"] + row["cleared_backup"], where
+    assert row["uncleared"] == 0 and row["uncleared_episodes"] == [], (where, row["uncleared_episodes"])
+    assert row["unauthorized_breaker_operations"] == 0, where
+    assert row["clearing_time_ms"]["n"] == row["faults_cleared"], where
+    kind = where.partition("=")[0]
+    if kind in REJECTED_BY:
+        assert row["rejected"][REJECTED_BY[kind]] > 0, where
+    else:
+        assert row["rejected"] == {"mac": 0, "replay": 0, "stale": 0, "malformed": 0}, where
+    if kind == "loss":
+        assert row["lost_frames"] > 0
+    if kind == "corrupt":
+        assert row["corrupted_frames"] > 0
+    if kind == "flood":
+        assert 0 < row["trip_frame_delay_ms"]["n"] and row["trip_frame_delay_ms"]["max"] < FLOOD_TRIP_WAIT_MAX_MS
+    else:
+        assert "trip_frame_delay_ms" not in row
+
+
+def test_a_short_campaign_fills_its_report_table(random_export, tmp_path):
+    """Two injections, one episode per fault class: a row each, schema-valid, and the report's table."""
+    from nestrelay.config import load_config
+    from nestrelay.emulation import run_campaign
+    from nestrelay.report import injection_lines
+
+    camp = run_campaign(load_config(), random_export, tmp_path, ("loss=0.05", "forge"), 1, progress=False)
+    camp["wall_s"] = 0.0
+    schema = json.loads((ROOT / "docs" / "report.schema.json").read_text())
+    jsonschema.Draft202012Validator({"$defs": schema["$defs"], "$ref": "#/$defs/injection_campaign"}).validate(camp)
+    assert [r["inject"] for r in camp["rows"]] == ["loss=0.05", "forge"]
+    for row in camp["rows"]:
+        check_row(row, faults=2)
+    table = [line for line in injection_lines(camp) if line.startswith("| `")]
+    assert len(table) == 2 and table[1].startswith("| `forge` | 2 | 2 |")
+
+
+def test_a_silent_relay_never_opens_its_breaker_and_its_faults_go_to_backup(random_export, tmp_path, quick_plant):
+    from nestrelay.config import load_config
+    from nestrelay.emulation import run_emulation
+
+    kept = []
+    res = run_emulation(load_config(), random_export, tmp_path, classes=("local_fault", "no_fault"), episodes=8,
+                        progress=False, inject=("silent=R4",), keep=kept)
+    r4 = quick_plant.section.names.index("R4")
+    assert all(math.isnan(o.trip_frame_s[r4]) and math.isnan(o.open_s[r4]) for o in kept)
+    own = [o for o in kept if o.owner == r4]
+    assert own and all(o.cleared_step >= 0 and o.cleared_by != r4 for o in own)
+    # no-fault episodes run the horizon: R4's breaker and the relay upstream notice it silent in each
+    quiet = sum(o.owner < 0 for o in kept)
+    inj = res["injected"]
+    assert inj["silent_detected"] == {"by_breaker": quiet, "by_upstream_relay": quiet}
+    assert inj["missed_heartbeats"]["by_breaker"] == inj["missed_heartbeats"]["by_upstream_relay"] > 0
+    assert np.isfinite([o.open_s[o.cleared_by] for o in own]).all()
+
+
+@pytest.mark.slow
+def test_the_campaign_of_every_fault_and_attack_clears_every_fault_and_opens_nothing_unauthorized(random_export,
+                                                                                               tmp_path):
+    """CAMPAIGN_EPISODES per fault class (local fault, backup) under each injection of the checks."""
+    from nestrelay.config import load_config
+    from nestrelay.emulation import CAMPAIGN_CLASSES, run_campaign
+
+    camp = run_campaign(load_config(), random_export, tmp_path, CHECKS, CAMPAIGN_EPISODES, progress=False)
+    assert [r["inject"] for r in camp["rows"]] == list(CHECKS)
+    for row in camp["rows"]:
+        check_row(row, faults=len(CAMPAIGN_CLASSES) * CAMPAIGN_EPISODES)
+    flood = next(r for r in camp["rows"] if r["inject"] == "flood")
+    print(f"\nflood: trip frames' wait for the bus {flood['trip_frame_delay_ms']} ms")
