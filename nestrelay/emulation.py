@@ -105,18 +105,21 @@ def _outcome_stats(plant, outcomes) -> dict:
 
 
 def trip_wait_stats():
-    """The emulator's bus statistics, with each trip frame's wait for the bus (queued -> start of its
-    transmission) besides its latency: the delay other traffic (a flood) imposes on a trip frame."""
+    """The emulator's bus statistics, with every delivered trip frame's latency (queued -> end of its
+    transmission; a lost or corrupted frame has none) and its wait for the bus (queued -> start of its
+    transmission): the delay other traffic (a flood) imposes on a trip frame."""
     from emulator.cosim import BusStats
 
     class TripWaitStats(BusStats):
         def __init__(self):
             super().__init__()
+            self.trip_latency_s: list[float] = []
             self.trip_wait_s: list[float] = []
 
         def add(self, kind: str, tx) -> None:
             super().add(kind, tx)
-            if kind == "TRIP":
+            if kind == "TRIP" and tx.delivered:
+                self.trip_latency_s.append(tx.t_end_s - tx.t_queue_s)
                 self.trip_wait_s.append(tx.queue_delay_s)
 
     return TripWaitStats()
@@ -259,7 +262,7 @@ def run_emulation(config, policies_dir: Path, out: Path, classes=CLASS_NAMES, ep
                     "clearing_time_ms": stats_ms(np.asarray(clearing) * 1e3), "rejected": rejected,
                     "uncleared_episodes": [{"class": c, "episode": e} for c, d in per_class.items()
                                            for e in d["uncleared_episodes"]][:LISTED_EPISODES],
-                    "trip_frame_latency_ms": stats_ms(np.asarray(stats.latency_s.get("TRIP", [])) * 1e3),
+                    "trip_frame_latency_ms": stats_ms(np.asarray(stats.trip_latency_s) * 1e3),
                     "silent_detected": {"by_breaker": sum(b.watch.detected for b in emulator.breakers),
                                         "by_upstream_relay": sum(w.detected for r in emulator.relays
                                                                  for w in r.watches)},
