@@ -43,7 +43,7 @@ class EmulatorConfig:
     episode_gap_ms: float = 10.0       # idle bus time between episodes run back to back
     demo_episodes: int = 50            # nestrelay demo: episodes per Table V class through the emulator
     attack_period_ms: float = 5.0      # an injected attack's frames: one (a flood: a burst) every this long
-    demo_inject_episodes: int = 3      # nestrelay demo's injection campaign: episodes per fault class per injection
+    demo_inject_episodes: int = 5      # nestrelay demo's injection campaign: episodes per fault class per injection
     demo_inject: tuple[str, ...] = DEMO_INJECT   # ... and its injections (``--inject`` texts), one run each
 
     @classmethod

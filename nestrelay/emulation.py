@@ -125,6 +125,18 @@ def trip_wait_stats():
     return TripWaitStats()
 
 
+def parse_injections(texts, names, where: str | None = None) -> list:
+    """``--inject`` texts -> emulator.inject.Inject; a bad one is a one-line UserError (prefixed with
+    ``where``, e.g. the config key, if given)."""
+    from emulator.config import EmulatorError
+    from emulator.inject import parse_inject
+
+    try:
+        return [parse_inject(text, names) for text in texts]
+    except EmulatorError as exc:
+        raise UserError(str(exc) if where is None else f"{where}: {exc}") from None
+
+
 @dataclass(frozen=True)
 class Loaded:
     """What every emulator run on one set of policies shares: the plant, the int8 firmware policies and
@@ -178,14 +190,11 @@ def run_emulation(config, policies_dir: Path, out: Path, classes=CLASS_NAMES, ep
         bus_kind, clock_kind = BusKind.parse(bus), Clock.parse(clock)
     except (EmulatorError, ValueError) as exc:
         raise UserError(str(exc)) from None
-    from emulator.inject import InjectKind, parse_inject
+    from emulator.inject import InjectKind
 
     plant = loaded.plant if loaded is not None else build_plant_or_fail(config)
     names = plant.section.names
-    try:
-        injects = [parse_inject(text, names) for text in inject]
-    except EmulatorError as exc:
-        raise UserError(str(exc)) from None
+    injects = parse_injections(inject, names)
     kinds = {i.kind: i.value for i in injects}
     if len(kinds) != len(injects):
         raise UserError("--inject: each kind at most once")

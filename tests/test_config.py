@@ -21,7 +21,7 @@ ADDED = {"calibration": {"normal_episodes": 200, "normal_seed": 5, "normal_sampl
          "emulator": {"bitrate": 500000, "heartbeat_ms": 250.0, "status_period_ms": 1000.0,
                       "freshness_window_ms": 20.0, "trip_burst": 3, "trip_burst_gap_ms": 1.0, "trip_repeat_ms": 100.0,
                       "heartbeat_timeout": 3, "episode_gap_ms": 10.0, "demo_episodes": 50,
-                      "attack_period_ms": 5.0, "demo_inject_episodes": 3,
+                      "attack_period_ms": 5.0, "demo_inject_episodes": 5,
                       "demo_inject": ["loss=0.05", "corrupt=0.01", "breaker-fail=0.05", "silent=R4", "noise=0.01",
                                       "saturation=0.8", "delay=2", "forge", "replay", "stale", "flood", "masquerade"]}}
 

@@ -97,3 +97,15 @@ def test_the_campaign_of_every_fault_and_attack_clears_every_fault_and_opens_not
         check_row(row, faults=len(CAMPAIGN_CLASSES) * CAMPAIGN_EPISODES)
     flood = next(r for r in camp["rows"] if r["inject"] == "flood")
     print(f"\nflood: trip frames' wait for the bus {flood['trip_frame_delay_ms']} ms")
+
+
+def test_a_bad_demo_injection_fails_before_training(tmp_path):
+    """An entry of ``[emulator] demo_inject`` that is no injection: one line naming the key, exit
+    status 2, before anything is trained or written."""
+    from nestrelay.cli import main
+
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(f'extends = "{ROOT / "configs" / "quick.toml"}"\n[emulator]\ndemo_inject = ["loss=0.05", "jam"]\n')
+    out = tmp_path / "demo"
+    assert main(["demo", "--config", str(cfg), "--out", str(out), "--no-progress"]) == 2
+    assert not out.exists()

@@ -22,9 +22,15 @@ def add_arguments(parser):
 
 def run(args):
     from nestrelay.commands.emulate import summary_lines
-    from nestrelay.emulation import emulator_config, load_policies_for_emulation, run_campaign, run_emulation
+    from nestrelay.emulation import (
+        emulator_config,
+        load_policies_for_emulation,
+        parse_injections,
+        run_campaign,
+        run_emulation,
+    )
     from nestrelay.export_stage import load_firmware_policies, run_export
-    from nestrelay.pipeline import run_evaluation, run_training, write_atomic, write_json
+    from nestrelay.pipeline import build_plant_or_fail, run_evaluation, run_training, write_atomic, write_json
     from nestrelay.report import markdown
 
     config = load_config(args.config, args.seed)
@@ -32,6 +38,9 @@ def run(args):
     progress = not args.no_progress
     t0 = time.perf_counter()
     print(f"[demo] config {config.path}, seed {config.data['nested']['seed']}, output {out}")
+    ecfg = emulator_config(config)
+    parse_injections(ecfg.demo_inject, build_plant_or_fail(config).section.names,
+                     f"{config.path}: [emulator] demo_inject")     # a bad entry fails now, not after training
     print("[demo] 1/5 nested training")
     training = run_training(config, out, progress=progress)
     print(f"[demo]     done in {training['wall_s']} s")
@@ -40,7 +49,6 @@ def run(args):
     print("[demo] 3/5 evaluation against the threshold and inverse-time baselines")
     int8 = load_firmware_policies(out / "export")
     evaluation = run_evaluation(config, out, out, progress=progress, int8_policies=int8)
-    ecfg = emulator_config(config)
     print(f"[demo] 4/5 the int8 firmware on a virtual CAN bus ({ecfg.demo_episodes} episodes per class)")
     loaded = load_policies_for_emulation(config, out)
     emulator = run_emulation(config, out, out, episodes=ecfg.demo_episodes, log_path=out / "can.log",
