@@ -81,6 +81,8 @@ def _outcome_stats(plant, outcomes) -> dict:
         c["unauthorized_breaker_operations"] += ep.unauthorized
         own = ep.owner
         for r in np.flatnonzero(ep.trip_step >= 0):
+            if own >= 0 and ep.cleared_step >= 0 and r == ep.cleared_by:
+                continue             # the trip that cleared the section's fault (a remote backup's where nearer failed)
             s = int(ep.trip_step[r])
             present = own >= 0 and s >= ep.fault_step and (ep.cleared_step < 0 or s <= ep.cleared_step)
             if not present or zone[own + 1, r] == Zone.OUTSIDE:

@@ -109,3 +109,36 @@ def test_a_bad_demo_injection_fails_before_training(tmp_path):
     out = tmp_path / "demo"
     assert main(["demo", "--config", str(cfg), "--out", str(out), "--no-progress"]) == 2
     assert not out.exists()
+
+
+def _outcome(R, owner, trips, cleared_by, stuck=(), fault_step=100, cleared_step=140):
+    from emulator.cosim import EpisodeOutcome
+
+    nan = np.full(R, math.nan)
+    trip = np.full(R, -1, dtype=np.int64)
+    for r, s in trips.items():
+        trip[r] = s
+    return EpisodeOutcome(episode=0, owner=owner, fault_step=fault_step if owner >= 0 else -1, t0_s=0.0,
+                          t_inception_s=0.0, trip_step=trip, backstop=np.zeros(R, dtype=bool), trip_frame_s=nan,
+                          open_s=nan.copy(), status_open_s=nan, stuck=np.isin(np.arange(R), stuck),
+                          cleared_step=cleared_step if cleared_by >= 0 else -1, cleared_by=cleared_by, steps=200,
+                          unauthorized=0)
+
+
+def test_the_counts_of_a_remote_backup_an_overtrip_and_a_fault_beyond_protection(quick_plant):
+    """Hand-made outcomes on the section (R1..R5; R5's fault cleared, in order, by R5, R4, R2, R3):
+    R5's fault with R5 and R4 stuck, cleared by R2 (outside R2's zones, but the trip that cleared it: a
+    backup clearing, not a spurious trip); R3 tripping after R1's fault was cleared by R1 (spurious);
+    R3's fault with R3 stuck (nothing upstream: beyond protection); R2 tripping with no fault."""
+    from nestrelay.emulation import _outcome_stats
+
+    R1, R2, R3, R4, R5 = (quick_plant.section.names.index(r) for r in ("R1", "R2", "R3", "R4", "R5"))
+    R = 5
+    outs = [_outcome(R, R5, {R5: 120, R4: 125, R2: 135}, R2, stuck=(R5, R4)),
+            _outcome(R, R1, {R1: 120, R3: 150}, R1),
+            _outcome(R, R3, {R3: 120}, -1, stuck=(R3,)),
+            _outcome(R, -1, {R2: 50}, -1)]
+    c = _outcome_stats(quick_plant, outs)
+    assert (c["faults"], c["cleared_primary"], c["cleared_backup"], c["uncleared"], c["faults_beyond_protection"]) \
+        == (3, 1, 1, 0, 1)
+    assert c["spurious_trips"] == 2 and c["unauthorized_breaker_operations"] == 0
