@@ -214,8 +214,8 @@ CASES: tuple[Case, ...] = (
          "{tmp}/bad.toml: config key 'dqn' must be a table",
          config("dqn = 3\n")),
     Case("config key", "a relay table of strings for numbers", TRAIN,
-         "{tmp}/bad.toml: config key 'nested.guide_pickup_mult_relay' must be a table of numbers",
-         config('[nested]\nguide_pickup_mult_relay = { R1 = "x" }\n')),
+         "{tmp}/bad.toml: config key 'teacher.pickup_mult_relay' must be a table of numbers",
+         config('[teacher]\npickup_mult_relay = { R1 = "x" }\n')),
     Case("config key", "not a number (nan)", TRAIN,
          "{tmp}/bad.toml: config key 'dqn.learning_rate' must be finite, got nan",
          config("[dqn]\nlearning_rate = nan\n")),
@@ -403,7 +403,7 @@ CASES: tuple[Case, ...] = (
          "unknown benchmark 'nonsense' (expected one of plant, training, firmware, emulator, blas)"),
     Case("subcommand", "unknown subcommand", ("frobnicate",),
          "argument command: invalid choice: 'frobnicate' (choose from 'demo', 'plant', 'train', 'evaluate', "
-         "'export', 'emulate', 'diagnose', 'bench', 'config') (see nestrelay --help)"),
+         "'export', 'emulate', 'diagnose', 'teacher', 'bench', 'config') (see nestrelay --help)"),
     # checkpoints (policy_<relay>.pt and .json)
     Case("checkpoint", "truncated", ("export", "--policies", "{pol}", "--no-progress"),
          "checkpoint {tmp}/pol/policy_R5.pt: sha256 <hash>... does not match the metadata's <hash>... "

@@ -10,6 +10,10 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 LIBRARIES = ("trainer", "export", "emulator", "firmware")
+# drivers inside the library folders that sit above the CLI package, as hil_scripts/ does
+DRIVERS = {"firmware.fuzz.run": "the fuzz driver: makes its seed export through the pipeline",
+           "emulator.can.cgen": "the generator's command line (main) uses the CLI's one-line parser; "
+                                "its generators return strings and import nothing of nestrelay"}
 
 
 def _module_name(path: Path) -> str:
@@ -84,7 +88,7 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
 def test_no_library_imports_the_cli_package(package):
     graph = import_graph([package])
     bad = {m: sorted(i for i in imps if i == "nestrelay" or i.startswith("nestrelay."))
-           for m, imps in graph.items()}
+           for m, imps in graph.items() if m not in DRIVERS}
     assert {m: i for m, i in bad.items() if i} == {}
 
 
