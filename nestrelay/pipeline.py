@@ -254,9 +254,9 @@ class BankSpec:
     inverse_time: tuple       # (pickup_a (R,), time_dial (R,))
 
 
-def build_banks(spec: BankSpec, plant, loaded: dict | None = None) -> dict:
-    """``{method: bank}`` for ``spec`` on ``plant``, in the report's order (``loaded``: the float
-    policies if already loaded)."""
+def build_banks(spec: BankSpec, plant, loaded: dict | None = None, int8_policies: dict | None = None) -> dict:
+    """``{method: bank}`` for ``spec`` on ``plant``, in the report's order (``loaded``, ``int8_policies``:
+    the float and firmware policies if already loaded)."""
     from trainer import evaluate as ev
 
     loaded = loaded or load_policies(Path(spec.policies_dir), plant)
@@ -264,7 +264,8 @@ def build_banks(spec: BankSpec, plant, loaded: dict | None = None) -> dict:
     if spec.int8:
         from nestrelay.export_stage import firmware_bank, load_firmware_policies
 
-        banks["rl_int8"] = firmware_bank(plant, load_firmware_policies(Path(spec.policies_dir) / "export"))
+        int8_policies = int8_policies or load_firmware_policies(Path(spec.policies_dir) / "export")
+        banks["rl_int8"] = firmware_bank(plant, int8_policies)
     banks["threshold"] = ev.ThresholdBank(plant, *spec.threshold)
     banks["inverse_time"] = ev.InverseTimeRelays(plant, *spec.inverse_time, baseline_config(spec.config))
     return banks
@@ -326,12 +327,13 @@ class RayRunner:
 
 
 def run_evaluation(config, policies_dir: Path, out: Path, episodes: int | None = None, progress: bool = True,
-                   int8: bool = False, security_hours: float | None = None, workers: int = 1,
+                   int8_policies: dict | None = None, security_hours: float | None = None, workers: int = 1,
                    address: str | None = None) -> dict:
     """Table V, response times, robustness and security for every method on identical episodes;
-    writes the plots into ``out`` and returns the report sections. ``int8``: the export in
-    ``policies_dir/export`` runs too. ``workers`` > 1 or an ``address``: the runs go to Ray (a local
-    cluster of ``workers`` CPUs, or the cluster at ``address``), with the same results."""
+    writes the plots into ``out`` and returns the report sections. ``int8_policies``: the export's
+    firmware policies (``policies_dir/export``, loaded), run too as ``rl_int8``. ``workers`` > 1 or
+    an ``address``: the runs go to Ray (a local cluster of ``workers`` CPUs, or the cluster at
+    ``address``), with the same results."""
     import torch
 
     from nestrelay import report as rp
@@ -343,11 +345,11 @@ def run_evaluation(config, policies_dir: Path, out: Path, episodes: int | None =
     plant = build_setup_or_fail(config)
     seed = int(config.data["nested"]["seed"])
     study = ev.current_study(plant, ecfg.pdf_episodes, seed + 7)
-    spec = BankSpec(config, str(policies_dir), int8, ev.threshold_settings(plant, study, bcfg),
+    spec = BankSpec(config, str(policies_dir), int8_policies is not None, ev.threshold_settings(plant, study, bcfg),
                     ev.inverse_time_settings(plant, bcfg))
     (th_pick, th_delay), (it_pick, it_td) = spec.threshold, spec.inverse_time
     loaded = load_policies(policies_dir, plant)
-    banks = build_banks(spec, plant, loaded)
+    banks = build_banks(spec, plant, loaded, int8_policies)
     with ray_session(workers, address):
         runner = (RayRunner(spec, ecfg, progress) if workers > 1 or address
                   else ev.SerialRunner(plant, banks, ecfg, progress))

@@ -144,13 +144,14 @@ def test_evaluation_on_ray_is_the_serial_evaluation(tmp_path, random_export):
     tasks (a local cluster, one task per lockstep batch and per method's security hours, every worker
     building its own plant and banks, the int8 firmware among them) equal the serial run's."""
     from nestrelay.config import load_config
-    from nestrelay.pipeline import run_evaluation
+    from nestrelay.pipeline import int8_policies_for, run_evaluation
 
     cfg = load_config().with_overrides(evaluation={"robustness_pct": [0, 15], "security_hours": 0.001,
                                                    "security_segment_s": 1.0, "pdf_episodes": 20, "batch": 5})
     keys = ("failure_rates", "response_time_ms", "robustness", "security", "level_floor", "settings")
-    serial = run_evaluation(cfg, random_export, tmp_path / "serial", episodes=12, progress=False, int8=True)
-    on_ray = run_evaluation(cfg, random_export, tmp_path / "ray", episodes=12, progress=False, int8=True,
+    int8 = int8_policies_for(random_export)
+    serial = run_evaluation(cfg, random_export, tmp_path / "serial", episodes=12, progress=False, int8_policies=int8)
+    on_ray = run_evaluation(cfg, random_export, tmp_path / "ray", episodes=12, progress=False, int8_policies=int8,
                             workers=2)
     assert {k: on_ray[k] for k in keys} == {k: serial[k] for k in keys}
     assert set(serial["failure_rates"]["local_fault"]) == {"rl", "rl_int8", "threshold", "inverse_time"}

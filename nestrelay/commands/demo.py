@@ -31,7 +31,7 @@ def run(args):
         run_campaign,
         run_emulation,
     )
-    from nestrelay.export_stage import run_export
+    from nestrelay.export_stage import load_firmware_policies, run_export
     from nestrelay.pipeline import run_evaluation, run_training, write_atomic, write_json
     from nestrelay.report import markdown
 
@@ -49,7 +49,8 @@ def run(args):
     print("[demo] 2/5 export (ONNX, int8 QDQ, C tables) and firmware build")
     export = run_export(config, out, out / "export", progress=progress)
     print("[demo] 3/5 evaluation against the threshold and inverse-time baselines")
-    evaluation = run_evaluation(config, out, out, progress=progress, int8=True, workers=os.cpu_count() or 1)
+    evaluation = run_evaluation(config, out, out, progress=progress,
+                                int8_policies=load_firmware_policies(out / "export"), workers=os.cpu_count() or 1)
     print(f"[demo] 4/5 the int8 firmware on a virtual CAN bus ({ecfg.demo_episodes} episodes per class)")
     loaded = load_policies_for_emulation(config, out)
     emulator = run_emulation(config, out, out, episodes=ecfg.demo_episodes, log_path=out / "can.log",

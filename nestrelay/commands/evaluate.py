@@ -38,7 +38,7 @@ def run(args):
     out = Path(args.out or policies / "evaluation")
     if args.workers < 1:
         raise UserError(f"--workers must be >= 1, got {args.workers}")
-    int8 = not args.no_int8 and int8_policies_for(policies) is not None   # checked before the plant is built
+    int8 = None if args.no_int8 else int8_policies_for(policies)   # checked before the plant is built
     with staged_output(out) as tmp:
         result = run_evaluation(config, policies, tmp, args.episodes, not args.no_progress, int8,
                                 args.security_hours, args.workers, args.address)
