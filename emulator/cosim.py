@@ -94,11 +94,19 @@ class BusStats:
     lost: int = 0
     corrupted: int = 0
     busy_s: float = 0.0
-    latency_s: dict = field(default_factory=dict)       # frame kind -> [end - queue]
+    latency_s: dict = field(default_factory=dict)       # frame kind -> [end - queue] of delivered frames
 
     def add(self, kind: str, tx) -> None:
+        """Count one passage: a lost frame never reached the bus (no frame, no bus time); a corrupted
+        one took its bus time but delivered nothing, so only delivered frames have a latency."""
+        if tx.lost:
+            self.lost += 1
+            return
         self.frames += 1
         self.busy_s += tx.t_end_s - tx.t_start_s
+        if tx.corrupted:
+            self.corrupted += 1
+            return
         self.latency_s.setdefault(kind, []).append(tx.t_end_s - tx.t_queue_s)
 
 
@@ -212,11 +220,7 @@ class FeederEmulator:
         if kind is None:
             kind = self.codec.frame_kind(frame.arbitration_id).value   # MalformedFrame: not in the DBC
         self.stats.add(kind, tx)
-        if tx.lost:
-            self.stats.lost += 1
-            return
-        if tx.corrupted:
-            self.stats.corrupted += 1
+        if not tx.delivered:
             return
         self.tx.send(frame)
         got = self.rx.recv(timeout=2.0)
