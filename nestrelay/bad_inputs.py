@@ -368,6 +368,13 @@ CASES: tuple[Case, ...] = (
     Case("--workers", "zero", ("evaluate", "--policies", "{pol}", "--workers", "0"),
          "--workers must be >= 1, got 0",
          _with_pol),
+    Case("--compare", "missing file", ("evaluate", "--policies", "{pol}", "--compare", "{tmp}/nope.json"),
+         "--compare {tmp}/nope.json: cannot read it as JSON (FileNotFoundError)",
+         _with_pol),
+    Case("--compare", "not a Table V file", ("evaluate", "--policies", "{pol}", "--compare", "{tmp}/t.json"),
+         "--compare {tmp}/t.json: not a Table V file (failure_rates of rl for local_fault, backup, remote_fault, "
+         "no_fault, config, config_sha256 and seed)",
+         lambda ws: (_with_pol(ws), ws.write("t.json", '{"failure_rates": {}}'))),
     Case("--seeds", "zero", ("train", "--seeds", "0", "--out", "{tmp}/o"),
          "--seeds must be >= 1, got 0"),
     Case("--seed", "negative", ("train", "--seed", "-1", "--out", "{tmp}/o"),

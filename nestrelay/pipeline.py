@@ -70,6 +70,29 @@ def policies_folder(arg: str) -> Path:
     return folder
 
 
+def compare_row(path: str, classes) -> dict:
+    """A results-table row of another run's learned relays (float, method ``rl``) from its Table V file:
+    ``nestrelay diagnose --table --out DIR``'s table.json or ``nestrelay evaluate``'s evaluation.json.
+    ``classes``: the classes the row must have. One error line naming the file if it is not such a file."""
+    file = Path(path)
+    try:
+        data = json.loads(file.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise UserError(f"--compare {file}: cannot read it as JSON ({type(exc).__name__})") from None
+    meta = data.get("meta", data) if isinstance(data, dict) else {}
+    rates = data.get("failure_rates") if isinstance(data, dict) else None
+    try:
+        row = {c: {"rate": float(rates[c]["rl"]["rate"]), "ci": [float(x) for x in rates[c]["rl"]["ci"]],
+                   "n": int(rates[c]["rl"]["n"])} for c in classes}
+        seed = int(meta["training_seed"] if "training_seed" in meta else meta["seed"])
+        config, sha = str(meta["config"]), str(meta["config_sha256"])
+    except (KeyError, TypeError, ValueError, IndexError):
+        raise UserError(f"--compare {file}: not a Table V file (failure_rates of rl for "
+                        f"{', '.join(classes)}, config, config_sha256 and seed)") from None
+    return {"label": f"Learned relays of {Path(config).name} (float)", "config": config, "config_sha256": sha,
+            "seed": seed, "file": str(file), "failure_rates": row}
+
+
 def build_setup_or_fail(config):
     from emulator.plant.types import PlantError
     from trainer.setup import build_setup

@@ -224,6 +224,11 @@ def _failed_episodes(fr: dict, methods: list[str]) -> list[str]:
     return lines
 
 
+def _episodes(rates: dict) -> str:
+    """The episodes per class of a Table V row (class -> {n, ...}): "5000", or "5000/1000" where they differ."""
+    return "/".join(str(n) for n in dict.fromkeys(r["n"] for r in rates.values()))
+
+
 def markdown(report: dict) -> str:
     lines = ["# nestrelay report", ""]
     meta = report.get("meta", {})
@@ -236,21 +241,27 @@ def markdown(report: dict) -> str:
     fr = report.get("failure_rates")
     if fr:
         methods = [m for m in METHOD_LABELS if m in next(iter(fr.values()))]
-        n = {c: next(iter(row.values()))["n"] for c, row in fr.items()}
+        per_class = _episodes({c: next(iter(row.values())) for c, row in fr.items()})
         cfg = f"`{Path(str(meta.get('config', '?'))).name}` ({meta.get('config_sha256', '')[:8]})"
         lines += ["## Failure rates (the paper's Table V)", "",
-                  "Share of episodes failed (episodes per class: " + ", ".join(f"{c.replace('_', ' ')} {k}"
-                                                                             for c, k in n.items())
-                  + "), with 95% Wilson intervals; the seed is the training's (the evaluation draws with seed + 100); "
-                    "the paper's published figures first.", "",
-                  "| method | config (sha256) | seed | " + " | ".join(c.replace("_", " ") for c in fr) + " |",
-                  "|---|---|---|" + "---|" * len(fr)]
+                  "Share of episodes failed, with 95% Wilson intervals; the seed is the training's (the "
+                  "evaluation draws with seed + 100); the paper's published figures first.", "",
+                  "| method | config (sha256) | seed | episodes per class | "
+                  + " | ".join(c.replace("_", " ") for c in fr) + " |",
+                  "|---|---|---|---|" + "---|" * len(fr)]
         for label, k in (("Paper: conventional threshold (published)", 0), ("Paper: RL (published)", 1)):
-            lines.append(f"| {label} | - | - | " + " | ".join(_pct(PAPER_TABLE_V[c][k]) for c in fr) + " |")
+            lines.append(f"| {label} | - | - | - | " + " | ".join(_pct(PAPER_TABLE_V[c][k]) for c in fr) + " |")
+
+        def cells(rates: dict) -> str:
+            return " | ".join(f"{_pct(rates[c]['rate'])} [{_pct(rates[c]['ci'][0])}, {_pct(rates[c]['ci'][1])}]"
+                              for c in fr)
+
+        for row in report.get("compare", []):
+            lines.append(f"| {row['label']} | `{Path(row['config']).name}` ({row['config_sha256'][:8]}) | "
+                         f"{row['seed']} | {_episodes(row['failure_rates'])} | {cells(row['failure_rates'])} |")
         for m in methods:
-            cells = [f"{_pct(row[m]['rate'])} [{_pct(row[m]['ci'][0])}, {_pct(row[m]['ci'][1])}]"
-                     for row in fr.values()]
-            lines.append(f"| {METHOD_LABELS[m]} | {cfg} | {meta.get('seed')} | " + " | ".join(cells) + " |")
+            lines.append(f"| {METHOD_LABELS[m]} | {cfg} | {meta.get('seed')} | {per_class} | "
+                         + cells({c: row[m] for c, row in fr.items()}) + " |")
         lines += ["", "Per relay:", ""]
         for cname, row in fr.items():
             per = "; ".join(f"{METHOD_LABELS[m]}: "

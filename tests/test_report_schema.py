@@ -72,3 +72,28 @@ def test_a_tiny_demos_report_matches_the_schema(tmp_path):
     errors = [f"{e.json_path}: {e.message}" for e in validator().iter_errors(report)]
     assert errors == [] and intervals_not_holding(report) == []
     assert report["bench"]["plant"]["ratio"] > 0 and "## Benchmarks" in (out / "report.md").read_text()
+
+
+def test_a_compare_row_from_a_table_file_enters_the_schema_and_the_table(tmp_path):
+    """`evaluate --compare table.json`: another run's learned relays as a row of the results table,
+    with that run's config, hash, training seed and episodes; a file without them is refused."""
+    from nestrelay.errors import UserError
+    from nestrelay.pipeline import compare_row
+    from nestrelay.report import markdown
+
+    classes = ["local_fault", "backup", "remote_fault", "no_fault"]
+    rates = {c: {"rl": {"rate": 0.4, "ci": [0.3, 0.5], "n": 50, "per_relay": {}}} for c in classes}
+    table = tmp_path / "table.json"
+    table.write_text(json.dumps({"config": "/x/configs/paper.toml", "config_sha256": "e5c007ba" + "0" * 56,
+                                 "seed": 100, "training_seed": 0, "episodes_per_class": 50,
+                                 "failure_rates": rates}))
+    row = compare_row(str(table), classes)
+    assert validator("compare").is_valid([row]) and row["seed"] == 0
+    ours = {c: {m: {"rate": 0.0, "ci": [0.0, 0.1], "n": 20, "per_relay": {"R5": 0.0}, "listed": []}
+                for m in ("rl", "threshold", "inverse_time")} for c in classes}
+    md = markdown({"failure_rates": ours, "compare": [row], "meta": {"config": "q.toml", "seed": 3}})
+    assert "| Learned relays of paper.toml (float) | `paper.toml` (e5c007ba) | 0 | 50 | 40.00% [30.00%, 50.00%] |" in md
+    assert "| RL (float) | `q.toml` () | 3 | 20 | 0.00% [0.00%, 10.00%] |" in md
+    table.write_text(json.dumps({"failure_rates": rates}))
+    with pytest.raises(UserError, match="not a Table V file"):
+        compare_row(str(table), classes)

@@ -126,7 +126,8 @@ def _table(args, config, plant, learned, policies: Path, seed: int) -> int:
 
         banks["rl_int8"] = firmware_bank(plant, int8)
     rates = failure_rates(plant, banks, eval_config(config, args.episodes), seed, progress=not args.no_progress)
-    out = {"config": config.path, "config_sha256": config.sha256, "seed": seed, "episodes_per_class": args.episodes,
+    out = {"config": config.path, "config_sha256": config.sha256, "seed": seed,
+           "training_seed": int(config.data["nested"]["seed"]), "episodes_per_class": args.episodes,
            "failure_rates": rates}
     if args.out:
         write_json(Path(args.out) / "table.json", out)

@@ -24,12 +24,23 @@ def add_arguments(parser):
                         help="CPUs for a local Ray cluster (default: this machine's; 1: no Ray, this process)")
     parser.add_argument("--address", default=None,
                         help="a running Ray cluster for the runs (e.g. auto, ray://host:10001)")
+    parser.add_argument("--compare", action="append", default=[], metavar="FILE",
+                        help="another run's Table V (diagnose --table --out's table.json, or an evaluation.json): "
+                             "its learned relays become a row of the results table (repeatable)")
 
 
 def run(args):
     from export.common import write_atomic
-    from nestrelay.pipeline import int8_policies_for, policies_folder, run_evaluation, staged_output, write_json
+    from nestrelay.pipeline import (
+        compare_row,
+        int8_policies_for,
+        policies_folder,
+        run_evaluation,
+        staged_output,
+        write_json,
+    )
     from nestrelay.report import markdown
+    from trainer.evaluate import CLASSES
 
     config = load_config(args.config, args.seed)
     policies = policies_folder(args.policies)
@@ -39,9 +50,12 @@ def run(args):
     if args.workers < 1:
         raise UserError(f"--workers must be >= 1, got {args.workers}")
     int8 = None if args.no_int8 else int8_policies_for(policies)   # checked before the plant is built
+    compare = [compare_row(f, list(CLASSES)) for f in args.compare]
     with staged_output(out) as tmp:
         result = run_evaluation(config, policies, tmp, args.episodes, not args.no_progress, int8,
                                 args.security_hours, args.workers, args.address)
+        if compare:
+            result["compare"] = compare
         md = markdown(result)
         write_json(tmp / "evaluation.json", result)
         write_atomic(tmp / "evaluation.md", md)
