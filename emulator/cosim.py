@@ -163,6 +163,7 @@ class FeederEmulator:
         self._seq = itertools.count()
         self._opening: list[int] = []
         self.t_s = 0.0                # the bus clock at the start of the next episode
+        self._next_heartbeat_s = math.nan   # when the relays' next heartbeat is due (nan: none sent yet)
         self._outputs = (RelayBlock(self.firmwares), 0)   # the block that last ran the relays, their offset
         self.deadline_misses = 0
 
@@ -291,7 +292,7 @@ class FeederEmulator:
         self._heap.clear()
         self._opening.clear()
         for node in self.relays:
-            node.reset(t0)
+            node.reset()
         for r, node in enumerate(self.breakers):
             node.reset(stuck[r], t0)
         self.at(self.t_s, lambda tt: self.plant_node.fault_marker(tt, 0, -1, episode))   # the episode starts
@@ -301,8 +302,12 @@ class FeederEmulator:
         for inj in self.injections:
             if inj.episodes is None or episode in inj.episodes:
                 self.at(t(inj.step), lambda tt, inj=inj: self._inject(inj, tt, ep))
+        # heartbeats keep their period across episodes; one due in the gap or the pre-fault cycle goes
+        # out after sample 0 (with its output)
         hb = self.cfg.heartbeat_ms / 1e3
-        self.at(t0 + hb, lambda tt: self._heartbeats(tt, hb, ep))
+        due = t0 + hb if math.isnan(self._next_heartbeat_s) else max(self._next_heartbeat_s, t0 + dt)
+        self._next_heartbeat_s = due
+        self.at(due, lambda tt: self._heartbeats(tt, hb, ep))
         full = not has_fault or owner < 0            # nothing to clear: run to the horizon
         return _Episode(self, i, ep, t0, st.horizon_steps - 1, full, np.ones(R, dtype=bool))
 
@@ -342,7 +347,8 @@ class FeederEmulator:
             node.heartbeat(t_s, self._block_output(r))
         for w in [b.watch for b in self.breakers] + [w for node in self.relays for w in node.watches]:
             w.check(t_s)
-        self.at(t_s + period_s, lambda tt: self._heartbeats(tt, period_s, ep))
+        self._next_heartbeat_s = t_s + period_s
+        self.at(self._next_heartbeat_s, lambda tt: self._heartbeats(tt, period_s, ep))
 
 
 @dataclass(eq=False)

@@ -35,14 +35,14 @@ HEARTBEAT_GRACE = 0.5        # periods a heartbeat may be late (bus latency, a H
 
 class HeartbeatWatch:
     """Notices a relay gone silent: no heartbeat for ``timeout`` periods (``detected``: counted once
-    per silence); ``missed`` counts every heartbeat more than ``HEARTBEAT_GRACE`` periods overdue."""
+    per silence); ``missed`` counts every heartbeat more than ``HEARTBEAT_GRACE`` periods overdue.
+    It watches from ``t_s`` on, across episodes: the devices stay powered between test episodes, so a
+    relay silent for several short episodes is noticed once its silence outlasts the timeout."""
 
-    def __init__(self, hb_id: int, period_s: float, timeout: int):
+    def __init__(self, hb_id: int, period_s: float, timeout: int, t_s: float = 0.0):
         self.hb_id, self.period_s, self.limit_s = hb_id, period_s, period_s * timeout
         self.detected = 0
         self.missed = 0
-
-    def reset(self, t_s: float) -> None:
         self.last_s, self.silent, self._counted = t_s, False, 0
 
     def seen(self, frame: can.Message, t_s: float) -> None:
@@ -79,12 +79,10 @@ class RelayNode:
         """The identifiers ``on_frame`` acts on (its acceptance filter): its children's heartbeats."""
         return frozenset(w.hb_id for w in self.watches)
 
-    def reset(self, t_s: float = 0.0) -> None:
+    def reset(self) -> None:
         self._episode += 1           # timers of the previous episode fall silent
         self.tripped = False
         self.backstop = False
-        for w in self.watches:
-            w.reset(t_s)
 
     def on_frame(self, frame: can.Message, t_s: float) -> None:
         for w in self.watches:
@@ -154,7 +152,6 @@ class BreakerNode:
         self.failed = False
         self.commanded_at = None     # time of the valid trip frame that commanded it
         self.opened_at = None
-        self.watch.reset(t_s)
         ep = self._episode
         self.rt.at(t_s, lambda t: self._periodic(t, ep))
 

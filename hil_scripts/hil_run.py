@@ -85,17 +85,13 @@ def _bus(kind: str, channel):
 
 
 def _watches(codec, watched, cfg, t_s):
-    """Heartbeat watches of the relays ``watched`` (indices), started at ``t_s``. The HIL bus runs
-    continuously, so a listener's watch runs for the whole run (the co-simulation restarts its own
-    with every episode)."""
+    """Heartbeat watches of the relays ``watched`` (indices), started at ``t_s``: a listener's watch
+    runs for the whole run, as the co-simulation's do."""
     from emulator.can.codec import FrameKind
     from emulator.nodes import HeartbeatWatch
 
-    out = [HeartbeatWatch(codec.frame_id(FrameKind.HEARTBEAT, r), cfg.heartbeat_ms / 1e3, cfg.heartbeat_timeout)
-           for r in watched]
-    for w in out:
-        w.reset(t_s)
-    return out
+    return [HeartbeatWatch(codec.frame_id(FrameKind.HEARTBEAT, r), cfg.heartbeat_ms / 1e3, cfg.heartbeat_timeout, t_s)
+            for r in watched]
 
 
 def _watch_report(watches, watched) -> list:

@@ -76,10 +76,11 @@ def test_a_silent_relay_never_opens_its_breaker_and_its_faults_go_to_backup(rand
     assert all(math.isnan(o.trip_frame_s[r4]) and math.isnan(o.open_s[r4]) for o in kept)
     own = [o for o in kept if o.owner == r4]
     assert own and all(o.cleared_step >= 0 and o.cleared_by != r4 for o in own)
-    # no-fault episodes run the horizon: R4's breaker and the relay upstream notice it silent in each
-    quiet = sum(o.owner < 0 for o in kept)
+    # one silence, noticed once by R4's breaker and by the relay upstream: the watches run across the
+    # episodes, and the 16 episodes outlast the heartbeat timeout
+    assert sum(o.steps for o in kept) / 960 > 3 * 0.25
     inj = res["injected"]
-    assert inj["silent_detected"] == {"by_breaker": quiet, "by_upstream_relay": quiet}
+    assert inj["silent_detected"] == {"by_breaker": 1, "by_upstream_relay": 1}
     assert inj["missed_heartbeats"]["by_breaker"] == inj["missed_heartbeats"]["by_upstream_relay"] > 0
     assert np.isfinite([o.open_s[o.cleared_by] for o in own]).all()
 
