@@ -92,19 +92,10 @@ from dataclasses import dataclass, fields
 import numpy as np
 import torch
 
-from emulator.blas import one_blas_thread
 from trainer.buffers import ReplayBatch, ReplayBuffer
 from trainer.networks import (
-    ACT_QMAX,
-    ACT_QMIN,
-    ACT_ZP,
-    QAT_AVERAGING,
     ObsNormalizer,
     QNetwork,
-    act_scale,
-    fake_quant,
-    fake_quant_bias,
-    weight_codes,
 )
 
 
@@ -250,31 +241,21 @@ class DQNAgent:
         self._flat_t = np.stack([_params_of(q) for q in self.q_targets])
         self._amax = np.zeros((C, n_hidden), np.float32)     # activation ranges (QAT), online ...
         self._amax_t = np.zeros((C, n_hidden), np.float32)   # ... and target
-        self._grad = np.zeros((C, n_par), np.float32)
+        self._grad = np.zeros((C, n_par), np.float32)   # the last step's gradient
         self._link()
         self.buffers = [ReplayBuffer(cfg.buffer_size, self.n_obs) for _ in seeds]
         self.rngs = [np.random.default_rng(s) for s in seeds]
         self.transitions = np.zeros(C, np.int64)   # stored so far, per candidate
         self.updates = np.zeros(C, np.int64)       # gradient steps taken, per candidate
         self._calls = np.zeros(C, np.int64)
-        self.last_target: np.ndarray | None = None   # (C, b) the targets of the last step
+        self.last_target: np.ndarray | None = None   # (C, b) the targets of each candidate's last step
         self.lr = float(cfg.learning_rate)   # the Adam rate
         self._m = np.zeros((C, n_par), np.float32)
         self._v = np.zeros((C, n_par), np.float32)
-        self._tmp = np.zeros((C, n_par), np.float32)
-        b = cfg.batch_size
-        self._x = np.zeros((C, 2 * b, self.n_obs), np.float32)   # [obs; next_obs] of each candidate's batch
-        self._batch = {"actions": np.zeros((C, b), np.int64), "rewards": np.zeros((C, b), np.float32),
-                       "dones": np.zeros((C, b), np.float32), "steps": np.ones((C, b), np.float32),
-                       "teacher_actions": np.full((C, b), -1, np.int64)}
-        self._cache_key = None
 
     # ---------------------------------------------------------------- memory layout
     def _link(self) -> None:
         """Point every candidate's networks at its rows of the stacked arrays (parameters and ranges)."""
-        self._layers = _stacked_layers(self._flat, self.qs[0])
-        self._layers_t = _stacked_layers(self._flat_t, self.qs[0])
-        self._glayers = _stacked_layers(self._grad, self.qs[0])
         for arrays, nets, amax in ((self._flat, self.qs, self._amax), (self._flat_t, self.q_targets, self._amax_t)):
             for c, net in enumerate(nets):
                 off = 0
@@ -285,7 +266,7 @@ class DQNAgent:
                 if self.cfg.qat:
                     net.act_max = torch.from_numpy(amax[c])
         self._in_scale = np.float32(self.qs[0].in_scale.item()) if self.cfg.qat else np.float32(0.0)
-        self._cache_key = None
+        self._kernel = _Kernel(self)
 
     def __setstate__(self, state):
         # copy.deepcopy / pickle copy the torch parameters and the stacked arrays separately: point the
@@ -304,7 +285,6 @@ class DQNAgent:
         for key, val in self.__dict__.items():
             if isinstance(val, np.ndarray) and val.ndim and val.shape[0] == self.n_cand and key != "_in_scale":
                 state[key] = val[one].copy()
-        state["_batch"] = {k: v[one].copy() for k, v in self._batch.items()}
         for key in ("qs", "q_targets"):
             state[key] = [copy.deepcopy(self.__dict__[key][c])]
         for key in ("buffers", "rngs"):
@@ -336,29 +316,16 @@ class DQNAgent:
     n_updates = property(lambda self: int(self._single("updates")), doc="Gradient steps taken (one candidate).")
     n_transitions = property(lambda self: int(self._single("transitions")), doc="Transitions stored (one candidate).")
 
-    def _weights(self, layers, amax) -> list[tuple]:
-        """(W, b, s_out) per layer as the forward pass uses them, all (C, ...): with QAT the
-        fake-quantized weights, the bias at its int32 rounding (float for a candidate whose input scale
-        is not known yet) and each hidden output's scale (0: not observed, a plain ReLU; the last
-        layer's None); without QAT the layers themselves and no scales."""
-        if not self.cfg.qat:
-            return [(w, b, None) for w, b in layers]
-        out = []
-        last = len(layers) - 1
-        for i, (w, b) in enumerate(layers):
-            code, s_w = weight_codes(w)
-            s_x = np.full(self.n_cand, self._in_scale, np.float32) if i == 0 else _act_scales(amax[:, i - 1])
-            s_out = None if i == last else _act_scales(amax[:, i])
-            out.append((code * s_w[..., None], _round_bias(b, s_x, s_w), s_out))
-        return out
-
-    def _acting(self) -> list[tuple]:
-        """``_weights`` of the online network, derived again only when its parameters or ranges changed."""
-        key = self._cache_key
-        if key is None or not (np.array_equal(key[0], self._flat) and np.array_equal(key[1], self._amax)):
-            self._acting_layers = self._weights(self._layers, self._amax)
-            self._cache_key = (self._flat.copy(), self._amax.copy())
-        return self._acting_layers
+    def _acting(self) -> np.ndarray:
+        """The online network as the acting forward pass uses it (``ndq_round``: with QAT the
+        fake-quantized weights, the biases at their int32 rounding, the hidden outputs' scales; (C, R)
+        float32), derived again only when its parameters or ranges changed (compared by value: the torch
+        modules' views, ``restore`` and the steps all write in place)."""
+        k = self._kernel
+        if k.key is None or not (np.array_equal(k.key[0], self._flat) and np.array_equal(k.key[1], self._amax)):
+            k.call("ndq_round", self.n_cand, self._flat, self._amax, k.rounded)
+            k.key = (self._flat.copy(), self._amax.copy())
+        return k.rounded
 
     # ---------------------------------------------------------------- acting
     def epsilon(self, episode: int) -> float:
@@ -386,8 +353,12 @@ class DQNAgent:
 
     def _q(self, x: np.ndarray) -> np.ndarray:
         """Q values (C, B, n_act) float32 of normalized observations (C, B, n_obs)."""
-        with one_blas_thread():
-            return _mlp(self._acting(), x)[0][-1]
+        x = np.ascontiguousarray(x, np.float32)
+        rows = x.shape[1]
+        q = np.empty((self.n_cand, rows, self.n_act), np.float32)
+        k = self._kernel
+        k.call("ndq_forward", self.n_cand, self._acting(), x, rows, q, k.work(rows))
+        return q
 
     def snapshot(self, c: int = 0) -> dict:
         """A copy of candidate ``c``'s online network parameters (``restore`` puts them back)."""
@@ -424,248 +395,163 @@ class DQNAgent:
     def augment(self, obs: np.ndarray, next_obs: np.ndarray, candidate: int = 0) -> None:
         """Symmetry augmentation of a sampled batch of normalized observations, in place (see the
         module docstring); draws one integer per row from ``candidate``'s generator."""
-        if not self.symmetries:
-            return
-        pick = self.rngs[candidate].integers(0, len(self.symmetries) + 1, size=obs.shape[0])
+        if self.symmetries:
+            self._permute(obs, next_obs, self.rngs[candidate].integers(0, len(self.symmetries) + 1, size=obs.shape[0]))
+
+    def _permute(self, obs: np.ndarray, next_obs: np.ndarray, pick: np.ndarray) -> None:
+        """Replace the rows (any leading shape) whose ``pick`` is k > 0 by their k-th permuted copy, obs
+        and next_obs alike (raw values permuted, normalized again)."""
         norm = self.normalizer
         for k, perm in enumerate(self.symmetries, start=1):
-            rows = np.flatnonzero(pick == k)
-            if len(rows):   # obs and next_obs in one pass
+            rows = pick == k
+            n = int(np.count_nonzero(rows))
+            if n:   # obs and next_obs in one pass
                 both = norm.apply(norm.invert(np.concatenate([obs[rows], next_obs[rows]]))[:, perm])
-                obs[rows], next_obs[rows] = both[:len(rows)], both[len(rows):]
+                obs[rows], next_obs[rows] = both[:n], both[n:]
 
     def train_step(self, batch: ReplayBatch) -> float:
         """One gradient step of a one-candidate agent on ``batch`` and a soft target update; returns the
         loss. The targets are kept in ``last_target`` ((1, b) float32)."""
         self._single("updates")
-        x = np.concatenate([batch.obs.numpy(), batch.next_obs.numpy()])[None]
-        cols = (batch.actions, batch.rewards, batch.dones, batch.steps, batch.teacher_actions)
-        return float(self._step(x, *(t.numpy()[None] for t in cols), np.ones(1, bool))[0])
+        x = np.concatenate([batch.obs.numpy(), batch.next_obs.numpy()])[None, None]
+        cols = {name: getattr(batch, name).numpy()[None, None] for name in _COLUMNS}
+        return float(self._train(x, cols, np.ones(1, np.int64))[0])
 
     def update(self, calls=1):
         """Train if due (see ``DQNConfig``): ``calls`` counts one call per stored transition (per
         candidate: an int or a (C,) array). Returns the last loss (one candidate: a float, or None when
-        no step was taken; several: a (C,) array, NaN for a candidate that took none)."""
+        no step was taken; several: a (C,) array, NaN for a candidate that took none).
+
+        The minibatches of all the steps due are drawn first, per candidate from its generator in step
+        order: step k's slots (``ReplayBuffer.indices``), then its rows' symmetries (``augment``), then
+        step k + 1's; the gather and the augmentation run on all of them at once and the kernel takes
+        the steps (the draws and bits are those of one step at a time)."""
         c = self.cfg
         calls = np.broadcast_to(np.asarray(calls, np.int64), (self.n_cand,))
         due = (self._calls + calls) // c.train_every - self._calls // c.train_every   # calls due to train
         self._calls = self._calls + calls
         ready = self.transitions >= max(c.learning_starts, c.batch_size)
-        n_steps = np.where(ready, due * c.gradient_steps, 0)
+        n_steps = np.where(ready, due * c.gradient_steps, 0).astype(np.int64)
         losses = np.full(self.n_cand, np.nan)
-        b = c.batch_size
-        x, bt = self._x, self._batch
-        for k in range(int(n_steps.max(initial=0))):
-            active = k < n_steps
-            for cand in np.flatnonzero(active):
-                buf = self.buffers[cand]
-                idx = buf.indices(self.rngs[cand], b, c.decision_share)
-                np.take(buf.obs, idx, axis=0, out=x[cand, :b])
-                np.take(buf.next_obs, idx, axis=0, out=x[cand, b:])
-                self.augment(x[cand, :b], x[cand, b:], cand)
-                for name in bt:
-                    np.take(getattr(buf, name), idx, out=bt[name][cand])
-            step = self._step(x, bt["actions"], bt["rewards"], bt["dones"], bt["steps"], bt["teacher_actions"], active)
-            losses[active] = step[active]
+        if n_steps.any():
+            x, cols = self._sample(n_steps)
+            losses = np.where(n_steps > 0, self._train(x, cols, n_steps), np.nan)
         if self.n_cand == 1:
             return None if np.isnan(losses[0]) else float(losses[0])
         return losses
 
-    # ---------------------------------------------------------------- the gradient step
-    def _step(self, x: np.ndarray, actions: np.ndarray, rewards: np.ndarray, dones: np.ndarray,
-              steps: np.ndarray, teacher_actions: np.ndarray, active: np.ndarray) -> np.ndarray:
-        """One gradient step of the ``active`` candidates; x: (C, 2b, n_obs) = [obs; next_obs] (normalized),
-        the rest (C, b). Returns the losses (C,) (the inactive candidates' are meaningless)."""
-        with one_blas_thread():
-            return self._np_step(x, actions, rewards, dones, steps, teacher_actions, active)
+    def _sample(self, n_steps: np.ndarray) -> tuple[np.ndarray, dict]:
+        """The minibatches of candidate c's ``n_steps[c]`` steps (``update``'s draws): x (K, C, 2b, n_obs)
+        = [obs; next_obs] normalized and augmented, and the columns ``_COLUMNS`` (K, C, b)."""
+        b, C, K = self.cfg.batch_size, self.n_cand, int(n_steps.max())
+        x = np.zeros((K, C, 2 * b, self.n_obs), np.float32)
+        cols = {name: np.full((K, C, b), fill, dtype) for name, (dtype, fill) in _COLUMNS.items()}
+        for cand in np.flatnonzero(n_steps):
+            n, buf, rng = int(n_steps[cand]), self.buffers[cand], self.rngs[cand]
+            idx = np.empty((n, b), np.int64)
+            pick = np.zeros((n, b), np.int64)
+            for k in range(n):
+                idx[k] = buf.indices(rng, b, self.cfg.decision_share)
+                if self.symmetries:
+                    pick[k] = rng.integers(0, len(self.symmetries) + 1, size=b)
+            obs, next_obs = buf.obs[idx], buf.next_obs[idx]
+            self._permute(obs, next_obs, pick)
+            x[:n, cand, :b], x[:n, cand, b:] = obs, next_obs
+            for name in cols:
+                cols[name][:n, cand] = getattr(buf, name)[idx]
+        return x, cols
 
-    def _np_step(self, x, actions, rewards, dones, steps, teacher_actions, active) -> np.ndarray:
-        c = self.cfg
-        C, b = x.shape[0], x.shape[1] // 2
-        cand, rows = np.arange(C)[:, None], np.arange(b)[None, :]
-        # online: one pass over [obs; next_obs], the ranges observed on obs first (module docstring)
-        acts, masks, online = _train_pass(self._layers, x, self._amax, self._in_scale, b, active, self.cfg.qat)
-        q_all, q_next_o = acts[-1][:, :b], acts[-1][:, b:]
-        q_t = _mlp(self._weights(self._layers_t, self._amax_t), x)[0][-1]
-        q_next_t = q_t[:, b:]
-        if c.double_dqn:
-            v_next = np.take_along_axis(q_next_t, q_next_o.argmax(axis=2)[..., None], axis=2)[..., 0]
-        else:
-            v_next = q_next_t.max(axis=2)
-        y = rewards + np.float32(c.gamma) ** steps * (np.float32(1.0) - dones) * v_next
-        if c.action_gap_alpha:
-            q_s = q_t[:, :b]
-            y = y - np.float32(c.action_gap_alpha) * (q_s.max(axis=2) - q_s[cand, rows, actions])
-        diff = q_all[cand, rows, actions] - y
-        loss = np.einsum("cb,cb->c", diff, diff, dtype=np.float64) / b
-        # backward of mean((q - y)^2) through the online network (the first b rows only)
-        delta = np.zeros((C, b, self.n_act), dtype=np.float32)
-        delta[cand, rows, actions] = diff * np.float32(2.0 / b)
-        if c.teacher_weight:
-            lc, lr = np.nonzero(teacher_actions >= 0)
-            if len(lc):   # large-margin loss: d/dQ = +lam/b at the margin-augmented argmax, -lam/b at a_E
-                q_l, a_e = q_all[lc, lr], teacher_actions[lc, lr]
-                k = np.arange(len(lc))
-                aug = q_l + np.float32(c.teacher_margin)
-                aug[k, a_e] = q_l[k, a_e]
-                a_max = aug.argmax(axis=1)
-                excess = aug[k, a_max] - q_l[k, a_e]
-                loss += c.teacher_weight * np.bincount(lc, excess.astype(np.float64), minlength=C) / b
-                w = np.float32(c.teacher_weight / b)
-                delta[lc, lr, a_max] += w
-                delta[lc, lr, a_e] -= w
-        n_layers = len(online)
-        grads = self._glayers
-        for i in range(n_layers - 1, -1, -1):
-            w = online[i][0]   # with QAT the fake-quantized weights (straight through to the float ones)
-            gw, gb = grads[i]
-            inp = x[:, :b] if i == 0 else acts[i - 1][:, :b]
-            np.matmul(delta.transpose(0, 2, 1), inp, out=gw)
-            np.sum(delta, axis=1, out=gb)
-            if i > 0:
-                delta = delta @ w
-                # ReLU derivative (inp is the ReLU output), or the fake quantizer's straight-through mask
-                delta *= inp > 0 if masks[i - 1] is None else masks[i - 1]
-        for part in ([slice(None)] if active.all() else [slice(k, k + 1) for k in np.flatnonzero(active)]):
-            self._adam(part)
-            self._amax_t[part] = self._amax[part]   # the target network takes the online ranges
-            self.updates[part] += 1
-        self.last_target = y
+    def _train(self, x: np.ndarray, cols: dict, n_steps: np.ndarray) -> np.ndarray:
+        """Candidate c's first ``n_steps[c]`` gradient steps on x (K, C, 2b, n_obs) and ``cols`` (K, C, b)
+        by the kernel (``ndq_train``); returns each candidate's last loss (C,) float64 (NaN: no step)
+        and keeps its last targets in ``last_target``."""
+        k = self._kernel
+        b = x.shape[2] // 2
+        loss = np.full(self.n_cand, np.nan)
+        if self.last_target is None or self.last_target.shape != (self.n_cand, b):
+            self.last_target = np.full((self.n_cand, b), np.nan, np.float32)
+        c = {name: np.ascontiguousarray(cols[name], dtype) for name, (dtype, _) in _COLUMNS.items()}
+        k.hyper.learning_rate = self.lr
+        k.call("ndq_train", k.hyper, self.n_cand, x.shape[0], b, np.ascontiguousarray(n_steps, np.int64),
+               self._flat, self._flat_t, self._m, self._v, self._grad, self._amax, self._amax_t, self.updates,
+               np.ascontiguousarray(x, np.float32), c["actions"], c["rewards"], c["dones"], c["steps"],
+               c["teacher_actions"], loss, self.last_target, k.work(2 * b))
         return loss
 
-    def _adam(self, part: slice) -> None:
-        """One Adam step and the soft target update of the candidates ``part`` (a slice: views)."""
-        c = self.cfg
-        p, g, m, v, tmp = self._flat[part], self._grad[part], self._m[part], self._v[part], self._tmp[part]
-        beta1, beta2, eps = 0.9, 0.999, 1e-8
-        step = self.updates[part] + 1
-        # m <- lerp(m, g, 1 - beta1); v <- beta2 v + (1 - beta2) g^2   (torch.optim.Adam)
-        np.subtract(g, m, out=tmp)
-        tmp *= np.float32(1.0 - beta1)
-        m += tmp
-        v *= np.float32(beta2)
-        np.multiply(g, g, out=tmp)
-        tmp *= np.float32(1.0 - beta2)
-        v += tmp
-        bc1 = 1.0 - beta1 ** step.astype(np.float64)
-        bc2_sqrt = np.sqrt(1.0 - beta2 ** step.astype(np.float64))
-        np.sqrt(v, out=tmp)
-        tmp /= bc2_sqrt.astype(np.float32)[:, None]
-        tmp += np.float32(eps)
-        np.divide(m, tmp, out=tmp)
-        tmp *= (self.lr / bc1).astype(np.float32)[:, None]
-        p -= tmp
-        for k in np.flatnonzero(step % 64 == 0):   # flush tiny moments (see the module docstring)
-            m[k][np.abs(m[k]) < 1e-30] = 0.0
-            v[k][v[k] < 1e-30] = 0.0
-        # soft target update: t <- t + tau (p - t)
-        t = self._flat_t[part]
-        np.subtract(p, t, out=tmp)
-        tmp *= np.float32(c.tau)
-        t += tmp
+
+_COLUMNS = {"actions": (np.int64, 0), "rewards": (np.float32, 0.0), "dones": (np.float32, 0.0),
+            "steps": (np.float32, 1.0), "teacher_actions": (np.int64, -1)}
+"""The minibatch's columns besides the observations (as ``ReplayBuffer`` stores them) and their fill
+for the steps a candidate does not take."""
+
+_CTYPES = {np.dtype(np.float32): "float[]", np.dtype(np.float64): "double[]", np.dtype(np.int64): "int64_t[]"}
+"""The C element type of each array dtype the kernel takes (every array C-contiguous)."""
+
+_NDQ: list = []   # the compiled kernel module, once loaded
+
+
+def _ndq():
+    """The compiled kernel (``trainer._ndq``: trainer/kernel/ndq.c), built in place on first use when
+    missing or stale (trainer/build_kernel.py). There is no other implementation of the step: a
+    kernel that cannot be built or loaded is one error line."""
+    if not _NDQ:
+        try:
+            from trainer.build_kernel import NDQ
+
+            _NDQ.append(NDQ.load())
+        except Exception as exc:  # noqa: BLE001 - any failure to build or load: no DQN step
+            why = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+            raise RuntimeError(f"the DQN kernel trainer/kernel/ndq.c cannot be built or loaded (a C compiler "
+                               f"and cffi are needed): {type(exc).__name__}: {why}") from None
+    return _NDQ[0]
+
+
+_STATUS = {1: "bad network shape or step counts", 2: "an action or teacher's action outside 0..n_act-1"}
+
+
+class _Kernel:
+    """An agent's handle on the compiled kernel: its network and hyperparameter structs and scratch
+    arrays. Not copied: a copy or an unpickled agent gets its own (``__reduce__``)."""
+
+    def __init__(self, agent: DQNAgent | None = None):
+        self.key = None   # the (parameters, ranges) the acting network was rounded from
+        if agent is None:
+            return
+        mod = _ndq()
+        self.ffi, self.lib = mod.ffi, mod.lib
+        cfg = agent.cfg
+        widths = (agent.n_obs, *cfg.hidden, agent.n_act)
+        if len(widths) - 1 > self.lib.NDQ_MAX_LAYERS:
+            raise ValueError(f"[dqn] hidden: at most {self.lib.NDQ_MAX_LAYERS - 1} hidden layers, "
+                             f"got {len(cfg.hidden)}")
+        self.net = self.ffi.new("ndq_net *", {"n_layers": len(widths) - 1, "width": list(widths),
+                                             "qat": int(cfg.qat), "in_scale": float(agent._in_scale)})
+        self.hyper = self.ffi.new("ndq_hyper *", {
+            "double_dqn": int(cfg.double_dqn), "gamma": cfg.gamma,
+            "action_gap_alpha": cfg.action_gap_alpha, "teacher_weight": cfg.teacher_weight,
+            "teacher_margin": cfg.teacher_margin, "tau": cfg.tau, "learning_rate": cfg.learning_rate})
+        self.rounded = np.zeros((agent.n_cand, self.lib.ndq_rounded_size(self.net)), np.float32)
+        self._work = np.zeros(0, np.float32)
+
+    def __reduce__(self):
+        return (_Kernel, ())
+
+    def work(self, rows: int) -> np.ndarray:
+        """Scratch for a call on ``rows`` rows (grown as needed)."""
+        n = self.lib.ndq_work_size(self.net, rows)
+        if self._work.size < n:
+            self._work = np.zeros(n, np.float32)
+        return self._work
+
+    def call(self, name: str, *args) -> None:
+        """``lib.<name>(net, *args)``, numpy arrays passed as pointers to their (C-contiguous) data."""
+        ptrs = [self.ffi.from_buffer(_CTYPES[a.dtype], a, require_writable=False) if isinstance(a, np.ndarray)
+                else a for a in args]
+        status = getattr(self.lib, name)(self.net, *ptrs)
+        if status != self.lib.NDQ_OK:
+            raise ValueError(f"DQN kernel {name}: {_STATUS.get(status, f'status {status}')}")
 
 
 def _params_of(net: QNetwork) -> np.ndarray:
     """``net``'s parameters as one flat float32 array (``net.parameters()`` order)."""
     return np.concatenate([p.detach().numpy().ravel() for p in net.parameters()]).astype(np.float32)
-
-
-def _stacked_layers(flat: np.ndarray, net: QNetwork) -> list[tuple[np.ndarray, np.ndarray]]:
-    """[(W (C, out, in), b (C, out))] per Linear: views of ``flat`` (C, n) laid out like ``net.parameters()``."""
-    views, off = [], 0
-    for prm in net.parameters():
-        n = prm.numel()
-        views.append(flat[:, off:off + n].reshape((flat.shape[0], *prm.shape)))
-        off += n
-    return list(zip(views[0::2], views[1::2], strict=True))
-
-
-def _act_scales(a_max: np.ndarray) -> np.ndarray:
-    """Per candidate the int8 scale of a hidden output range (``act_scale``; 0 where not observed)."""
-    return np.where(a_max > 0, act_scale(a_max), np.float32(0.0)).astype(np.float32)
-
-
-def _round_bias(b: np.ndarray, s_x: np.ndarray, s_w: np.ndarray) -> np.ndarray:
-    """Biases (C, out) at their int32 rounding (``fake_quant_bias``) from each candidate's input scale
-    ``s_x`` (C,) and weight scales ``s_w`` (C, out); float where ``s_x`` is 0 (not known yet)."""
-    known = s_x > 0
-    if known.all():
-        return fake_quant_bias(b, s_x[:, None], s_w)
-    out = np.array(b, np.float32)
-    if known.any():
-        out[known] = fake_quant_bias(b[known], s_x[known][:, None], s_w[known])
-    return out
-
-
-def _activate(h: np.ndarray, s: np.ndarray | None, mask: bool):
-    """A hidden layer's output (C, M, out) in place of its pre-activation ``h``: fake-quantized at the
-    candidate's scale ``s`` (C,) (trainer.networks.fake_quant), a ReLU where ``s`` is 0 or None.
-    Returns (output, the straight-through mask or None: ``output > 0``)."""
-    if s is None or not s.any():
-        np.maximum(h, 0.0, out=h)
-        return h, None
-    s3 = s[:, None, None]
-    if s.all():
-        return fake_quant(h, s3, ACT_ZP, ACT_QMIN, ACT_QMAX, mask=mask) if mask else \
-            (fake_quant(h, s3, ACT_ZP, ACT_QMIN, ACT_QMAX), None)
-    q = fake_quant(h, np.where(s3 > 0, s3, np.float32(1.0)), ACT_ZP, ACT_QMIN, ACT_QMAX, mask=mask)
-    q, inside = q if mask else (q, None)
-    relu = np.maximum(h, 0.0)
-    out = np.where(s3 > 0, q, relu)
-    return out, (np.where(s3 > 0, inside, relu > 0) if mask else None)
-
-
-def _mlp(layers, x: np.ndarray) -> tuple[list[np.ndarray], list]:
-    """Forward pass of (C, M, n_obs) through ``layers`` [(W, b, s_out)] (``DQNAgent._weights``); returns
-    every layer's output (C, M, .) and the hidden layers' masks (None: the backward uses ``output > 0``)."""
-    outs, masks = [], []
-    h = x
-    for w, b, s in layers:
-        h = h @ w.transpose(0, 2, 1)
-        h += b[:, None, :]
-        if len(outs) < len(layers) - 1:
-            h, _ = _activate(h, s, False)
-            masks.append(None)
-        outs.append(h)
-    return outs, masks
-
-
-def _train_pass(layers, x: np.ndarray, a_max: np.ndarray, in_scale, b: int, active: np.ndarray, qat: bool):
-    """The online network's gradient pass over x (C, 2b, n_obs): with QAT each hidden layer's range is
-    first updated (``observe_max``, the active candidates only) with its maximum over the first ``b``
-    rows (the batch's observations), then its output fake-quantized with it, and the next layer's bias
-    rounded at that scale. Returns (outputs, straight-through masks of the first b rows or None, the
-    layers used [(W, b, s_out)])."""
-    if not qat:
-        used = [(w, bb, None) for w, bb in layers]
-        outs, masks = _mlp(used, x)
-        return outs, masks, used
-    outs, masks, used = [], [], []
-    h = x
-    last = len(layers) - 1
-    s_x = np.full(x.shape[0], np.float32(in_scale), np.float32)
-    for i, (w, bias) in enumerate(layers):
-        code, s_w = weight_codes(w)
-        w_fq = code * s_w[..., None]
-        b_fq = _round_bias(bias, s_x, s_w)
-        h = h @ w_fq.transpose(0, 2, 1)
-        h += b_fq[:, None, :]
-        s = None
-        if i < last:
-            _observe_max(a_max, i, h[:, :b].max(axis=(1, 2)), active)
-            s = _act_scales(a_max[:, i])
-            h, inside = _activate(h, s, True)
-            masks.append(None if inside is None else inside[:, :b])
-            s_x = s
-        used.append((w_fq, b_fq, s))
-        outs.append(h)
-    return outs, masks, used
-
-
-def _observe_max(a_max: np.ndarray, i: int, batch_max: np.ndarray, active: np.ndarray) -> None:
-    """trainer.networks.observe_max for the ``active`` candidates: layer ``i``'s range (C, L) takes the
-    first maximum as it is, then ``a <- a + 0.01 (max(batch_max, 0) - a)`` in float32."""
-    m = np.maximum(batch_max.astype(np.float32), np.float32(0.0))
-    a = a_max[:, i]
-    new = np.where(a == 0, m, a + QAT_AVERAGING * (m - a))
-    a_max[:, i] = np.where(active, new, a)

@@ -37,8 +37,6 @@ the iteration from.
 
 from __future__ import annotations
 
-import os
-import sys
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -62,21 +60,9 @@ def _kernel():
     or here on first use in place when missing or older than its C sources (scratch dir, atomic move)."""
     if not _KERNEL:
         try:
-            import importlib
-            import importlib.util
+            from emulator.plant.build_kernel import PLANT
 
-            from emulator.plant import build_kernel
-
-            spec = importlib.util.find_spec("emulator.plant._kernel")
-            stale = spec is None or spec.origin is None
-            if not stale and os.path.dirname(os.path.abspath(spec.origin)) == build_kernel.HERE:
-                deps = [p for p in build_kernel.dependencies() if os.path.exists(p)]
-                stale = bool(deps) and max(os.path.getmtime(p) for p in deps) > os.path.getmtime(spec.origin)
-            if stale:
-                build_kernel.build_inplace()
-                importlib.invalidate_caches()
-                sys.modules.pop("emulator.plant._kernel", None)
-            mod = importlib.import_module("emulator.plant._kernel")
+            mod = PLANT.load()
             _KERNEL.append((mod.ffi, mod.lib))
         except Exception as exc:  # noqa: BLE001 - any failure to build or load means the numpy fallback
             _KERNEL.append(None)
