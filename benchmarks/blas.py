@@ -1,7 +1,8 @@
-"""BLAS threads benchmark: one numpy DQN gradient step (``DQNAgent.train_step``, QAT on, the paper's
-network) at batch 32 and 128, with numpy's OpenBLAS held to one thread (``emulator.blas``, what the
-trainer does) and with it left on every core ("threaded": the step's products called unpinned), each
-alone and in two processes side by side, as two trainings run on this machine.
+"""BLAS threads benchmark: one DQN gradient step (``DQNAgent.train_step``, QAT on, the paper's network)
+at batch 32 and 128, with numpy's OpenBLAS held to one thread (``emulator.blas``, what the trainer
+does) and with it left on every core ("threaded"), each alone and in two processes side by side, as two
+trainings run on this machine. The step is the compiled kernel (trainer/kernel/ndq.c), which calls no
+BLAS: the two modes differ only by what else the process runs, so their ratio should be about 1.
 
 Prints ms per step and the ratios, all measured in this one run; ``quick``: fewer steps.
 """
@@ -35,18 +36,14 @@ def _step_ms(mode: str, batch: int, steps: int) -> float:
                     torch.zeros(batch), torch.ones(batch), torch.full((batch,), -1))
     blas = openblas()
     before = blas[0]() if blas else 1
-    if mode == "pinned":
-        step = agent.train_step
-    elif mode == "threaded":
-        if blas is not None:
-            blas[1](os.cpu_count() or 1)
-        x = np.concatenate([b.obs.numpy(), b.next_obs.numpy()])[None]
-        args = tuple(t.numpy()[None] for t in (b.actions, b.rewards, b.dones, b.steps, b.teacher_actions))
-
-        def step(_):
-            return agent._np_step(x, *args, np.ones(1, bool))
-    else:
+    if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if mode == "threaded" and blas is not None:
+        blas[1](os.cpu_count() or 1)
+    elif blas is not None:
+        blas[1](1)
+
+    step = agent.train_step
     try:
         for _ in range(20):
             step(b)

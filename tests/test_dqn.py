@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 class TorchReference:
     """The gradient step with autograd and ``torch.optim.Adam`` on copies of a one-candidate agent's
     networks (the same double-DQN target, advantage learning, large-margin loss, QAT forward and soft
-    update): the reference the agent's numpy step must agree with."""
+    update): the reference the agent's compiled step (trainer/kernel/ndq.c) must agree with."""
 
     def __init__(self, agent: DQNAgent):
         self.cfg = agent.cfg
@@ -704,7 +704,7 @@ def test_large_margin_loss_moves_the_greedy_action_to_the_teachers():
     assert (agent.greedy(obs) == teacher_action).mean() > 0.95
 
 
-def test_numpy_step_matches_torch_autograd_and_adam():
+def test_kernel_step_matches_torch_autograd_and_adam():
     cfg = DQNConfig(learning_rate=1e-3, teacher_weight=0.5, teacher_margin=0.8)
     a_np = DQNAgent(cfg, seed=3)
     a_th = TorchReference(a_np)
@@ -718,7 +718,7 @@ def test_numpy_step_matches_torch_autograd_and_adam():
     x = rng.normal(size=(5, 26)).astype(np.float32)
     with torch.no_grad():
         assert np.allclose(a_np.q_values(x), a_th.q(torch.from_numpy(x)).numpy(), atol=1e-4)
-    # the numpy step trains the torch module's own parameters
+    # the kernel trains the torch module's own parameters
     with torch.no_grad():
         assert np.allclose(a_np.q(torch.from_numpy(x)).numpy(), a_np.q_values(x), atol=1e-6)
 
@@ -730,8 +730,8 @@ def _assert_same_networks(a_np, a_th):
             assert torch.allclose(p, r, atol=2e-5), (p - r).abs().max()
 
 
-def test_numpy_step_matches_torch_with_qat(one_thread):
-    """QAT on: the numpy step (fake_quant, STE masks) and torch's autograd take the same steps; the
+def test_kernel_step_matches_torch_with_qat(one_thread):
+    """QAT on: the kernel's step (fake quantization, STE masks) and torch's autograd take the same steps; the
     ranges move identically (moving average of the batch maxima) and the target network copies them."""
     from trainer.networks import fake_quant_weight
 
@@ -830,29 +830,29 @@ def test_learns_optimal_policy_on_delayed_reward_chain():
     assert list(agent.greedy(probe)) == list(CHAIN)
 
 
-def test_numpy_steps_do_not_depend_on_the_blas_thread_count():
-    """emulator.blas: a batch-128 step (256-row products, which OpenBLAS would split over threads) gives
-    the same bits whatever numpy's thread count, and leaves that count as it was."""
-    from emulator.blas import openblas
+def test_no_kernel_is_one_error_line(monkeypatch):
+    """The step has one implementation: a kernel that cannot be built is one error line naming it."""
+    import trainer.dqn as dqn
+    from trainer.build_kernel import NDQ
 
-    blas = openblas()
-    if blas is None:
-        pytest.skip("numpy's BLAS is not its bundled OpenBLAS: no thread-count controls")
-    before = blas[0]()
-    cfg = DQNConfig(batch_size=128, qat=True)
-    params = []
-    try:
-        for threads in (1, 2):
-            blas[1](threads)
-            agent = DQNAgent(cfg, seed=5)
-            rng = np.random.default_rng(2)
-            for _ in range(5):
-                agent.train_step(ReplayBatch(*(torch.cat([t] * 32) for t in _batch(rng, 4))))
-            assert blas[0]() == threads
-            params.append([p.detach().clone() for p in agent.q.parameters()])
-    finally:
-        blas[1](before)
-    assert all(torch.equal(a, b) for a, b in zip(*params, strict=True))
+    def no_compiler(self):
+        raise OSError("command 'gcc' failed: No such file or directory\nmore")
+
+    monkeypatch.setattr(dqn, "_NDQ", [])
+    monkeypatch.setattr(type(NDQ), "load", no_compiler)
+    with pytest.raises(RuntimeError, match=r"trainer/kernel/ndq.c cannot be built.*OSError: command 'gcc'") as e:
+        DQNAgent(DQNConfig(), seed=0)
+    assert "\n" not in str(e.value)
+
+
+def test_kernel_refuses_an_action_outside_the_set():
+    agent = DQNAgent(DQNConfig(), seed=0)
+    batch = _batch(np.random.default_rng(0))
+    batch.actions[1] = 11
+    before = agent._flat.copy()
+    with pytest.raises(ValueError, match="outside 0..n_act-1"):
+        agent.train_step(batch)
+    assert np.array_equal(agent._flat, before) and agent.n_updates == 0
 
 
 def test_deepcopy_keeps_parameters_linked():

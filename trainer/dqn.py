@@ -38,17 +38,18 @@ Update (one gradient step, repeated ``gradient_steps`` times every ``train_every
   (``ReplayBuffer.indices``); the rest, and every minibatch with ``s = 0``, uniformly;
 - soft target update after every gradient step: ``theta_target <- theta_target + tau (theta - theta_target)``;
 
-The step is written out in float32 numpy on the networks' own parameter memory (the parameters of
-every candidate's ``q`` and ``q_target`` are views of one (C, n) array each): the MLP forward and
+The step is one compiled kernel (trainer/kernel/ndq.c, cffi in API mode: ``trainer.build_kernel``; no
+other implementation, and no step without it), on the networks' own parameter memory (the parameters
+of every candidate's ``q`` and ``q_target`` are views of one (C, n) array each): the MLP forward and
 backward, Adam (torch's algorithm and defaults: betas 0.9/0.999, eps 1e-8, no weight decay, per
-candidate its own step count) and the soft update. The online network's forward pass on ``s`` and on
-``s'`` is one pass over the 2b rows (the ranges observed on the first b), the target network's
-likewise. Every 64 steps Adam moments below 1e-30 in magnitude are flushed to 0, which keeps the
-arrays free of slow subnormals and changes no update by more than 1e-22. Its products run on one
-OpenBLAS thread (``emulator.blas``, `nestrelay bench blas`): a step's bits do not depend on the core
-count. (The same step with autograd and ``torch.optim.Adam`` took 4.6x the time at batch 32 on the
-preset's network, side by side on one core; the tests keep it as the reference the numpy step must
-agree with.)
+candidate its own step count) and the soft update, for all the steps an ``update`` call is due in one
+call. The online network's forward pass on ``s`` and on ``s'`` is one pass over the 2b rows (the ranges
+observed on the first b), the target network's likewise. Every 64 steps Adam moments below 1e-30 in
+magnitude are flushed to 0, which keeps the arrays free of slow subnormals and changes no update by
+more than 1e-22. Rounding is half to even (numpy's ``rint``), the float32 operations numpy's, with
+multiply-adds fused on a CPU with FMA (as a BLAS does); a run's bits repeat on one machine. The tests
+keep the same step with autograd and ``torch.optim.Adam`` as the reference the kernel must agree with.
+The acting forward pass (``q_values``) runs in the kernel too.
 
 Observations are normalized by the agent's ``ObsNormalizer`` before they reach the network and before
 they are stored (the buffer holds normalized observations); the candidates share it.

@@ -31,7 +31,7 @@ options), in float32:
   below ``h = -s / 2``, the fused ReLU, and above the range); the weights' and the bias's gradients
   pass unchanged (a symmetric absmax scale clamps nothing), the scales are constants.
 
-``fake_quant`` is the one numpy implementation (the numpy DQN backend uses it); ``QNetwork.forward``
+``fake_quant`` is the numpy implementation (the DQN kernel, trainer/kernel/ndq.c, repeats it in C); ``QNetwork.forward``
 computes the same float32 operations in torch (``/`` is a division, as ORT's QuantizeLinear, not
 torch.fake_quantize's multiply by ``1 / s``). The plain Linear weights (``QNetwork.net``, the "float
 shadow") are what the float ONNX export contains; ``export.quantize`` recovers the same int8 weights from
