@@ -407,7 +407,7 @@ CASES: tuple[Case, ...] = (
     Case("plant diagram --out", "not a .png", ("plant", "diagram", "--out", "{tmp}/d.svg"),
          "plant diagram needs --out FILE.png"),
     Case("benchmark", "unknown benchmark", ("bench", "nonsense", "--out", "{tmp}/b"),
-         "unknown benchmark 'nonsense' (expected one of plant, training, firmware, emulator, blas)"),
+         "unknown benchmark 'nonsense' (expected one of plant, training, firmware, emulator)"),
     Case("subcommand", "unknown subcommand", ("frobnicate",),
          "argument command: invalid choice: 'frobnicate' (choose from 'demo', 'plant', 'train', 'evaluate', "
          "'export', 'emulate', 'diagnose', 'teacher', 'bench', 'config') (see nestrelay --help)"),

@@ -1,4 +1,4 @@
-"""`nestrelay bench [plant|training|firmware|emulator|blas] [--quick] [--json] [--out DIR]`: benchmarks.
+"""`nestrelay bench [plant|training|firmware|emulator] [--quick] [--json] [--out DIR]`: benchmarks.
 
 Runs the chosen benchmarks (default: every one that is built) and writes their results to
 ``DIR/bench.json`` (default ``runs/demo``); where ``DIR`` holds a demo's ``report.json``, its ``bench``
@@ -14,7 +14,7 @@ from pathlib import Path
 
 from nestrelay.errors import UserError
 
-BENCHES = ("plant", "training", "firmware", "emulator", "blas")
+BENCHES = ("plant", "training", "firmware", "emulator")
 DEFAULT_OUT = Path("runs/demo")
 
 
