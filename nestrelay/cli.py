@@ -15,7 +15,7 @@ from nestrelay.errors import UserError
 
 # subcommand -> module in nestrelay.commands with `add_arguments(parser)` and `run(args) -> int`
 COMMANDS = {
-    "demo": "Train, export, build firmware, evaluate, and run the firmware on a virtual CAN bus (quick config).",
+    "demo": "Train, export, build firmware, evaluate, and run the firmware on a virtual CAN bus (product preset).",
     "plant": "Solve one network state of the feeder plant, or draw its one-line diagram with the relay zones.",
     "train": "Nested double-DQN training of the relay policies.",
     "evaluate": "Failure rates, robustness and response times against the baselines.",
@@ -36,7 +36,8 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default=None, help="TOML config (default: configs/quick.toml)")
+    p.add_argument("--config", default=None,
+                   help="TOML config (default: configs/quick.toml; demo: configs/product.toml)")
     p.add_argument("--seed", type=int, default=None, help="random seed (overrides the config)")
     p.add_argument("--out", default=None, help="output folder")
     p.add_argument("--json", action="store_true", help="print the result object as JSON on stdout")

@@ -1,4 +1,4 @@
-"""`nestrelay demo`: the main job on the quick config.
+"""`nestrelay demo`: the main job, on the product preset (configs/product.toml) unless --config names another.
 
 Nested training, export of every policy to int8 ONNX and C tables with the firmware built and
 parity-checked, evaluation of RL (float and int8 firmware) against both baselines, the int8 firmware
@@ -14,7 +14,7 @@ import os
 import time
 from pathlib import Path
 
-from nestrelay.config import load_config
+from nestrelay.config import DEMO_CONFIG, load_config
 
 
 def add_arguments(parser):
@@ -35,7 +35,7 @@ def run(args):
     from nestrelay.pipeline import run_evaluation, run_training, write_atomic, write_json
     from nestrelay.report import markdown
 
-    config = load_config(args.config, args.seed)
+    config = load_config(args.config or DEMO_CONFIG, args.seed)
     out = Path(args.out or "runs/demo")
     progress = not args.no_progress
     t0 = time.perf_counter()
