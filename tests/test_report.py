@@ -36,8 +36,8 @@ def test_markdown_has_every_section():
                     "Baseline settings", "Plots"):
         assert f"## {heading}" in md
     assert "1.00% [0.10%, 5.00%]" in md   # our rate and its interval, and the paper's two rows
-    assert "| Paper: RL (published) | - | - | 0.26% | 0.00% | 0.08% | 0.00% |" in md
-    assert "| RL (float) | `quick.toml` (abababab) | 0 | 1.00% [0.10%, 5.00%] |" in md
+    assert "| Paper: RL (published) | - | - | - | 0.26% | 0.00% | 0.08% | 0.00% |" in md
+    assert "| RL (float) | `quick.toml` (abababab) | 0 | 100 | 1.00% [0.10%, 5.00%] |" in md
     assert ("Level floor: in 0.32% [0.10%, 5.00%] of the local fault episodes and 0.70% [0.10%, 5.00%] "
             "of the backup") in md
     assert "below 1.15 times its normal-operation peak" in md
