@@ -37,7 +37,7 @@ class OneLineParser(argparse.ArgumentParser):
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=None,
-                   help="TOML config (default: configs/quick.toml; demo: configs/product.toml)")
+                   help="TOML config (default: configs/quick.toml; demo: configs/demo.toml)")
     p.add_argument("--seed", type=int, default=None, help="random seed (overrides the config)")
     p.add_argument("--out", default=None, help="output folder")
     p.add_argument("--json", action="store_true", help="print the result object as JSON on stdout")

@@ -24,7 +24,7 @@ from nestrelay.errors import UserError
 REPO_ROOT = Path(__file__).resolve().parent.parent
 CONFIG_DIR = REPO_ROOT / "configs"
 DEFAULT_CONFIG = CONFIG_DIR / "quick.toml"
-DEMO_CONFIG = CONFIG_DIR / "product.toml"   # nestrelay demo's: the relays we ship
+DEMO_CONFIG = CONFIG_DIR / "demo.toml"   # nestrelay demo's: the product relays, evaluated at a demo's size
 SCHEMA_FILE = Path(__file__).resolve().with_name("config_schema.toml")
 DEFAULTS = "defaults"     # the source named for a key no config file set
 EXTENDS = "extends"       # the top-level key naming the preset a config builds on

@@ -1,4 +1,5 @@
-"""`nestrelay demo`: the main job, on the product preset (configs/product.toml) unless --config names another.
+"""`nestrelay demo`: the main job, on configs/demo.toml (the product relays, evaluated at a demo's size)
+unless --config names another.
 
 Nested training, export of every policy to int8 ONNX and C tables with the firmware built and
 parity-checked, evaluation of RL (float and int8 firmware) against both baselines, the int8 firmware
