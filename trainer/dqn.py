@@ -397,7 +397,14 @@ class DQNAgent:
         """Symmetry augmentation of a sampled batch of normalized observations, in place (see the
         module docstring); draws one integer per row from ``candidate``'s generator."""
         if self.symmetries:
-            self._permute(obs, next_obs, self.rngs[candidate].integers(0, len(self.symmetries) + 1, size=obs.shape[0]))
+            self._permute(obs, next_obs, self._symmetry_pick(self.rngs[candidate], obs.shape[0]))
+
+    def _symmetry_pick(self, rng: np.random.Generator, rows: int) -> np.ndarray:
+        """Each row's symmetry, 0 (none) or k (the k-th permutation), uniformly: one draw per row from
+        ``rng``, none without symmetries."""
+        if not self.symmetries:
+            return np.zeros(rows, np.int64)
+        return rng.integers(0, len(self.symmetries) + 1, size=rows)
 
     def _permute(self, obs: np.ndarray, next_obs: np.ndarray, pick: np.ndarray) -> None:
         """Replace the rows (any leading shape) whose ``pick`` is k > 0 by their k-th permuted copy, obs
@@ -450,11 +457,10 @@ class DQNAgent:
         for cand in np.flatnonzero(n_steps):
             n, buf, rng = int(n_steps[cand]), self.buffers[cand], self.rngs[cand]
             idx = np.empty((n, b), np.int64)
-            pick = np.zeros((n, b), np.int64)
+            pick = np.empty((n, b), np.int64)
             for k in range(n):
                 idx[k] = buf.indices(rng, b, self.cfg.decision_share)
-                if self.symmetries:
-                    pick[k] = rng.integers(0, len(self.symmetries) + 1, size=b)
+                pick[k] = self._symmetry_pick(rng, b)
             obs, next_obs = buf.obs[idx], buf.next_obs[idx]
             self._permute(obs, next_obs, pick)
             x[:n, cand, :b], x[:n, cand, b:] = obs, next_obs
