@@ -79,12 +79,14 @@ def compare_row(path: str, classes) -> dict:
         data = json.loads(file.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, ValueError) as exc:
         raise UserError(f"--compare {file}: cannot read it as JSON ({type(exc).__name__})") from None
-    meta = data.get("meta", data) if isinstance(data, dict) else {}
+    evaluation = isinstance(data, dict) and "meta" in data   # evaluation.json; else diagnose's table.json
+    meta = data["meta"] if evaluation else data if isinstance(data, dict) else {}
     rates = data.get("failure_rates") if isinstance(data, dict) else None
     try:
         row = {c: {"rate": float(rates[c]["rl"]["rate"]), "ci": [float(x) for x in rates[c]["rl"]["ci"]],
                    "n": int(rates[c]["rl"]["n"])} for c in classes}
-        seed = int(meta["training_seed"] if "training_seed" in meta else meta["seed"])
+        # the training's seed: evaluation.json's meta.seed; table.json's "seed" is the episodes' draw
+        seed = int(meta["seed"] if evaluation else meta["training_seed"])
         config, sha = str(meta["config"]), str(meta["config_sha256"])
     except (KeyError, TypeError, ValueError, IndexError):
         raise UserError(f"--compare {file}: not a Table V file (failure_rates of rl for "
