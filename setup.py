@@ -7,7 +7,7 @@ import sys
 
 from setuptools import setup
 
-# the builders import the project's own emulator.cffi_kernel: an isolated build does not put the
+# the builders import the project's own firmware.cffi_kernel: an isolated build does not put the
 # project root on sys.path
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 

@@ -2,9 +2,7 @@
 the front end / counter machine on their own.
 
 The compiled module ``firmware._rfw`` is built by the package install (setup.py, cffi_modules) or, if
-it is missing or older than the C sources, here on first import (in place under firmware/). A module
-found in another checkout (an editable install pointing elsewhere, e.g. from a git worktree) is not
-used when this checkout has the C sources: it is built here from them instead.
+it is missing or older than the C sources, here on first import (in place under firmware/).
 
 The policy's output is float32 Q-values (docs/relay_agent.md section 3b: int8 hidden layers, float
 output layer q[n] = (float)acc[n] * m3[n]); the action is the first index of their maximum.
@@ -12,47 +10,15 @@ output layer q[n] = (float)acc[n] * m3[n]); the action is the first index of the
 
 from __future__ import annotations
 
-import importlib
-import importlib.util
-import os
 from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
 
 from firmware import layout
+from firmware.build_cffi import RFW
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-
-
-def _stale(origin: str) -> bool:
-    if os.path.dirname(os.path.abspath(origin)) != HERE:
-        return False  # installed elsewhere: not ours to rebuild
-    from firmware import build_cffi
-
-    deps = [p for p in build_cffi.dependencies() if os.path.exists(p)]
-    return bool(deps) and max(os.path.getmtime(p) for p in deps) > os.path.getmtime(origin)
-
-
-def _foreign(origin: str) -> bool:
-    """A compiled module outside this package directory while this directory has the C sources (the
-    editable install of another checkout would otherwise supply another firmware's binary)."""
-    if os.path.dirname(os.path.abspath(origin)) == HERE:
-        return False
-    return os.path.isfile(os.path.join(HERE, "build_cffi.py")) and os.path.isdir(os.path.join(HERE, "src"))
-
-
-def _load():
-    spec = importlib.util.find_spec("firmware._rfw")
-    if spec is None or spec.origin is None or _foreign(spec.origin) or _stale(spec.origin):
-        from firmware import build_cffi
-
-        build_cffi.build_inplace()
-        importlib.invalidate_caches()
-    return importlib.import_module("firmware._rfw")
-
-
-_mod = _load()
+_mod = RFW.load()
 ffi = _mod.ffi
 lib = _mod.lib
 

@@ -1,5 +1,5 @@
 """cffi builder (out-of-line, API mode) of the DQN gradient step's kernel (trainer/kernel/ndq.h): module
-``trainer._ndq`` (``emulator.cffi_kernel``).
+``trainer._ndq`` (``firmware.cffi_kernel``).
 
 Used by the package install (``setup.py``: ``cffi_modules``) and lazily on first use by ``trainer/dqn.py``
 (``NDQ.load()``) when the compiled module is missing or older than the C sources. Flags: -O3 (the row
@@ -13,12 +13,14 @@ from __future__ import annotations
 
 import os
 
-from emulator.cffi_kernel import CffiKernel
+from firmware.cffi_kernel import CffiKernel
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 CFLAGS = ("-std=c99", "-O3", "-ffp-contract=fast", "-fno-fast-math", "-fno-math-errno", "-fno-trapping-math", "-Wall",
           "-Wextra", "-Wno-unused-parameter")
-NDQ = CffiKernel("trainer._ndq", os.path.join(HERE, "kernel"), ("ndq.h",), "NDQ_", CFLAGS, os.path.abspath(__file__))
+KDIR = os.path.join(HERE, "kernel")
+NDQ = CffiKernel("trainer._ndq", os.path.abspath(__file__), (KDIR,), (KDIR,), (os.path.join(KDIR, "ndq.h"),), "NDQ_",
+                 CFLAGS)
 
 ffibuilder = NDQ.make_ffibuilder()
 

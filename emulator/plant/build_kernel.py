@@ -1,5 +1,5 @@
 """cffi builder (out-of-line, API mode) of the plant solver's fused iteration kernel:
-module ``emulator.plant._kernel`` (``emulator.cffi_kernel``).
+module ``emulator.plant._kernel`` (``firmware.cffi_kernel``).
 
 Used by the package install (``setup.py``: ``cffi_modules=[..., "emulator/plant/build_kernel.py:ffibuilder"]``)
 and lazily on first use by ``emulator/plant/solver.py`` (``PLANT.load()``) when the compiled module is missing
@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 
-from emulator.cffi_kernel import CffiKernel
+from firmware.cffi_kernel import CffiKernel
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 # -O3: the lane loops (one SIMD vector of episodes) vectorise; -fno-math-errno lets sqrt vectorise, and
@@ -19,8 +19,9 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 # scalar. Neither changes a computed value (no fast-math: no reassociation, reciprocals or finite-only)
 CFLAGS = ("-std=c99", "-O3", "-ffp-contract=fast", "-fno-fast-math", "-fno-math-errno", "-fno-trapping-math", "-Wall",
           "-Wextra", "-Wno-unused-parameter")
-PLANT = CffiKernel("emulator.plant._kernel", os.path.join(HERE, "kernel"), ("nrk.h",), "NRK_", CFLAGS,
-                   os.path.abspath(__file__))
+KDIR = os.path.join(HERE, "kernel")
+PLANT = CffiKernel("emulator.plant._kernel", os.path.abspath(__file__), (KDIR,), (KDIR,),
+                   (os.path.join(KDIR, "nrk.h"),), "NRK_", CFLAGS)
 
 ffibuilder = PLANT.make_ffibuilder()
 
