@@ -103,3 +103,12 @@ def test_the_cycle_finder_finds_a_circle():
     assert find_cycle({"a": {"b", "c"}, "b": {"c"}, "c": {"numpy"}}) is None
     tree = ast.parse("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    import x\ndef f():\n    import y\n")
     assert _imports(tree, "m") == {"typing", "typing.TYPE_CHECKING", "y"}
+
+
+def test_firmware_is_the_lowest_layer():
+    """The firmware package (its C binding, layout and the shared cffi builder every kernel uses) imports
+    none of the other packages, so each of them may import it."""
+    graph = import_graph(["firmware"])
+    others = ("trainer", "export", "emulator", "nestrelay")
+    bad = {m: sorted(i for i in imps if i.split(".")[0] in others) for m, imps in graph.items() if m not in DRIVERS}
+    assert "firmware.cffi_kernel" in graph and {m: i for m, i in bad.items() if i} == {}
