@@ -25,6 +25,7 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 CONFIG_DIR = REPO_ROOT / "configs"
 DEFAULT_CONFIG = CONFIG_DIR / "quick.toml"
 DEMO_CONFIG = CONFIG_DIR / "demo.toml"   # nestrelay demo's: the product relays, evaluated at a demo's size
+UNHASHED = ("report",)   # sections that change no result (the report's rows of other runs)
 SCHEMA_FILE = Path(__file__).resolve().with_name("config_schema.toml")
 DEFAULTS = "defaults"     # the source named for a key no config file set
 EXTENDS = "extends"       # the top-level key naming the preset a config builds on
@@ -48,7 +49,10 @@ class Config:
 
     @property
     def sha256(self) -> str:
-        return hashlib.sha256(json.dumps(self.data, sort_keys=True).encode()).hexdigest()
+        """The hash of every key that can change a result: all but the ``UNHASHED`` sections (the report's rows
+        of other runs), so a run's hash names what it computed."""
+        data = {k: v for k, v in self.data.items() if k not in UNHASHED}
+        return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
 
     def with_overrides(self, **sections) -> Config:
         """A copy with some keys replaced, e.g. ``with_overrides(nested={"seed": 3})``."""

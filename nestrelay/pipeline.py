@@ -70,15 +70,17 @@ def policies_folder(arg: str) -> Path:
     return folder
 
 
-def compare_row(path: str, classes) -> dict:
+def compare_row(path: str | Path, classes, what: str = "--compare") -> dict:
     """A results-table row of another run's learned relays (float, method ``rl``) from its Table V file:
     ``nestrelay diagnose --table --out DIR``'s table.json or ``nestrelay evaluate``'s evaluation.json.
-    ``classes``: the classes the row must have. One error line naming the file if it is not such a file."""
+    ``classes``: the classes the row must have; ``what``: where the file was named, for the error line
+    (one line naming the file if it is not such a file). A file's ``command`` and ``commit`` (a recorded
+    run's, docs/results/) are carried to the row."""
     file = Path(path)
     try:
         data = json.loads(file.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, ValueError) as exc:
-        raise UserError(f"--compare {file}: cannot read it as JSON ({type(exc).__name__})") from None
+        raise UserError(f"{what} {file}: cannot read it as JSON ({type(exc).__name__})") from None
     evaluation = isinstance(data, dict) and "meta" in data   # evaluation.json; else diagnose's table.json
     meta = data["meta"] if evaluation else data if isinstance(data, dict) else {}
     rates = data.get("failure_rates") if isinstance(data, dict) else None
@@ -89,10 +91,24 @@ def compare_row(path: str, classes) -> dict:
         seed = int(meta["seed"] if evaluation else meta["training_seed"])
         config, sha = str(meta["config"]), str(meta["config_sha256"])
     except (KeyError, TypeError, ValueError, IndexError):
-        raise UserError(f"--compare {file}: not a Table V file (failure_rates of rl for "
+        raise UserError(f"{what} {file}: not a Table V file (failure_rates of rl for "
                         f"{', '.join(classes)}, config, config_sha256 and seed)") from None
+    recorded = {k: str(meta[k]) for k in ("command", "commit") if isinstance(meta.get(k), str)}
     return {"label": f"Learned relays of {Path(config).name} (float)", "config": config, "config_sha256": sha,
-            "seed": seed, "file": str(file), "failure_rates": row}
+            "seed": seed, "file": str(file), "failure_rates": row, **recorded}
+
+
+def compare_rows(config, files: list[str], classes) -> list[dict]:
+    """The results table's rows of other runs: the config's ``[report] compare`` files (relative to the
+    config file that names them), then ``files`` (``--compare``, relative to the working directory)."""
+    named = config.data["report"]["compare"]
+    source = config.sources.get("report.compare", config.path)
+    what = f"{source}: [report] compare"
+    if not all(isinstance(f, str) for f in named):
+        raise UserError(f"{what}: expected a list of file names (strings), got {named!r}")
+    base = Path(source).parent
+    return ([compare_row(os.path.normpath(base / f), classes, what) for f in named]
+            + [compare_row(f, classes) for f in files])
 
 
 def build_setup_or_fail(config):

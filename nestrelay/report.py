@@ -262,6 +262,10 @@ def markdown(report: dict) -> str:
         for m in methods:
             lines.append(f"| {METHOD_LABELS[m]} | {cfg} | {meta.get('seed')} | {per_class} | "
                          + cells({c: row[m] for c, row in fr.items()}) + " |")
+        for row in report.get("compare", []):
+            if "command" in row:   # a recorded run (docs/results/): how to measure it again
+                at = f" at commit {row['commit']}" if "commit" in row else ""
+                lines += ["", f"{row['label']}: recorded in `{row['file']}`{at} by `{row['command']}`."]
         lines += ["", "Per relay:", ""]
         for cname, row in fr.items():
             per = "; ".join(f"{METHOD_LABELS[m]}: "

@@ -18,6 +18,7 @@ ADDED = {"calibration": {"normal_episodes": 200, "normal_seed": 5, "normal_sampl
                      "decline_delta_mult": 3.0},
          "evaluation": {"settle_cycles": 3.0, "batch": 1000, "drift_every_cycles": 30.0, "drift_step": 0.01,
                         "security_segment_s": 20.0},
+         "report": {"compare": []},   # the report's rows of other runs
          # the emulator's table (it trains nothing)
          "emulator": {"bitrate": 500000, "heartbeat_ms": 250.0, "status_period_ms": 1000.0,
                       "freshness_window_ms": 20.0, "trip_burst": 3, "trip_burst_gap_ms": 1.0, "trip_repeat_ms": 100.0,

@@ -97,3 +97,28 @@ def test_a_compare_row_from_a_table_file_enters_the_schema_and_the_table(tmp_pat
     table.write_text(json.dumps({"failure_rates": rates}))
     with pytest.raises(UserError, match="not a Table V file"):
         compare_row(str(table), classes)
+
+
+def test_the_recorded_paper_learner_is_of_todays_paper_config_and_enters_the_demos_table(tmp_path):
+    """The demo's results table carries the paper's learner as we trained it from docs/results/ (named by
+    configs/demo.toml's ``[report] compare``, relative to that file): recorded with today's
+    configs/paper.toml (a changed paper.toml fails here until the run is measured again with the
+    file's command), and a config naming a missing file gets one error line naming the config."""
+    from nestrelay.config import load_config
+    from nestrelay.errors import UserError
+    from nestrelay.pipeline import compare_rows
+    from nestrelay.report import markdown
+
+    classes = ["local_fault", "backup", "remote_fault", "no_fault"]
+    (row,) = compare_rows(load_config(ROOT / "configs" / "demo.toml"), [], classes)
+    assert row["config_sha256"] == load_config(ROOT / "configs" / "paper.toml").sha256
+    assert validator("compare").is_valid([row])
+    assert row["command"].startswith("nestrelay train --config configs/paper.toml")
+    assert Path(row["file"]) == ROOT / "docs" / "results" / "paper_seed0.json"
+    ours = {c: {"rl": {"rate": 0.0, "ci": [0.0, 0.1], "n": 20, "per_relay": {}, "listed": []}} for c in classes}
+    md = markdown({"failure_rates": ours, "compare": [row], "meta": {"config": "demo.toml", "seed": 0}})
+    assert f"recorded in `{row['file']}` at commit {row['commit']} by `{row['command']}`" in md
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'extends = "{ROOT / "configs" / "quick.toml"}"\n[report]\ncompare = ["nope.json"]\n')
+    with pytest.raises(UserError, match=rf"^{cfg}: \[report\] compare {tmp_path / 'nope.json'}: cannot read"):
+        compare_rows(load_config(cfg), [], classes)

@@ -33,8 +33,9 @@ def run(args):
         run_emulation,
     )
     from nestrelay.export_stage import load_firmware_policies, run_export
-    from nestrelay.pipeline import run_evaluation, run_training, write_atomic, write_json
+    from nestrelay.pipeline import compare_rows, run_evaluation, run_training, write_atomic, write_json
     from nestrelay.report import markdown
+    from trainer.evaluate import CLASSES
 
     config = load_config(args.config or DEMO_CONFIG, args.seed)
     out = Path(args.out or "runs/demo")
@@ -44,6 +45,7 @@ def run(args):
     ecfg = emulator_config(config)
     parse_injections(ecfg.demo_inject, config_relays(config),
                      f"{config.path}: [emulator] demo_inject")     # a bad entry fails now, not after training
+    compare = compare_rows(config, [], list(CLASSES))                     # so does a bad [evaluation] compare file
     print("[demo] 1/5 nested training")
     training = run_training(config, out, progress=progress)
     print(f"[demo]     done in {training['wall_s']} s")
@@ -69,6 +71,8 @@ def run(args):
               "injection_campaign": campaign,
               "plots": ["learning_curves.png", *evaluation["plots"], *emulator["plots"]],
               "wall_s": round(time.perf_counter() - t0, 1)}
+    if compare:
+        report["compare"] = compare
     if (out / "bench.json").exists():   # `nestrelay bench --out` into this folder before
         report["bench"] = json.loads((out / "bench.json").read_text())
     write_json(out / "report.json", report)

@@ -32,7 +32,7 @@ def add_arguments(parser):
 def run(args):
     from export.common import write_atomic
     from nestrelay.pipeline import (
-        compare_row,
+        compare_rows,
         int8_policies_for,
         policies_folder,
         run_evaluation,
@@ -50,7 +50,7 @@ def run(args):
     if args.workers < 1:
         raise UserError(f"--workers must be >= 1, got {args.workers}")
     int8 = None if args.no_int8 else int8_policies_for(policies)   # checked before the plant is built
-    compare = [compare_row(f, list(CLASSES)) for f in args.compare]
+    compare = compare_rows(config, args.compare, list(CLASSES))
     with staged_output(out) as tmp:
         result = run_evaluation(config, policies, tmp, args.episodes, not args.no_progress, int8,
                                 args.security_hours, args.workers, args.address)
