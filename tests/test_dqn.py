@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from trainer.buffers import NStepAccumulator, ReplayBatch, ReplayBuffer
-from trainer.dqn import DQNAgent, DQNConfig
+from trainer.dqn import DQNAgent, DQNConfig, kernel_threads
 from trainer.networks import ObsNormalizer, QNetwork, load_checkpoint, save_checkpoint
 from trainer.observation import phase_rotations
 
@@ -932,12 +932,13 @@ def test_symmetry_augmentation_permutes_raw_values_of_obs_and_next_obs_alike():
         DQNAgent(DQNConfig(), n, 11, symmetries=[np.zeros(n, np.int64)])
 
 
-def test_stacked_candidates_train_as_they_would_alone(one_thread):
+@pytest.mark.parametrize("threads", [1, 2])
+def test_stacked_candidates_train_as_they_would_alone(one_thread, threads):
     """Two candidates stacked in one agent, given the same transitions and each its own count of update
     calls (a candidate with fewer steps due sits the other's extra steps out), end bit-identical to two
-    one-candidate agents with their seeds: weights, ranges, Adam state, step counts, Q values, and the
-    split-off ``candidate(c)``; the product preset's step (QAT, large margin, advantage learning,
-    decision share, phase rotations)."""
+    one-candidate agents with their seeds, with the stacked steps on one kernel thread or two: weights,
+    ranges, Adam state, step counts, Q values, and the split-off ``candidate(c)``; the product preset's
+    step (QAT, large margin, advantage learning, decision share, phase rotations)."""
     from nestrelay.config import load_config
 
     d = load_config(ROOT / "configs" / "product.toml").section("dqn")
@@ -955,10 +956,10 @@ def test_stacked_candidates_train_as_they_would_alone(one_thread):
             agent.observe(obs[:300], act[:300], rew[:300], obs[1:301], done[:300],
                           teacher_action=teacher_action[:300], candidate=cand)
     for calls in [(3, 5), (0, 2), (4, 4), (1, 0)] * 4:
-        losses = stacked.update(np.array(calls))
+        with kernel_threads(threads):
+            losses = stacked.update(np.array(calls))
         for a, n in zip(alone, calls, strict=True):
-            for _ in range(n):
-                a.update()
+            a.update(n)   # the same calls in one (the draws of a call's steps are drawn together)
         assert np.isnan(losses[np.array(calls) == 0]).all()
     x = rng.normal(0, 4, (2, 50, 26)).astype(np.float32)
     q = stacked.q_values(x)

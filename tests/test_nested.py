@@ -116,8 +116,8 @@ def test_untrained_relays_act_by_the_teacher(quick_plant):
     teachers = teacher_policies(quick_plant)
     untrained = {i: teachers[n] for i, n in enumerate(names)}
     # no agents: with the null action every local fault goes uncleared; the teacher clears most
-    assert validation_failure(quick_plant, {}, scen, np.random.default_rng(0)) == 1.0
-    assert validation_failure(quick_plant, {}, scen, np.random.default_rng(0), untrained) < 0.3
+    assert validation_failure(quick_plant, {}, scen, 0).tolist() == [1.0]
+    assert validation_failure(quick_plant, {}, scen, 0, untrained)[0] < 0.3
     # a learner that never trips fails the episodes where its upstream teacher backs it up early: the
     # rules blame the teacher (FP_EARLY_BACKUP), the validation counts the episode
     dead = DQNAgent(DQNConfig(), quick_plant.agent.n_obs, quick_plant.agent.n_actions)
@@ -126,7 +126,7 @@ def test_untrained_relays_act_by_the_teacher(quick_plant):
             prm.zero_()
         dead.q.net[-1].bias[0] = 1.0                  # action 0 (count down, idle: nothing) everywhere
     others = {i: p for i, p in untrained.items() if names[i] != "R5"}
-    assert validation_failure(quick_plant, {"R5": dead}, scen, np.random.default_rng(0), others) > 0.5
+    assert validation_failure(quick_plant, {"R5": dead}, scen, 0, others)[0] > 0.5
     # in training the teacher for the untrained relays changes what a learner meets (other trips and ends)
     from nestrelay.config import load_config
 
@@ -272,3 +272,22 @@ def test_a_run_repeats_bit_for_bit(quick_plant):
             break
     assert checked[-1] == stop == len(runs[0].curves["R5"].reward)
     assert {c for c, _, _ in hist} == {0, 1} and stop < 48   # this seed stops early
+
+
+def test_stacked_candidates_validate_in_one_simulation_as_alone(quick_plant):
+    """The candidates of a stage validate in one simulation of copies of the episodes, each on the
+    episode noise it would meet alone: each candidate's score equals its split-off network's alone."""
+    import numpy as np
+
+    from emulator.plant.scenarios import EvalClass
+    from trainer.nested import validation_failure
+    from trainer.teacher import teacher_policies
+
+    names = quick_plant.section.names
+    scen = quick_plant.sampler.sample(np.random.default_rng(4), 40, cls=EvalClass.LOCAL_FAULT, relay="R5")
+    teachers = teacher_policies(quick_plant)
+    others = {i: teachers[n] for i, n in enumerate(names) if n != "R5"}
+    stacked = DQNAgent(DQNConfig(), quick_plant.agent.n_obs, quick_plant.agent.n_actions, seed=[1, 2, 7])
+    together = validation_failure(quick_plant, {"R5": stacked}, scen, 5, others, ["R5"])
+    alone = [validation_failure(quick_plant, {"R5": stacked.candidate(c)}, scen, 5, others)[0] for c in range(3)]
+    assert together.tolist() == alone and len(set(alone)) > 1

@@ -163,9 +163,8 @@ def test_model_selection_keeps_the_best_validated_network(quick_plant):
     teachers = teacher_policies(quick_plant, **quick_plant.teacher.settings(learner=False))
     untrained = {i: teachers[n] for i, n in enumerate(names) if n != "R5"}
     # on the learners' plant: the learners train and validate without the relay rules
-    again = validation_failure(without_rules(quick_plant), result.agents, val, np.random.default_rng(val_seed),
-                               untrained)
-    assert again == result.validation["R5"]
+    again = validation_failure(without_rules(quick_plant), result.agents, val, val_seed, untrained)
+    assert again.tolist() == [result.validation["R5"]]
 
 
 def _same_results(a, b) -> bool:

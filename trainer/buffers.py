@@ -75,8 +75,8 @@ class ReplayBuffer:
         return n_pushed + len(values)
 
     @staticmethod
-    def _draw(rng: np.random.Generator, ring: np.ndarray, n_pushed: int, k: int) -> np.ndarray:
-        """``k`` entries drawn uniformly with replacement from those ``ring`` holds."""
+    def _draw(rng: np.random.Generator, ring: np.ndarray, n_pushed: int, k) -> np.ndarray:
+        """``k`` (a count or a shape) entries drawn uniformly with replacement from those ``ring`` holds."""
         return ring[rng.integers(0, min(n_pushed, len(ring)), size=k)]
 
     def add(self, obs, act, rew, next_obs, done, steps=1, teacher_action=-1) -> None:
@@ -107,19 +107,22 @@ class ReplayBuffer:
             self.n_decisions = self._push(self.decision_slots, self.n_decisions, slots)
         self.n_written += k
 
-    def indices(self, rng: np.random.Generator, batch: int, decision_share: float = 0.0) -> np.ndarray:
+    def indices(self, rng: np.random.Generator, batch: int, decision_share: float = 0.0,
+                steps: int | None = None) -> np.ndarray:
         """``batch`` slots drawn uniformly with replacement; with ``decision_share`` > 0, the first
         ``round(decision_share * batch)`` of them from the decision states instead (uniformly over
         those the buffer holds; uniform draws where it holds none). With 0 the draws are those of
-        ``rng.integers(0, size, batch)`` alone."""
+        ``rng.integers(0, size, batch)`` alone. ``steps``: the batches of that many steps at once,
+        (steps, batch): every step's uniform draws first, then every step's decision draws."""
         if self.size == 0:
             raise ValueError("cannot sample from an empty replay buffer")
-        idx = rng.integers(0, self.size, size=batch)
+        shape = (batch,) if steps is None else (steps, batch)
+        idx = rng.integers(0, self.size, size=shape)
         k = round(decision_share * batch)
         if k and self.n_decisions:
-            pick = self._draw(rng, self.decision_slots, self.n_decisions, k)
+            pick = self._draw(rng, self.decision_slots, self.n_decisions, (*shape[:-1], k))
             live = self.teacher_actions[pick] > 0          # not overwritten since by a non-decision transition
-            idx[:k] = np.where(live, pick, idx[:k])
+            idx[..., :k] = np.where(live, pick, idx[..., :k])
         return idx
 
     def sample(self, rng: np.random.Generator, batch: int, decision_share: float = 0.0) -> ReplayBatch:

@@ -81,12 +81,18 @@ kept while the parameters and ranges hold the values it was derived from (compar
 Exploration schedule (``epsilon(episode)``, episode counted from 0): linear in episodes from
 ``eps_start`` at episode 0 to ``eps_end`` at episode ``eps_decay_episodes``, constant ``eps_end`` after
 (``eps_decay_episodes = 0``: ``eps_end`` throughout).
+
+The gradient steps of a call run the candidates on up to ``kernel_threads()`` threads of the kernel
+(each thread whole candidates: the results do not depend on the count); ``with kernel_threads(n):``
+sets it for a block (a Ray task: one thread, as its process has one core).
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
+import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 
@@ -430,10 +436,9 @@ class DQNAgent:
         candidate: an int or a (C,) array). Returns the last loss (one candidate: a float, or None when
         no step was taken; several: a (C,) array, NaN for a candidate that took none).
 
-        The minibatches of all the steps due are drawn first, per candidate from its generator in step
-        order: step k's slots (``ReplayBuffer.indices``), then its rows' symmetries (``augment``), then
-        step k + 1's; the gather and the augmentation run on all of them at once and the kernel takes
-        the steps (the draws and bits are those of one step at a time)."""
+        The minibatches of all the steps due are drawn first, per candidate from its generator: every
+        step's slots (``ReplayBuffer.indices`` with ``steps``), then every step's rows' symmetries;
+        the gather and the augmentation run on all of them at once and the kernel takes the steps."""
         c = self.cfg
         calls = np.broadcast_to(np.asarray(calls, np.int64), (self.n_cand,))
         due = (self._calls + calls) // c.train_every - self._calls // c.train_every   # calls due to train
@@ -456,11 +461,8 @@ class DQNAgent:
         cols = {name: np.full((K, C, b), fill, dtype) for name, (dtype, fill) in _COLUMNS.items()}
         for cand in np.flatnonzero(n_steps):
             n, buf, rng = int(n_steps[cand]), self.buffers[cand], self.rngs[cand]
-            idx = np.empty((n, b), np.int64)
-            pick = np.empty((n, b), np.int64)
-            for k in range(n):
-                idx[k] = buf.indices(rng, b, self.cfg.decision_share)
-                pick[k] = self._symmetry_pick(rng, b)
+            idx = buf.indices(rng, b, self.cfg.decision_share, steps=n)
+            pick = self._symmetry_pick(rng, n * b).reshape(n, b)
             obs, next_obs = buf.obs[idx], buf.next_obs[idx]
             self._permute(obs, next_obs, pick)
             x[:n, cand, :b], x[:n, cand, b:] = obs, next_obs
@@ -479,10 +481,11 @@ class DQNAgent:
             self.last_target = np.full((self.n_cand, b), np.nan, np.float32)
         c = {name: np.ascontiguousarray(cols[name], dtype) for name, (dtype, _) in _COLUMNS.items()}
         k.hyper.learning_rate = self.lr
+        threads = min(_THREADS[0], self.n_cand, k.lib.NDQ_MAX_THREADS)
         k.call("ndq_train", k.hyper, self.n_cand, x.shape[0], b, np.ascontiguousarray(n_steps, np.int64),
                self._flat, self._flat_t, self._m, self._v, self._grad, self._amax, self._amax_t, self.updates,
                np.ascontiguousarray(x, np.float32), c["actions"], c["rewards"], c["dones"], c["steps"],
-               c["teacher_actions"], loss, self.last_target, k.work(2 * b))
+               c["teacher_actions"], loss, self.last_target, k.work(2 * b, threads), threads)
         return loss
 
 
@@ -495,6 +498,19 @@ _CTYPES = {np.dtype(np.float32): "float[]", np.dtype(np.float64): "double[]", np
 """The C element type of each array dtype the kernel takes (every array C-contiguous)."""
 
 _NDQ: list = []   # the compiled kernel module, once loaded
+_THREADS = [os.cpu_count() or 1]   # ndq_train's threads (at most the candidates and NDQ_MAX_THREADS)
+
+
+@contextlib.contextmanager
+def kernel_threads(n: int):
+    """The gradient steps on ``n`` threads in the block (the default: the machine's CPUs), then as
+    before. The count changes no result, only the time."""
+    prev, _THREADS[0] = _THREADS[0], max(1, int(n))
+    try:
+        yield
+    finally:
+        _THREADS[0] = prev
+
 
 
 def _ndq():
@@ -543,9 +559,9 @@ class _Kernel:
     def __reduce__(self):
         return (_Kernel, ())
 
-    def work(self, rows: int) -> np.ndarray:
-        """Scratch for a call on ``rows`` rows (grown as needed)."""
-        n = self.lib.ndq_work_size(self.net, rows)
+    def work(self, rows: int, threads: int = 1) -> np.ndarray:
+        """Scratch for a call on ``rows`` rows on ``threads`` threads (grown as needed)."""
+        n = self.lib.ndq_work_size(self.net, rows) * threads
         if self._work.size < n:
             self._work = np.zeros(n, np.float32)
         return self._work

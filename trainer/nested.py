@@ -50,7 +50,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -60,7 +60,8 @@ from tqdm.auto import tqdm
 from emulator.blas import one_blas_thread
 from emulator.plant.scenarios import EvalClass, Scenarios
 from trainer.buffers import NStepAccumulator
-from trainer.dqn import DQNAgent, DQNConfig
+from trainer.dqn import DQNAgent, DQNConfig, kernel_threads
+from trainer.evaluate import episode_noise
 from trainer.failures import classify, episode_failed
 from trainer.networks import ObsNormalizer
 from trainer.observation import phase_rotations
@@ -293,28 +294,39 @@ def validation_scenarios(plant: Setup, rng: np.random.Generator, stage: list[str
     return training_scenarios(plant, rng, cfg.select_episodes, stage, cfg)
 
 
-def validation_failure(plant: Setup, agents: dict[str, DQNAgent], scen: Scenarios,
-                       rng: np.random.Generator, untrained: dict[int, Callable] | None = None) -> float:
+def validation_failure(plant: Setup, agents: dict[str, DQNAgent], scen: Scenarios, noise_seed: int,
+                       untrained: dict[int, Callable] | None = None, learners: Sequence[str] = ()) -> np.ndarray:
     """Fraction of the validation episodes ``scen`` that fail (any relay failing, as the evaluation
-    counts them), every trained relay acting greedily, untrained ones by ``untrained`` (relay index:
-    policy; the teacher) or else the null action, over the training episode length.
+    counts them), per candidate of the ``learners`` (C,), every trained relay acting greedily, untrained
+    ones by ``untrained`` (relay index: policy; the teacher) or else the null action, over the training
+    episode length.
+
+    The C candidates run in one simulation of C copies of the episodes, copy c with each learner's
+    candidate c; episode e's noise is stream e of ``noise_seed`` in every copy (the evaluation's
+    per-episode streams), so the candidates meet the same episodes and noise and compete on equal
+    terms. The relays that are not learners are one-candidate agents acting on every copy.
 
     Every relay counts, not only the stage's learners: a learner too slow for a fault in its own zone
     is not blamed by the failure rules when an upstream teacher backs it up before the primary
     deadline (the teacher's FP_EARLY_BACKUP). Counting learners only, a learner that never trips
     validated at 0 there and was kept."""
     names = plant.section.names
-    sim = FeederSim(plant, plant.episode_steps, rng)
-    obs = sim.reset(scen)
+    E = len(scen)
+    C = agents[learners[0]].n_cand if learners else 1
+    copies = np.tile(np.arange(E), C)
+    sim = FeederSim(plant, plant.episode_steps, np.random.default_rng(noise_seed))
+    obs = sim.reset(scen.subset(copies), episode_noise(plant, noise_seed, copies))
     acting = [names.index(r) for r in agents]
     for _n in range(plant.episode_steps):
-        actions = np.zeros((len(scen), len(names)), dtype=np.int64)
+        actions = np.zeros((C * E, len(names)), dtype=np.int64)
         for r in acting:
-            actions[:, r] = agents[names[r]].greedy(obs[:, r])
+            by_candidate = C > 1 and names[r] in learners   # candidate c acts on copy c
+            x = obs[:, r].reshape(C, E, -1) if by_candidate else obs[:, r]
+            actions[:, r] = agents[names[r]].greedy(x).reshape(-1)
         for r, policy in (untrained or {}).items():
             actions[:, r] = policy(obs[:, r])
         obs = sim.step(actions).obs
-    return float(episode_failed(classify(sim.record())).mean())
+    return episode_failed(classify(sim.record())).reshape(C, E).mean(axis=1)
 
 
 def check_plant(plant: Setup, cfg: NestedConfig) -> None:
@@ -435,11 +447,8 @@ def _train_stage(plant: Setup, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
         nonlocal stage_best, stage_best_ep
         if val_scen is None:
             return
-        # each candidate alone on the same episodes and noise (the candidates compete on equal terms)
-        scores = np.array([validation_failure(plant, {**agents, **{names[r]: agents[names[r]].candidate(c)
-                                                                   for r in learners}},
-                                              val_scen, np.random.default_rng(val_seed), untrained)
-                           for c in range(C)])
+        # the candidates on the same episodes and noise (they compete on equal terms), in one simulation
+        scores = validation_failure(plant, agents, val_scen, val_seed, untrained, [names[r] for r in learners])
         for c, score in enumerate(scores):
             checks.append((c, done_eps, float(score)))
             if score <= best_score[c]:   # on a tie the later, longer-trained network
@@ -530,7 +539,7 @@ def train_seed(config, seed: int) -> NestedResult:
     [nested] tables) at ``seed``, built from the config alone, its products on one thread, without
     progress bars; the result without its replay buffers. One task of ``train_seeds``."""
     torch.set_num_threads(1)
-    with one_blas_thread():
+    with one_blas_thread(), kernel_threads(1):
         plant = build_setup(config)
         result = train_nested(plant, DQNConfig.from_mapping(config.section("dqn")),
                               NestedConfig.from_dict(config.section("nested")), seed, progress=False)

@@ -5,6 +5,7 @@
 
 #include <float.h>
 #include <math.h>
+#include <pthread.h>
 #include <string.h>
 
 /* On an x86-64 host with GCC and ELF ifuncs the kernel is compiled for the baseline and for FMA (with
@@ -594,16 +595,49 @@ static void step_one(const ndq_net *n, const ndq_hyper *hp, int b, scratch_t s, 
     *updates = k;
 }
 
+/* One thread's share of ndq_train: candidates first, first + stride, ... (each its own steps, its
+ * own scratch), so the results do not depend on how candidates are split over threads. */
+typedef struct {
+    const ndq_net *n;
+    const ndq_hyper *hp;
+    int n_cand, first, stride, b;
+    const int64_t *n_steps;
+    float *params, *params_t, *adam_m, *adam_v, *grad, *amax, *amax_t;
+    int64_t *updates;
+    const float *x, *rewards, *dones, *steps;
+    const int64_t *actions, *teacher;
+    double *loss;
+    float *last_target, *work;
+} train_job;
+
 NDQ_CLONES
+static void *train_candidates(void *arg)
+{
+    const train_job *j = (const train_job *)arg;
+    const ndq_net *n = j->n;
+    const int H = n->n_layers - 1, b = j->b, C = j->n_cand;
+    const size_t P = ndq_n_params(n), row = (size_t)2 * b * n->width[0];
+    scratch_t s = scratch_of(n, b, j->work);
+    int c, k;
+    for (c = j->first; c < C; c += j->stride) {
+        for (k = 0; k < j->n_steps[c]; ++k) {
+            const size_t kc = (size_t)k * C + c, at = kc * b;
+            step_one(n, j->hp, b, s, j->params + c * P, j->params_t + c * P, j->adam_m + c * P, j->adam_v + c * P,
+                     j->grad + c * P, j->amax + (size_t)c * H, j->amax_t + (size_t)c * H, j->updates + c,
+                     j->x + kc * row, j->actions + at, j->rewards + at, j->dones + at, j->steps + at, j->teacher + at,
+                     j->loss + c, j->last_target + (size_t)c * b);
+        }
+    }
+    return NULL;
+}
+
 int ndq_train(const ndq_net *n, const ndq_hyper *hp, int n_cand, int k_max, int b, const int64_t *n_steps, float *params,
               float *params_t, float *adam_m, float *adam_v, float *grad, float *amax, float *amax_t,
               int64_t *updates, const float *x, const int64_t *actions, const float *rewards, const float *dones,
-              const float *steps, const int64_t *teacher, double *loss, float *last_target, float *work)
+              const float *steps, const int64_t *teacher, double *loss, float *last_target, float *work, int n_threads)
 {
-    const int H = n->n_layers - 1;
-    const size_t P = ndq_n_params(n), row = (size_t)2 * b * n->width[0];
-    int c, k, r;
-    if (!valid(n) || n_cand < 0 || k_max < 0 || b < 1) {
+    int c, k, r, t;
+    if (!valid(n) || n_cand < 0 || k_max < 0 || b < 1 || n_threads < 1 || n_threads > NDQ_MAX_THREADS) {
         return NDQ_E_SHAPE;
     }
     const int n_act = n->width[n->n_layers];
@@ -621,13 +655,30 @@ int ndq_train(const ndq_net *n, const ndq_hyper *hp, int n_cand, int k_max, int 
             }
         }
     }
-    scratch_t s = scratch_of(n, b, work);
+    int busy = 0;   /* candidates with steps: one of them alone runs on the calling thread */
     for (c = 0; c < n_cand; ++c) {
-        for (k = 0; k < n_steps[c]; ++k) {
-            const size_t kc = (size_t)k * n_cand + c, at = kc * b;
-            step_one(n, hp, b, s, params + c * P, params_t + c * P, adam_m + c * P, adam_v + c * P, grad + c * P,
-                     amax + (size_t)c * H, amax_t + (size_t)c * H, updates + c, x + kc * row, actions + at,
-                     rewards + at, dones + at, steps + at, teacher + at, loss + c, last_target + (size_t)c * b);
+        busy += n_steps[c] > 0;
+    }
+    int T = n_threads < n_cand ? n_threads : n_cand;
+    T = busy > 1 ? (T < NDQ_MAX_THREADS ? T : NDQ_MAX_THREADS) : 1;
+    const size_t W = ndq_work_size(n, 2 * b);
+    train_job jobs[NDQ_MAX_THREADS];
+    pthread_t tid[NDQ_MAX_THREADS];
+    int started[NDQ_MAX_THREADS] = {0};
+    for (t = 0; t < T; ++t) {
+        train_job j = {n, hp, n_cand, t, T, b, n_steps, params, params_t, adam_m, adam_v, grad, amax, amax_t,
+                       updates, x, rewards, dones, steps, actions, teacher, loss, last_target, work + (size_t)t * W};
+        jobs[t] = j;
+    }
+    for (t = 1; t < T; ++t) {   /* a thread that cannot start runs its share here below */
+        started[t] = pthread_create(&tid[t], NULL, train_candidates, &jobs[t]) == 0;
+    }
+    train_candidates(&jobs[0]);
+    for (t = 1; t < T; ++t) {
+        if (started[t]) {
+            pthread_join(tid[t], NULL);
+        } else {
+            train_candidates(&jobs[t]);
         }
     }
     return NDQ_OK;

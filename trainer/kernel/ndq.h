@@ -9,7 +9,8 @@
  * Arithmetic is float32 in numpy's order of operations (a multiply and an add fused where the compiler
  * contracts them, on a CPU with FMA: ndq.c), rounding half to even (``nearbyintf`` / ``nearbyint`` in
  * the default rounding mode, numpy's ``rint``); a matrix product's sums run in input order and nothing
- * depends on threads or timing, so results are the same bit for bit on every run of one machine.
+ * depends on threads or timing (ndq_train's threads each take whole candidates), so results are the
+ * same bit for bit on every run of one machine, with any thread count.
  */
 #ifndef NDQ_H
 #define NDQ_H
@@ -18,6 +19,7 @@
 #include <stdint.h>
 
 #define NDQ_MAX_LAYERS 8   /* Linear layers of the MLP (hidden layers + 1) */
+#define NDQ_MAX_THREADS 64 /* ndq_train's threads */
 
 #define NDQ_OK 0
 #define NDQ_E_SHAPE 1      /* a layer count or width out of range */
@@ -56,12 +58,14 @@ int ndq_forward(const ndq_net *net, int n_cand, const float *rounded, const floa
  * and actions, rewards, dones, steps, teacher (K, C, b) (teacher -1: no label). Updates in place
  * params, params_t, adam_m, adam_v (C, P), grad (C, P, the last step's gradient), amax, amax_t
  * (C, n_layers - 1), updates (C); writes loss (C) and last_target (C, b) of each candidate's last
- * step (untouched for a candidate without steps). k_max = K >= every n_steps[c]. Returns NDQ_OK,
- * NDQ_E_SHAPE or NDQ_E_ACTION (checked before anything is written). */
+ * step (untouched for a candidate without steps). k_max = K >= every n_steps[c]. The candidates run
+ * on min(n_threads, C) threads (1..NDQ_MAX_THREADS; the calling thread one of them), candidate c on
+ * thread c mod that; ``work`` holds one scratch of ndq_work_size(net, 2 b) floats per thread. Returns
+ * NDQ_OK, NDQ_E_SHAPE or NDQ_E_ACTION (checked before anything is written). */
 int ndq_train(const ndq_net *net, const ndq_hyper *hyper, int n_cand, int k_max, int batch, const int64_t *n_steps,
               float *params, float *params_t, float *adam_m, float *adam_v, float *grad, float *amax,
               float *amax_t, int64_t *updates, const float *x, const int64_t *actions, const float *rewards,
               const float *dones, const float *steps, const int64_t *teacher, double *loss, float *last_target,
-              float *work);
+              float *work, int n_threads);
 
 #endif
