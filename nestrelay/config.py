@@ -26,6 +26,9 @@ CONFIG_DIR = REPO_ROOT / "configs"
 DEFAULT_CONFIG = CONFIG_DIR / "quick.toml"
 DEMO_CONFIG = CONFIG_DIR / "demo.toml"   # nestrelay demo's: the product relays, evaluated at a demo's size
 UNHASHED = ("report",)   # sections that change no result (the report's rows of other runs)
+# keys added after runs were recorded, at the value that reproduces the behaviour before them: they enter
+# the hash only when set otherwise, so a recorded run's hash still names its config
+HASH_NEUTRAL = {"nested.train_noise_pu": []}
 SCHEMA_FILE = Path(__file__).resolve().with_name("config_schema.toml")
 DEFAULTS = "defaults"     # the source named for a key no config file set
 EXTENDS = "extends"       # the top-level key naming the preset a config builds on
@@ -50,8 +53,13 @@ class Config:
     @property
     def sha256(self) -> str:
         """The hash of every key that can change a result: all but the ``UNHASHED`` sections (the report's rows
-        of other runs), so a run's hash names what it computed."""
-        data = {k: v for k, v in self.data.items() if k not in UNHASHED}
+        of other runs) and the ``HASH_NEUTRAL`` keys at their neutral values, so a run's hash names what
+        it computed."""
+        data = {k: copy.deepcopy(v) for k, v in self.data.items() if k not in UNHASHED}
+        for name, neutral in HASH_NEUTRAL.items():
+            section, key = name.split(".")
+            if data[section].get(key) == neutral:
+                del data[section][key]
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
 
     def with_overrides(self, **sections) -> Config:

@@ -291,3 +291,10 @@ def test_stacked_candidates_validate_in_one_simulation_as_alone(quick_plant):
     together = validation_failure(quick_plant, {"R5": stacked}, scen, 5, others, ["R5"])
     alone = [validation_failure(quick_plant, {"R5": stacked.candidate(c)}, scen, 5, others)[0] for c in range(3)]
     assert together.tolist() == alone and len(set(alone)) > 1
+
+
+def test_train_noise_range_is_checked():
+    assert NestedConfig.from_dict({"train_noise_pu": [0.002, 0.01]}).train_noise_pu == (0.002, 0.01)
+    for bad in ([0.01, 0.002], [0.002], [-0.1, 0.2], [0.0, 1.5], ["a", "b"]):
+        with pytest.raises(ValueError, match="nested.train_noise_pu must be"):
+            NestedConfig.from_dict({"train_noise_pu": bad})

@@ -183,3 +183,20 @@ def test_stepsynth_clear_dc_and_errors():
         s.set_state(np.array([True, False, False]), P2[:2], 40)
     with pytest.raises(PlantError, match="needs a random generator"):
         StepSynth(WaveformConfig(), P0)
+
+
+def test_stepsynth_noise_mult_scales_each_episodes_noise():
+    """``noise_mult``: each episode's noise times its factor (the training's noise range); three copies
+    of one episode on one noise stream differ only by their factors 0, 1, 2.5."""
+    from emulator.plant.waveforms import EpisodeNoise
+
+    cfg = dataclasses.replace(WaveformConfig(), noise_pu=0.003)
+    P0 = _fault_case()[0][:1].repeat(3, axis=0)
+    fs = np.full(6, 5000.0)
+    clean = StepSynth(dataclasses.replace(cfg, noise_pu=0.0), P0).block(0, 40)
+    synth = StepSynth(cfg, P0, full_scale=fs, rng=EpisodeNoise(4, [7, 7, 7], 6), noise_mult=np.array([0, 1, 2.5]))
+    noise = synth.block(0, 40) - clean
+    assert np.array_equal(noise[:, 0], np.zeros_like(noise[:, 0])) and np.abs(noise[:, 1]).max() > 1.0
+    np.testing.assert_allclose(noise[:, 2], 2.5 * noise[:, 1], rtol=1e-9, atol=1e-9)
+    with pytest.raises(PlantError, match="noise_mult must be"):
+        StepSynth(cfg, P0, full_scale=fs, rng=np.random.default_rng(0), noise_mult=np.array([1.0, -1, 1]))

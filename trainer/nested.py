@@ -120,6 +120,9 @@ class NestedConfig:
     phase_rotation: tuple[str, ...] = ()
     # the relays not trained yet (beyond the paper: "teacher"; the paper: "null", see Untrained)
     untrained: Untrained = Untrained.NULL
+    # training noise (beyond the paper; empty = off, the waveform's noise_pu): each training episode's
+    # waveform noise drawn uniformly in [lo, hi] (per unit of full scale); validation keeps noise_pu
+    train_noise_pu: tuple[float, ...] = ()
 
     @classmethod
     def from_dict(cls, d: dict) -> NestedConfig:
@@ -135,8 +138,14 @@ class NestedConfig:
                 raise ValueError(f"nested.untrained must be one of {', '.join(u.value for u in Untrained)}, "
                                  f"got {d['untrained']!r}") from None
         cfg = cls(**d)
-        if isinstance(cfg.phase_rotation, list):
-            object.__setattr__(cfg, "phase_rotation", tuple(cfg.phase_rotation))
+        for name in ("phase_rotation", "train_noise_pu"):
+            if isinstance(getattr(cfg, name), list):
+                object.__setattr__(cfg, name, tuple(getattr(cfg, name)))
+        band = cfg.train_noise_pu
+        if not isinstance(band, tuple) or band and (
+                len(band) != 2 or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in band)
+                or not 0 <= band[0] <= band[1] < 1):
+            raise ValueError(f"nested.train_noise_pu must be [] or [lo, hi] with 0 <= lo <= hi < 1, got {band!r}")
         if not isinstance(cfg.phase_rotation, tuple) or not all(isinstance(r, str) for r in cfg.phase_rotation):
             raise ValueError(f"nested.phase_rotation must be a list of relay names, got {cfg.phase_rotation!r}")
         for name in ("episodes_per_relay", "parallel_envs", "seeds", "normalizer_episodes", "candidates",
@@ -341,6 +350,8 @@ def check_plant(plant: Setup, cfg: NestedConfig) -> None:
     single = [r for r in cfg.phase_rotation if len(plant.section.relays[r].phases) < 3]
     if single:
         raise ValueError(f"nested.phase_rotation: relay {single[0]!r} is not three-phase (its phases cannot rotate)")
+    if cfg.train_noise_pu and plant.waveform.noise_pu <= 0:
+        raise ValueError("nested.train_noise_pu needs waveform.noise_pu > 0 (the noise it scales)")
     for learner in (True, False):
         _, s = teacher_settings(plant, **plant.teacher.settings(learner))
         if s["arm"] in (Arm.LEVEL, Arm.LEVEL_UPSTREAM) and not all(pickup_mults(s, names)):
@@ -464,7 +475,9 @@ def _train_stage(plant: Setup, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
         b = min(P, cfg.episodes_per_relay - done_eps)
         E = C * b
         block = np.arange(E) // b   # each episode's candidate
-        obs = sim.reset(training_scenarios(plant, rng, E, stage, cfg))
+        scen = training_scenarios(plant, rng, E, stage, cfg)
+        obs = sim.reset(scen, noise_mult=None if not cfg.train_noise_pu else
+                        rng.uniform(*cfg.train_noise_pu, E) / plant.waveform.noise_pu)
         ep_reward = np.zeros((E, R))
         # learners follow the exploration schedule; relays of earlier stages that keep learning
         # (freeze_trained = false) explore at the schedule's end value

@@ -74,14 +74,15 @@ class FeederSim:
     cleared_step = property(lambda self: self.src.cleared_step)
     cleared_by = property(lambda self: self.src.cleared_by)
 
-    def reset(self, scen: Scenarios, noise=None) -> np.ndarray:
+    def reset(self, scen: Scenarios, noise=None, noise_mult=None) -> np.ndarray:
         """Start the episodes of ``scen``; returns the first observation (B, R, 26). ``noise``: an
-        ``EpisodeNoise`` (one stream per episode, as the evaluation draws) or None for ``self.rng``."""
+        ``EpisodeNoise`` (one stream per episode, as the evaluation draws) or None for ``self.rng``;
+        ``noise_mult`` (B,): each episode's waveform noise times its factor (None: the config's)."""
         self.scen = scen
         B, R, N = len(scen), self.R, self.N
         self.B = B
         # pre-fill every relay's ring with the cycle n = -N .. -1 of the pre-fault state
-        ring = self.src.reset(scen, self.rng if noise is None else noise).reshape(B * R, N, 6)
+        ring = self.src.reset(scen, self.rng if noise is None else noise, noise_mult=noise_mult).reshape(B * R, N, 6)
         k = np.broadcast_to(self.plant.calibration.k_ch[None], (B, R, 6)).reshape(B * R, 6)
         self.front = FrontEnd(np.ascontiguousarray(k), N)
         mag0 = self.front.prefill(ring, 0)

@@ -125,10 +125,10 @@ class PlantStepper:
         self._ahead = ahead
 
     # ----------------------------------------------------------------------------------- reset
-    def reset(self, scen: Scenarios, noise, ids=None) -> np.ndarray:
+    def reset(self, scen: Scenarios, noise, ids=None, noise_mult=None) -> np.ndarray:
         """Start the episodes of ``scen``: every breaker closed, no fault yet. Returns the codes of the
         pre-fault cycle, samples -N .. -1: int16 (B, R, N, 6). ``ids``: the episodes' ids for the
-        states ``presolve`` solved (None: solve them here)."""
+        states ``presolve`` solved (None: solve them here); ``noise_mult``: ``StepSynth``'s."""
         self.scen = scen
         B, R, N = len(scen), self.R, self.N
         self.B = B
@@ -142,7 +142,7 @@ class PlantStepper:
         if self.has_fault.any():
             fi = np.flatnonzero(self.has_fault)
             self.fault_ph[fi] = self._solve(fi, np.ones(len(fi), bool))
-        self.synth = StepSynth(self.waveform, pre, self.current_mask, self.fs, noise)
+        self.synth = StepSynth(self.waveform, pre, self.current_mask, self.fs, noise, noise_mult)
         self.clears_fault = self.clears[scen.owner + 1]       # (B, R)
         self.cleared_step = np.full(B, -1, dtype=np.int64)
         self.cleared_by = np.full(B, -1, dtype=np.int64)

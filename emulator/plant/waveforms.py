@@ -298,10 +298,11 @@ class StepSynth:
     State: current phasors (B, C), DC amplitude (B, C) and decay start (B,) per episode.
     Call ``set_state`` for the episodes whose state changes at sample ``n`` (before ``sample(n)``),
     then ``sample(n)``; or ``block(n0, n1)`` for samples over which no state changes. Same arithmetic
-    (and noise order) as ``sample_states``; ``rng``: a generator or an ``EpisodeNoise``."""
+    (and noise order) as ``sample_states``; ``rng``: a generator or an ``EpisodeNoise``; ``noise_mult``
+    (B,): each episode's noise standard deviation times its factor (None: ``noise_pu`` for all)."""
 
     def __init__(self, cfg: WaveformConfig, phasors, current=None, full_scale=None,
-                 rng: np.random.Generator | None = None):
+                 rng: np.random.Generator | None = None, noise_mult=None):
         cfg.validate()
         self.cfg = cfg
         self.phasors = np.array(phasors, dtype=np.complex128)
@@ -314,6 +315,11 @@ class StepSynth:
             np.asarray(full_scale, dtype=np.float64), (B, C)).copy()
         self.rng = rng
         self._scale = _noise_scale(cfg, self.full_scale, rng, (B, C))
+        if noise_mult is not None and self._scale is not None:   # each episode's noise x its own factor
+            mult = np.asarray(noise_mult, dtype=np.float64)
+            if mult.shape != (B,) or not (mult >= 0).all():
+                raise PlantError(f"noise_mult must be ({B},) factors >= 0, got shape {mult.shape}")
+            self._scale = self._scale * mult[:, None]
         self.dc_amp = np.zeros((B, C))
         self.dc_start = np.full(B, -1, dtype=np.int64)
         self._cos, self._sin = _tables(cfg.samples_per_cycle)
