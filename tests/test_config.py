@@ -30,12 +30,15 @@ ADDED = {"calibration": {"normal_episodes": 200, "normal_seed": 5, "normal_sampl
 
 
 # values changed since, on purpose: the plant's fault types (the grounded three-phase fault ABCG
-# beside the ungrounded ABC, docs/scenarios.md), and the product's early stopping (a new key: its
-# training ends a stage once its best validation has stood select_patience episodes)
+# beside the ungrounded ABC, docs/scenarios.md), the product's early stopping (a new key: its
+# training ends a stage once its best validation has stood select_patience episodes) and its
+# training noise range (a new key, docs/experiments.md)
 CHANGED = {"product.toml": {"scenario.fault_types": ["AG", "BG", "CG", "AB", "BC", "CA", "ABG", "BCG", "CAG", "ABC",
-                                                     "ABCG"], "nested.select_patience": 250},
+                                                     "ABCG"], "nested.select_patience": 250,
+                            "nested.train_noise_pu": [0.002, 0.01]},
            "quick.toml": {"scenario.fault_types": ["AG", "BG", "CG", "AB", "BC", "CA", "ABG", "BCG", "CAG", "ABC",
-                                                   "ABCG"], "nested.select_patience": 0}}
+                                                   "ABCG"], "nested.select_patience": 0,
+                          "nested.train_noise_pu": [0.002, 0.01]}}
 
 # keys removed since, each off in both presets and measured worse (docs/experiments.md, "Removed"):
 # the recorded configs hold them at these values, so removing them changes no preset's behaviour
@@ -240,7 +243,7 @@ def test_a_hash_neutral_key_enters_the_hash_only_off_its_neutral_value(tmp_path)
     hash as it was; set otherwise they change it; the [report] section never enters it."""
     from nestrelay.config import HASH_NEUTRAL
 
-    base = load_config(CONFIG_DIR / "product.toml")
+    base = load_config(CONFIG_DIR / "paper.toml")
     assert HASH_NEUTRAL == {"nested.train_noise_pu": []}
     neutral = base.with_overrides(nested={"train_noise_pu": []}, report={"compare": ["x.json"]})
     assert neutral.sha256 == base.sha256
