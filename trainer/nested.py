@@ -17,12 +17,15 @@ independent learners, stacked into one network per relay (trainer/dqn.py) over o
 ``candidates`` x ``parallel_envs`` episodes, each candidate on its own block of episodes (the relays of
 earlier stages, the teacher for the untrained ones and its labels computed once over all blocks); every
 ``select_every`` episodes (and at the end) the learners act greedily on ``select_episodes`` fixed
-validation episodes of the stage's mix (every candidate alone on the same episodes and noise), and
+validation episodes of the stage's mix (the candidates in one simulation of copies of them, each on
+the same episodes and per-episode noise streams), and
 the network with the lowest failure rate of those episodes (any relay failing; the later network on a
 tie, the first candidate on a tie between candidates) is kept (``NestedResult.validation``). DQN's
 greedy policy swings from one check to the next; the kept network is the best one seen, not the last.
 With ``select_patience`` (early stopping, beyond the paper) a stage ends at a check where its best
 validation failure rate has stood for that many episodes without being bettered.
+With ``train_noise_pu`` (beyond the paper) each training episode's waveform noise is drawn in a range
+(a learner that meets only the design noise arms on a noisier measurement chain's noise).
 
 Episodes run ``parallel_envs`` at a time on the batched plant (trainer/sim.py). Every vector step
 adds each live learner's transitions to its replay buffer and calls its ``update()`` once per
@@ -475,8 +478,8 @@ def _train_stage(plant: Setup, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
         b = min(P, cfg.episodes_per_relay - done_eps)
         E = C * b
         block = np.arange(E) // b   # each episode's candidate
-        scen = training_scenarios(plant, rng, E, stage, cfg)
-        obs = sim.reset(scen, noise_mult=None if not cfg.train_noise_pu else
+        episodes = training_scenarios(plant, rng, E, stage, cfg)
+        obs = sim.reset(episodes, noise_mult=None if not cfg.train_noise_pu else
                         rng.uniform(*cfg.train_noise_pu, E) / plant.waveform.noise_pu)
         ep_reward = np.zeros((E, R))
         # learners follow the exploration schedule; relays of earlier stages that keep learning
