@@ -77,6 +77,21 @@ def test_table_lists_its_failed_episodes_and_traces_one_of_them(untrained_r5):
     assert _before(tr["trip_step"].values(), hi) == _before(row["trip_step"], hi)
 
 
+def test_table_with_baselines_at_another_noise(untrained_r5):
+    """--table --baselines --noise-pu: the baselines beside the learned relays, on the same episodes
+    with the waveform noise replaced after calibration; more noise, more failures for the threshold."""
+    runs = {}
+    for noise in ("0.002", "0.05"):
+        r = run_cli("--policies", str(untrained_r5), "--table", "--baselines", "--noise-pu", noise, "--episodes", "6",
+                    "--json")
+        assert r.returncode == 0, r.stderr
+        runs[noise] = json.loads(r.stdout)
+        assert set(runs[noise]["failure_rates"]["no_fault"]) == {"rl", "threshold", "inverse_time"}
+        assert runs[noise]["noise_pu"] == float(noise)
+    failed = {n: sum(c["threshold"]["failures"] for c in o["failure_rates"].values()) for n, o in runs.items()}
+    assert failed["0.05"] > failed["0.002"], failed
+
+
 @pytest.mark.parametrize("args, needle", [
     (["--table", "--relay", "R5"], "not both"),
     (["--table", "--trace", "0", "--episodes", "4"], "--watch"),
@@ -86,6 +101,8 @@ def test_table_lists_its_failed_episodes_and_traces_one_of_them(untrained_r5):
     (["--relay", "R5", "--trace", "99", "--episodes", "4"], "episode 99"),
     (["--relay", "R5", "--trace", "0", "--episodes", "4", "--watch", "R7"], "R7"),
     (["--relay", "R5", "--episodes", "0"], "--episodes"),
+    (["--relay", "R5", "--noise-pu", "0.01"], "go with --table"),
+    (["--table", "--noise-pu", "1.5"], "--noise-pu must be in [0, 1)"),
 ])
 def test_bad_input_is_one_line_and_status_2(untrained_r5, args, needle):
     r = run_cli("--policies", str(untrained_r5), *args)

@@ -49,6 +49,11 @@ def add_arguments(parser):
     parser.add_argument("--table", action="store_true",
                         help="instead: Table V of the learned policies alone (and their int8 firmware, if exported), "
                              "on the evaluation's episodes")
+    parser.add_argument("--noise-pu", type=float, default=None, metavar="PU",
+                        help="--table: the waveform noise replaced by PU (per unit of full scale) after the plant's "
+                             "calibration, as emulate --inject noise=PU does")
+    parser.add_argument("--baselines", action="store_true",
+                        help="--table: the threshold and inverse-time baselines too (set up as evaluate sets them)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars (--table)")
 
 
@@ -76,6 +81,10 @@ def run(args):
         raise UserError(f"--from {args.lo} --to {args.hi}: need 0 <= from < to")
     if args.table == (args.relay is not None):
         raise UserError("give --relay (the learners against their teacher) or --table (Table V), not both")
+    if (args.noise_pu is not None or args.baselines) and not (args.table and args.trace is None):
+        raise UserError("--noise-pu and --baselines go with --table (without --trace)")
+    if args.noise_pu is not None and not 0 <= args.noise_pu < 1:
+        raise UserError(f"--noise-pu must be in [0, 1), got {args.noise_pu}")
     plant = build_setup_or_fail(config)
     seed = 100 + int(config.data["nested"]["seed"])
     learned = RLBank(plant, {r: (net, norm) for r, (net, norm, _) in load_policies(policies, plant).items()})
@@ -115,20 +124,30 @@ def run(args):
 def _table(args, config, plant, learned, policies: Path, seed: int) -> int:
     """Table V (``trainer.evaluate.failure_rates``) of rl and rl_int8 alone: the evaluation's episodes
     (seed 100 + the config's seed + 1000 per class), ``--episodes`` per class, no baselines."""
-    from nestrelay.pipeline import eval_config, int8_policies_for, write_json
-    from nestrelay.report import episode_line
-    from trainer.evaluate import failure_rates
+    import dataclasses
 
+    from nestrelay.pipeline import baseline_config, eval_config, int8_policies_for, write_json
+    from nestrelay.report import episode_line
+    from trainer import evaluate as ev
+
+    ecfg = eval_config(config, args.episodes)
     banks = {"rl": learned}
     int8 = int8_policies_for(policies)
     if int8:
         from nestrelay.export_stage import firmware_bank
 
         banks["rl_int8"] = firmware_bank(plant, int8)
-    rates = failure_rates(plant, banks, eval_config(config, args.episodes), seed, progress=not args.no_progress)
+    if args.baselines:   # set up on the plant as calibrated (evaluate's settings and seeds)
+        bcfg = baseline_config(config)
+        study = ev.current_study(plant, ecfg.pdf_episodes, int(config.data["nested"]["seed"]) + 7)
+        banks["threshold"] = ev.ThresholdBank(plant, *ev.threshold_settings(plant, study, bcfg))
+        banks["inverse_time"] = ev.InverseTimeRelays(plant, *ev.inverse_time_settings(plant, bcfg), bcfg)
+    if args.noise_pu is not None:   # the measurement chain's noise changed after commissioning
+        plant = dataclasses.replace(plant, waveform=dataclasses.replace(plant.waveform, noise_pu=args.noise_pu))
+    rates = ev.failure_rates(plant, banks, ecfg, seed, progress=not args.no_progress)
     out = {"config": config.path, "config_sha256": config.sha256, "seed": seed,
            "training_seed": int(config.data["nested"]["seed"]), "episodes_per_class": args.episodes,
-           "failure_rates": rates}
+           "noise_pu": plant.waveform.noise_pu, "failure_rates": rates}
     if args.out:
         write_json(Path(args.out) / "table.json", out)
     if args.json:
