@@ -1,7 +1,8 @@
 """Seeded training runs of R5 on configs/quick.toml, then 500 evaluation episodes per check.
 
 The learner checks train as the paper does: the large-margin loss off (``teacher_weight = 0``, double
-DQN on the reward alone) and the other relays idle (``untrained = "null"``), so imitation of the
+DQN on the reward alone), the other relays idle (``untrained = "null"``) and the design noise only
+(``train_noise_pu = []``), so imitation of the
 teacher cannot hide a broken learner: no learning, wrong rewards or wrong targets cannot pass
 (the null policy never trips and fails every local fault, a trip-happy policy fails every no-fault
 episode). The export check trains with the preset as shipped.
@@ -28,8 +29,8 @@ def _train_r5(plant, dqn_overrides=None, nested_overrides=None):
 
 
 @pytest.fixture(scope="module")
-def trained_r5(quick_plant):   # the paper's learner: reward only, the other relays idle
-    return _train_r5(quick_plant, {"teacher_weight": 0.0}, {"untrained": "null"})
+def trained_r5(quick_plant):   # the paper's learner: reward only, the other relays idle, the design noise
+    return _train_r5(quick_plant, {"teacher_weight": 0.0}, {"untrained": "null", "train_noise_pu": []})
 
 
 @pytest.fixture(scope="module")
