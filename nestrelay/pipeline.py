@@ -197,23 +197,35 @@ def load_policies(folder: Path, plant=None) -> dict:
     return out
 
 
+def _padded(rows: list) -> np.ndarray:
+    """Rows of unequal length (seeds that stopped early) as one float array, NaN past each row's end."""
+    out = np.full((len(rows), max(len(r) for r in rows)), np.nan)
+    for k, r in enumerate(rows):
+        out[k, :len(r)] = r
+    return out
+
+
 def learning_curves(results: list, relays: list[str]) -> dict:
-    """Mean and std over seeds of episodic reward and failure rate per relay (the paper's Fig. 3a-c)."""
+    """Mean and std over seeds of episodic reward and failure rate per relay (the paper's Fig. 3a-c).
+    With early stopping the seeds train different numbers of episodes: each episode's mean and std are
+    over the seeds that trained it (``seeds_training``)."""
     out = {}
     for relay in relays:
-        rewards = np.array([r.curves[relay].reward for r in results], dtype=float)
-        failed = np.array([r.curves[relay].failed for r in results], dtype=float)
-        w = min(20, rewards.shape[1])
+        curves = [r.curves[relay] for r in results]
+        rewards = _padded([c.reward for c in curves])
+        w = min(20, min(len(c.failed) for c in curves))
         kernel = np.ones(w) / w
-        fail_ma = np.array([np.convolve(f, kernel, mode="valid") for f in failed])
+        fail_ma = _padded([np.convolve(np.asarray(c.failed, float), kernel, mode="valid") for c in curves])
         out[relay] = {
             "episodes": rewards.shape[1],
-            "reward_mean": rewards.mean(0).round(3).tolist(), "reward_std": rewards.std(0).round(3).tolist(),
+            "seeds_training": np.isfinite(rewards).sum(0).tolist(),
+            "reward_mean": np.nanmean(rewards, 0).round(3).tolist(),
+            "reward_std": np.nanstd(rewards, 0).round(3).tolist(),
             "failure_rate_window": w,
-            "failure_rate_mean": fail_ma.mean(0).round(4).tolist(),
-            "failure_rate_std": fail_ma.std(0).round(4).tolist(),
-            "episodes_to_converge": [r.curves[relay].episodes_to_converge() for r in results],
-            "final_failure_rate": float(failed[:, -max(1, failed.shape[1] // 10):].mean()),
+            "failure_rate_mean": np.nanmean(fail_ma, 0).round(4).tolist(),
+            "failure_rate_std": np.nanstd(fail_ma, 0).round(4).tolist(),
+            "episodes_to_converge": [c.episodes_to_converge() for c in curves],
+            "final_failure_rate": float(np.mean([np.mean(c.failed[-max(1, len(c.failed) // 10):]) for c in curves])),
             "validation_failure_rate": [None if np.isnan(r.validation[relay]) else round(r.validation[relay], 4)
                                         for r in results],
             # per seed: [candidate, episode, failure rate] of every model-selection check

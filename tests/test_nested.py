@@ -298,3 +298,21 @@ def test_train_noise_range_is_checked():
     for bad in ([0.01, 0.002], [0.002], [-0.1, 0.2], [0.0, 1.5], ["a", "b"]):
         with pytest.raises(ValueError, match="nested.train_noise_pu must be"):
             NestedConfig.from_dict({"train_noise_pu": bad})
+
+
+def test_learning_curves_of_seeds_that_stopped_at_different_episodes():
+    """Early stopping: seeds train different numbers of episodes; each episode's mean is over the seeds
+    that trained it (a 20-seed sweep of the product preset failed here on unequal lengths)."""
+    from types import SimpleNamespace
+
+    from nestrelay.pipeline import learning_curves
+    from trainer.nested import RelayCurve
+
+    a = SimpleNamespace(curves={"R5": RelayCurve([1.0] * 30, [True] * 10 + [False] * 20)}, validation={"R5": 0.0},
+                        validation_history={})
+    b = SimpleNamespace(curves={"R5": RelayCurve([3.0] * 25, [False] * 25)}, validation={"R5": float("nan")},
+                        validation_history={})
+    c = learning_curves([a, b], ["R5"])["R5"]
+    assert c["episodes"] == 30 and c["seeds_training"] == [2] * 25 + [1] * 5
+    assert c["reward_mean"] == [2.0] * 25 + [1.0] * 5 and c["reward_std"][:25] == [1.0] * 25
+    assert len(c["failure_rate_mean"]) == 30 - 20 + 1 and c["validation_failure_rate"] == [0.0, None]
