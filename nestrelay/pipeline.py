@@ -107,8 +107,12 @@ def compare_rows(config, files: list[str], classes) -> list[dict]:
     if not all(isinstance(f, str) for f in named):
         raise UserError(f"{what}: expected a list of file names (strings), got {named!r}")
     base = Path(source).parent
-    return ([compare_row(os.path.normpath(base / f), classes, what) for f in named]
-            + [compare_row(f, classes) for f in files])
+
+    def shown(f: str) -> str:   # relative to the working directory when inside it
+        rel = os.path.relpath(base / f)
+        return rel if not rel.startswith("..") else os.path.normpath(base / f)
+
+    return [compare_row(shown(f), classes, what) for f in named] + [compare_row(f, classes) for f in files]
 
 
 def build_setup_or_fail(config):

@@ -114,7 +114,7 @@ def test_the_recorded_paper_learner_is_of_todays_paper_config_and_enters_the_dem
     assert row["config_sha256"] == load_config(ROOT / "configs" / "paper.toml").sha256
     assert validator("compare").is_valid([row])
     assert row["command"].startswith("nestrelay train --config configs/paper.toml")
-    assert Path(row["file"]) == ROOT / "docs" / "results" / "paper_seed0.json"
+    assert Path(row["file"]).resolve() == ROOT / "docs" / "results" / "paper_seed0.json"
     ours = {c: {"rl": {"rate": 0.0, "ci": [0.0, 0.1], "n": 20, "per_relay": {}, "listed": []}} for c in classes}
     md = markdown({"failure_rates": ours, "compare": [row], "meta": {"config": "demo.toml", "seed": 0}})
     assert f"recorded in `{row['file']}` at commit {row['commit']} by `{row['command']}`" in md
