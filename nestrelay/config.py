@@ -55,11 +55,11 @@ class Config:
         """The hash of every key that can change a result: all but the ``UNHASHED`` sections (the report's rows
         of other runs) and the ``HASH_NEUTRAL`` keys at their neutral values, so a run's hash names what
         it computed."""
-        data = {k: copy.deepcopy(v) for k, v in self.data.items() if k not in UNHASHED}
+        data = {k: v for k, v in self.data.items() if k not in UNHASHED}
         for name, neutral in HASH_NEUTRAL.items():
             section, key = name.split(".")
-            if data[section].get(key) == neutral:
-                del data[section][key]
+            if data[section].get(key) == neutral:   # a copy of that section without the key
+                data[section] = {k: v for k, v in data[section].items() if k != key}
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
 
     def with_overrides(self, **sections) -> Config:

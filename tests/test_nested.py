@@ -302,7 +302,7 @@ def test_train_noise_range_is_checked():
 
 def test_learning_curves_of_seeds_that_stopped_at_different_episodes():
     """Early stopping: seeds train different numbers of episodes; each episode's mean is over the seeds
-    that trained it (a 20-seed sweep of the product preset failed here on unequal lengths)."""
+    that trained it."""
     from types import SimpleNamespace
 
     from nestrelay.pipeline import learning_curves

@@ -99,9 +99,9 @@ def test_a_compare_row_from_a_table_file_enters_the_schema_and_the_table(tmp_pat
         compare_row(str(table), classes)
 
 
-def test_the_recorded_paper_learner_is_of_todays_paper_config_and_enters_the_demos_table(tmp_path):
+def test_the_recorded_paper_learner_is_of_the_current_paper_config_and_enters_the_demos_table(tmp_path):
     """The demo's results table carries the paper's learner as we trained it from docs/results/ (named by
-    configs/demo.toml's ``[report] compare``, relative to that file): recorded with today's
+    configs/demo.toml's ``[report] compare``, relative to that file): recorded with the current
     configs/paper.toml (a changed paper.toml fails here until the run is measured again with the
     file's command), and a config naming a missing file gets one error line naming the config."""
     from nestrelay.config import load_config

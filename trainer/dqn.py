@@ -512,7 +512,6 @@ def kernel_threads(n: int):
         _THREADS[0] = prev
 
 
-
 def _ndq():
     """The compiled kernel (``trainer._ndq``: trainer/kernel/ndq.c), built in place on first use when
     missing or stale (trainer/build_kernel.py). There is no other implementation of the step: a

@@ -45,7 +45,7 @@ def run(args):
     ecfg = emulator_config(config)
     parse_injections(ecfg.demo_inject, config_relays(config),
                      f"{config.path}: [emulator] demo_inject")     # a bad entry fails now, not after training
-    compare = compare_rows(config, [], list(CLASSES))                     # so does a bad [evaluation] compare file
+    compare = compare_rows(config, [], list(CLASSES))                     # so does a bad [report] compare file
     print("[demo] 1/5 nested training")
     training = run_training(config, out, progress=progress)
     print(f"[demo]     done in {training['wall_s']} s")

@@ -122,8 +122,9 @@ def run(args):
 
 
 def _table(args, config, plant, learned, policies: Path, seed: int) -> int:
-    """Table V (``trainer.evaluate.failure_rates``) of rl and rl_int8 alone: the evaluation's episodes
-    (seed 100 + the config's seed + 1000 per class), ``--episodes`` per class, no baselines."""
+    """Table V (``trainer.evaluate.failure_rates``) of rl and rl_int8 (and with ``--baselines`` the
+    baselines): the evaluation's episodes (seed 100 + the config's seed + 1000 per class), ``--episodes``
+    per class, at the plant's noise or ``--noise-pu``."""
     import dataclasses
 
     from nestrelay.pipeline import baseline_config, eval_config, int8_policies_for, write_json

@@ -659,8 +659,7 @@ int ndq_train(const ndq_net *n, const ndq_hyper *hp, int n_cand, int k_max, int 
     for (c = 0; c < n_cand; ++c) {
         busy += n_steps[c] > 0;
     }
-    int T = n_threads < n_cand ? n_threads : n_cand;
-    T = busy > 1 ? (T < NDQ_MAX_THREADS ? T : NDQ_MAX_THREADS) : 1;
+    const int T = busy > 1 ? (n_threads < n_cand ? n_threads : n_cand) : 1;   /* n_threads <= NDQ_MAX_THREADS */
     const size_t W = ndq_work_size(n, 2 * b);
     train_job jobs[NDQ_MAX_THREADS];
     pthread_t tid[NDQ_MAX_THREADS];
