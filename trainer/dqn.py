@@ -457,17 +457,18 @@ class DQNAgent:
         """The minibatches of candidate c's ``n_steps[c]`` steps (``update``'s draws): x (K, C, 2b, n_obs)
         = [obs; next_obs] normalized and augmented, and the columns ``_COLUMNS`` (K, C, b)."""
         b, C, K = self.cfg.batch_size, self.n_cand, int(n_steps.max())
-        x = np.zeros((K, C, 2 * b, self.n_obs), np.float32)
+        x = np.empty((K, C, 2 * b, self.n_obs), np.float32)   # the kernel reads a candidate's first n_steps
         cols = {name: np.full((K, C, b), fill, dtype) for name, (dtype, fill) in _COLUMNS.items()}
         for cand in np.flatnonzero(n_steps):
             n, buf, rng = int(n_steps[cand]), self.buffers[cand], self.rngs[cand]
             idx = buf.indices(rng, b, self.cfg.decision_share, steps=n)
             pick = self._symmetry_pick(rng, n * b).reshape(n, b)
-            obs, next_obs = buf.obs[idx], buf.next_obs[idx]
+            obs, next_obs = x[:n, cand, :b], x[:n, cand, b:]
+            np.take(buf.obs, idx, axis=0, out=obs, mode="clip")   # idx is in range: no bounds pass
+            np.take(buf.next_obs, idx, axis=0, out=next_obs, mode="clip")
             self._permute(obs, next_obs, pick)
-            x[:n, cand, :b], x[:n, cand, b:] = obs, next_obs
             for name in cols:
-                cols[name][:n, cand] = getattr(buf, name)[idx]
+                np.take(getattr(buf, name), idx, axis=0, out=cols[name][:n, cand], mode="clip")
         return x, cols
 
     def _train(self, x: np.ndarray, cols: dict, n_steps: np.ndarray) -> np.ndarray:

@@ -42,27 +42,23 @@ class RewardConfig:
 
 
 def reward(cfg: RewardConfig, zone, fault_present, primary_failed, trip) -> np.ndarray:
-    """Per-step reward (B,) float32 by the table of doc section 7.
+    """Per-step reward float32 by the table of doc section 7, shaped as ``zone``.
 
-    ``zone`` (B,) int: 0 OUTSIDE, 1 MAIN, 2 BACKUP (the fault point's region for this relay; ignored
-    when ``fault_present`` is False). ``primary_failed`` (B,) bool only matters for BACKUP. A backup
-    fault whose primary has not failed is rewarded like an outside fault (-150 trip, +5 hold).
+    ``zone`` (B,) or (B, R) int: 0 OUTSIDE, 1 MAIN, 2 BACKUP (the fault point's region for the relay;
+    ignored when ``fault_present`` is False); ``fault_present``, ``primary_failed`` and ``trip`` bool,
+    broadcast against it (an episode's (B, 1) for every relay of (B, R)). ``primary_failed`` only
+    matters for BACKUP. A backup fault whose primary has not failed is rewarded like an outside fault
+    (-150 trip, +5 hold).
     """
     zone = np.asarray(zone)
-    if zone.ndim != 1:
-        raise ValueError(f"zone must be (B,), got shape {zone.shape}")
+    if zone.ndim not in (1, 2):
+        raise ValueError(f"zone must be (B,) or (B, R), got shape {zone.shape}")
     if np.any((zone < OUTSIDE) | (zone > BACKUP)):
         raise ValueError("zone must be 0 (OUTSIDE), 1 (MAIN) or 2 (BACKUP)")
-    shape = zone.shape
-    fp = np.broadcast_to(np.asarray(fault_present, dtype=bool), shape)
-    pf = np.broadcast_to(np.asarray(primary_failed, dtype=bool), shape)
-    tr = np.broadcast_to(np.asarray(trip, dtype=bool), shape)
-    trip_r = np.full(shape, cfg.outside_trip, dtype=np.float64)
-    hold_r = np.full(shape, cfg.outside_hold, dtype=np.float64)
+    fp = np.asarray(fault_present, dtype=bool)
     main = fp & (zone == MAIN)
-    backup = fp & (zone == BACKUP) & pf
-    normal = ~fp
-    trip_r[main], hold_r[main] = cfg.main_trip, cfg.main_hold
-    trip_r[backup], hold_r[backup] = cfg.backup_trip, cfg.backup_hold
-    trip_r[normal], hold_r[normal] = cfg.normal_trip, cfg.normal_hold
-    return np.where(tr, trip_r, hold_r).astype(np.float32)
+    backup = fp & (zone == BACKUP) & np.asarray(primary_failed, dtype=bool)
+    trip_r = np.where(main, cfg.main_trip, np.where(backup, cfg.backup_trip, cfg.outside_trip))
+    hold_r = np.where(main, cfg.main_hold, np.where(backup, cfg.backup_hold, cfg.outside_hold))
+    trip_r, hold_r = np.where(fp, trip_r, cfg.normal_trip), np.where(fp, hold_r, cfg.normal_hold)
+    return np.broadcast_to(np.where(np.asarray(trip, dtype=bool), trip_r, hold_r), zone.shape).astype(np.float32)

@@ -179,10 +179,7 @@ class FeederSim:
         self.counter.tripped.reshape(B, R)[direct] = True
         trip = trip | direct
         present = self.fault_present
-        rew = np.zeros((B, R), dtype=np.float32)
-        pf = self.primary_failed()
-        for r in range(R):
-            rew[:, r] = reward(self.plant.reward, self.zone[:, r], present, pf, trip[:, r])
+        rew = reward(self.plant.reward, self.zone, present[:, None], self.primary_failed()[:, None], trip)
         cost = self.plant.reward.arm_cost
         if cost:
             arm = (actions >= 1) & (actions <= self.plant.agent.counter_max)

@@ -60,7 +60,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from trainer.frontend import N_CHANNELS
-from trainer.relay_rules import voltage_released
+from trainer.relay_rules import phase_max, voltage_released
 
 if TYPE_CHECKING:   # the set-up is only passed through (an annotation): no import circle with it
     from trainer.setup import Setup
@@ -203,9 +203,9 @@ def teacher_policy(height: int, delta_pu: float, counters: tuple[int, ...], rule
     def act(obs: np.ndarray) -> np.ndarray:
         x = obs[:, :n_mag].reshape(len(obs), history, N_CHANNELS)                # oldest first
         i, v = x[:, :, :3], x[:, :, 3:]
-        m = i.max(axis=2)
+        m = phase_max(i)                                                         # (B, m)
         d = i[:, 1:] - i[:, :-1]                                                 # (B, m-1, 3)
-        rising = d.max(axis=2)[:, ::-1] > delta_pu                               # [:, 0]: the latest step
+        rising = phase_max(d)[:, ::-1] > delta_pu                               # [:, 0]: the latest step
         if level:
             start = np.ones(len(obs), dtype=bool)                                # the pickup decides
         else:
@@ -221,7 +221,7 @@ def teacher_policy(height: int, delta_pu: float, counters: tuple[int, ...], rule
         else:
             raise ValueError(f"unknown reset rule {rule!r}")
         if pickup_pu is not None:
-            i_now = i[:, -1].max(axis=1)
+            i_now = m[:, -1]
             start = start & (i_now > pickup_pu)
             cleared = cleared | (i_now <= dropout * pickup_pu)
         idle = obs[:, n_mag + 1] == 0

@@ -33,6 +33,10 @@
 #define I32_MIN (-2147483648.0)
 #define I32_MAX 2147483647.0
 
+#if defined(__GNUC__)
+typedef float v8_t __attribute__((vector_size(32))); /* 8 float32 lanes (GCC's vector extension) */
+#endif
+
 typedef struct {
     float *wq; /* (out, in) the weights as the forward pass uses them */
     float *wt; /* (in, out) the same, transposed (the forward product runs along out) */
@@ -123,6 +127,68 @@ static float act_scale(float a_max)
     return a_max > 0.0f ? (float)((double)a_max / ACT_SCALE_DIV) : 0.0f;
 }
 
+/* The largest |x[i]| (NaN ignored; 0 for none), over eight running maxima (x[i] in maximum i % 8; with
+ * GCC's vector extension one vector), then combined: a maximum is exact, so the result is the serial
+ * loop's. */
+static float abs_max(const float *x, int count)
+{
+    float m[8] = {0.0f, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f}, best = 0.0f;
+    int i = 0, q;
+#if defined(__GNUC__)
+    typedef int32_t v8i_t __attribute__((vector_size(32)));
+    const v8i_t mag = {0x7fffffff, 0x7fffffff, 0x7fffffff, 0x7fffffff,
+                       0x7fffffff, 0x7fffffff, 0x7fffffff, 0x7fffffff};
+    v8_t mv = {0.0f, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f}, a;
+    for (; i + 8 <= count; i += 8) {
+        memcpy(&a, x + i, sizeof a);
+        a = (v8_t)((v8i_t)a & mag);
+        const v8i_t up = a > mv; /* false for NaN */
+        mv = (v8_t)(((v8i_t)a & up) | ((v8i_t)mv & ~up));
+    }
+    memcpy(m, &mv, sizeof m);
+#endif
+    for (; i + 8 <= count; i += 8) {
+        for (q = 0; q < 8; ++q) {
+            const float v = fabsf(x[i + q]);
+            m[q] = v > m[q] ? v : m[q];
+        }
+    }
+    for (; i < count; ++i) {
+        const float v = fabsf(x[i]);
+        m[0] = v > m[0] ? v : m[0];
+    }
+    for (q = 0; q < 8; ++q) {
+        best = m[q] > best ? m[q] : best;
+    }
+    return best;
+}
+
+/* dst (cols, rows) = src (rows, cols) transposed, in 8 x 8 tiles (a full tile's loops unrolled). */
+static void transpose(const float *src, int rows, int cols, float *dst)
+{
+    int r0, c0, r, c;
+    for (r0 = 0; r0 < rows; r0 += 8) {
+        for (c0 = 0; c0 < cols; c0 += 8) {
+            const float *s = src + (size_t)r0 * cols + c0;
+            float *d = dst + (size_t)c0 * rows + r0;
+            if (r0 + 8 <= rows && c0 + 8 <= cols) {
+                for (c = 0; c < 8; ++c) {
+                    for (r = 0; r < 8; ++r) {
+                        d[(size_t)c * rows + r] = s[(size_t)r * cols + c];
+                    }
+                }
+                continue;
+            }
+            const int r1 = r0 + 8 < rows ? 8 : rows - r0, c1 = c0 + 8 < cols ? 8 : cols - c0;
+            for (c = 0; c < c1; ++c) {
+                for (r = 0; r < r1; ++r) {
+                    d[(size_t)c * rows + r] = s[(size_t)r * cols + c];
+                }
+            }
+        }
+    }
+}
+
 /* Layer l of ``params`` as the forward pass uses it (trainer/networks.py): with QAT the per-channel
  * symmetric weight codes times their scales and the bias at its int32 rounding for the input scale
  * s_x (0: float bias); without, the parameters. */
@@ -140,11 +206,7 @@ static void round_layer(const ndq_net *n, int l, const float *params, float s_x,
             t.bq[o] = b[o];
             continue;
         }
-        float absmax = 0.0f;
-        for (i = 0; i < in; ++i) {
-            float a = fabsf(wr[i]);
-            absmax = a > absmax ? a : absmax;
-        }
+        const float absmax = abs_max(wr, in);
         double s = ((double)absmax + (double)absmax) / W_SCALE_DIV;
         const float s_w = s < (double)FLT_MIN ? 1.0f : (float)s;
         for (i = 0; i < in; ++i) {
@@ -161,11 +223,7 @@ static void round_layer(const ndq_net *n, int l, const float *params, float s_x,
             t.bq[o] = b[o];
         }
     }
-    for (o = 0; o < out; ++o) {
-        for (i = 0; i < in; ++i) {
-            t.wt[(size_t)i * out + o] = t.wq[(size_t)o * in + i];
-        }
-    }
+    transpose(t.wq, out, in, t.wt);
     *t.s = s_out;
 }
 
@@ -174,8 +232,6 @@ static void round_layer(const ndq_net *n, int l, const float *params, float s_x,
  * explicit (a vector multiply and add is 8 float32 multiplies and adds: the same results as the plain
  * loops of the other compilers' path). */
 #if defined(__GNUC__)
-typedef float v8_t __attribute__((vector_size(32)));
-
 #define NDQ_MM_BLOCK(NAME, T, V)                                                                         \
     static inline void NAME(const float *a, int k, int n, const float *b, float *c)                     \
     {                                                                                                    \
@@ -257,36 +313,49 @@ NDQ_MM_BLOCK(mm_1x8, 1, 1)
 NDQ_MM_COLUMN(mm_4x1, 4)
 NDQ_MM_COLUMN(mm_1x1, 1)
 
-/* c (rows, n) = a (rows, k) b (k, n), every sum in k order (blocks of 4 rows by 16, 8 or 1 columns). */
+/* The last n % 8 columns of a product with k <= PACK_K run 8 wide on a zero-padded copy of them (the
+ * padding's lanes are computed and dropped): the same sums in k order as the 8-column blocks, fused
+ * alike in the FMA clone. */
+#define PACK_K 1024
+
+/* T rows of mm from row r: 16-, then 8-column blocks, then the packed or single columns left. */
+#define NDQ_MM_ROWS(T)                                                                                   \
+    for (; r + T <= rows; r += T) {                                                                      \
+        const float *ar = a + (size_t)r * k;                                                             \
+        float *cr = c + (size_t)r * n;                                                                   \
+        for (j = 0; j + 16 <= n; j += 16) {                                                              \
+            mm_##T##x16(ar, k, n, b + j, cr + j);                                                        \
+        }                                                                                                \
+        for (; j + 8 <= n; j += 8) {                                                                     \
+            mm_##T##x8(ar, k, n, b + j, cr + j);                                                         \
+        }                                                                                                \
+        if (pack) {                                                                                      \
+            mm_##T##x8(ar, k, 8, packed, block);                                                         \
+            for (p = 0; p < T; ++p) {                                                                    \
+                memcpy(cr + (size_t)p * n + j0, block + p * 8, sizeof(float) * tail);                   \
+            }                                                                                            \
+            continue;                                                                                    \
+        }                                                                                                \
+        for (; j < n; ++j) {                                                                             \
+            mm_##T##x1(ar, k, n, b + j, cr + j);                                                         \
+        }                                                                                                \
+    }
+
+/* c (rows, n) = a (rows, k) b (k, n), every sum in k order (blocks of 4 rows, then single rows). */
 static void mm(const float *a, int rows, int k, int n, const float *b, float *c)
 {
-    int r = 0, j;
-    for (; r + 4 <= rows; r += 4) {
-        const float *ar = a + (size_t)r * k;
-        float *cr = c + (size_t)r * n;
-        for (j = 0; j + 16 <= n; j += 16) {
-            mm_4x16(ar, k, n, b + j, cr + j);
-        }
-        for (; j + 8 <= n; j += 8) {
-            mm_4x8(ar, k, n, b + j, cr + j);
-        }
-        for (; j < n; ++j) {
-            mm_4x1(ar, k, n, b + j, cr + j);
+    const int tail = n % 8, j0 = n - tail, pack = tail && k <= PACK_K;
+    float packed[PACK_K * 8], block[4 * 8];
+    int r = 0, j, p, q;
+    if (pack) {
+        for (p = 0; p < k; ++p) {
+            for (q = 0; q < 8; ++q) {
+                packed[p * 8 + q] = q < tail ? b[(size_t)p * n + j0 + q] : 0.0f;
+            }
         }
     }
-    for (; r < rows; ++r) {
-        const float *ar = a + (size_t)r * k;
-        float *cr = c + (size_t)r * n;
-        for (j = 0; j + 16 <= n; j += 16) {
-            mm_1x16(ar, k, n, b + j, cr + j);
-        }
-        for (; j + 8 <= n; j += 8) {
-            mm_1x8(ar, k, n, b + j, cr + j);
-        }
-        for (; j < n; ++j) {
-            mm_1x1(ar, k, n, b + j, cr + j);
-        }
-    }
+    NDQ_MM_ROWS(4)
+    NDQ_MM_ROWS(1)
 }
 
 /* h (rows, out) = x (rows, in) W^T, then + b. */
@@ -530,11 +599,7 @@ static void step_one(const ndq_net *n, const ndq_hyper *hp, int b, scratch_t s, 
         float *gw = g + param_offset(n, l), *gb = gw + (size_t)in_w * out;
         layer_t t = layer_of(n, s.r_on, l);
         float *d_t = s.dt;   /* delta transposed (out, b): gW = delta^T inp */
-        for (r = 0; r < b; ++r) {
-            for (o = 0; o < out; ++o) {
-                d_t[(size_t)o * b + r] = delta[(size_t)r * out + o];
-            }
-        }
+        transpose(delta, b, out, d_t);
         mm(d_t, out, b, in_w, inp, gw);
         for (o = 0; o < out; ++o) {
             float acc = 0.0f;
