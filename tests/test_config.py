@@ -35,7 +35,7 @@ ADDED = {"calibration": {"normal_episodes": 200, "normal_seed": 5, "normal_sampl
 # training noise range (a new key, docs/experiments.md)
 CHANGED = {"product.toml": {"scenario.fault_types": ["AG", "BG", "CG", "AB", "BC", "CA", "ABG", "BCG", "CAG", "ABC",
                                                      "ABCG"], "nested.select_patience": 250,
-                            "nested.train_noise_pu": [0.002, 0.01]},
+                            "nested.train_noise_pu": [0.002, 0.01], "nested.parallel_envs": 32},
            "quick.toml": {"scenario.fault_types": ["AG", "BG", "CG", "AB", "BC", "CA", "ABG", "BCG", "CAG", "ABC",
                                                    "ABCG"], "nested.select_patience": 0,
                           "nested.train_noise_pu": [0.002, 0.01]}}
