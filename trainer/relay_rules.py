@@ -17,9 +17,15 @@ from trainer.counter import N_ACTIONS
 
 
 def phase_max(x) -> np.ndarray:
-    """``x`` (..., 3)'s maximum over its last axis (``x.max(axis=-1)``, NaN propagating alike) as two
-    elementwise maxima: a reduction over an axis of three costs numpy far more."""
+    """The maximum of the first three entries of ``x``'s last axis (the phases a, b, c): ``x[..., :3]
+    .max(axis=-1)``, NaN propagating alike, as two elementwise maxima (a reduction over an axis of
+    three costs numpy far more)."""
     return np.maximum(np.maximum(x[..., 0], x[..., 1]), x[..., 2])
+
+
+def phase_min(x) -> np.ndarray:
+    """``phase_max``'s minimum: ``x[..., :3].min(axis=-1)`` as two elementwise minima."""
+    return np.minimum(np.minimum(x[..., 0], x[..., 1]), x[..., 2])
 
 
 def i_max_pu(mag_pu) -> np.ndarray:
@@ -34,8 +40,7 @@ def voltage_released(v_pu, v_old_pu, v_hold_pu, v_rise_pu) -> np.ndarray:
     voltage of ``v_pu`` (B, 3) at or above ``v_hold_pu`` (absent phases are 0 and left out; none
     present: released), or a phase voltage risen from ``v_old_pu`` (B, 3) by more than ``v_rise_pu``.
     Computed in the inputs' dtype (the interlock's float32)."""
-    v_low = np.where(v_pu > 0, v_pu, np.float32(np.inf))
-    v_low = np.minimum(np.minimum(v_low[:, 0], v_low[:, 1]), v_low[:, 2])
+    v_low = phase_min(np.where(v_pu > 0, v_pu, np.float32(np.inf)))
     v_up = phase_max(v_pu - v_old_pu)
     return (v_hold_pu == 0) | (v_low >= v_hold_pu) | (v_up > v_rise_pu)
 

@@ -205,7 +205,7 @@ def teacher_policy(height: int, delta_pu: float, counters: tuple[int, ...], rule
         i, v = x[:, :, :3], x[:, :, 3:]
         m = phase_max(i)                                                         # (B, m)
         d = i[:, 1:] - i[:, :-1]                                                 # (B, m-1, 3)
-        rising = phase_max(d)[:, ::-1] > delta_pu                               # [:, 0]: the latest step
+        rising = phase_max(d)[:, ::-1] > delta_pu                                # [:, 0]: the latest step
         if level:
             start = np.ones(len(obs), dtype=bool)                                # the pickup decides
         else:
