@@ -913,23 +913,33 @@ def test_phase_rotations_move_every_phase_in_every_history_step():
 
 
 def test_symmetry_augmentation_permutes_raw_values_of_obs_and_next_obs_alike():
+    """The buffer stores each transition and its permuted copies (raw values permuted, normalized
+    again); a minibatch row is one of them, the same copy for obs and next_obs, every copy drawn."""
     n = 26
     rng = np.random.default_rng(0)
     norm = ObsNormalizer(rng.normal(size=n).astype(np.float32), rng.uniform(0.5, 2, n).astype(np.float32))
-    agent = DQNAgent(DQNConfig(), n, 11, seed=0, normalizer=norm, symmetries=phase_rotations(4))
+    cfg = DQNConfig(batch_size=32, learning_starts=0)
+    agent = DQNAgent(cfg, n, 11, seed=0, normalizer=norm, symmetries=phase_rotations(4))
     raw = rng.normal(size=(600, n)).astype(np.float32)
-    obs, nxt = norm.apply(raw), norm.apply(raw + 1)
-    o2, n2 = obs.copy(), nxt.copy()
-    agent.augment(o2, n2)
+    agent.observe(raw, np.zeros(600, np.int64), np.zeros(600), raw + 1, np.zeros(600, bool))
     perms = [np.arange(n)] + phase_rotations(4)
+    buf = agent.buffer
+    assert buf.views == 3 and np.array_equal(buf.obs[:600], norm.apply(raw))
+    for k, p in enumerate(perms):
+        np.testing.assert_allclose(buf.obs_views[k, :600], norm.apply(raw[:, p]), atol=1e-5)
+        np.testing.assert_allclose(buf.next_obs_views[k, :600], norm.apply((raw + 1)[:, p]), atol=1e-5)
+    x, _ = agent._sample(np.array([20]))
+    obs, nxt = x[:, 0, :32].reshape(-1, n), x[:, 0, 32:].reshape(-1, n)
     seen = set()
-    for i in range(len(raw)):
-        k = next(k for k, p in enumerate(perms) if np.allclose(o2[i], norm.apply(raw[i][p]), atol=1e-5))
-        assert np.allclose(n2[i], norm.apply((raw[i] + 1)[perms[k]]), atol=1e-5)
-        seen.add(k)
+    for o, o_next in zip(obs, nxt, strict=True):
+        (k, i), = np.argwhere((buf.obs_views[:, :600] == o).all(axis=2))[:1]
+        assert np.array_equal(o_next, buf.next_obs_views[k, i])
+        seen.add(int(k))
     assert seen == {0, 1, 2}
     with pytest.raises(ValueError, match="permutations"):
         DQNAgent(DQNConfig(), n, 11, symmetries=[np.zeros(n, np.int64)])
+    with pytest.raises(ValueError, match=r"obs must be \(3, k, 26\)"):
+        buf.add(raw[:2], 0, 0.0, raw[:2], False)
 
 
 @pytest.mark.parametrize("threads", [1, 2])

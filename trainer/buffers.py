@@ -36,14 +36,19 @@ class ReplayBuffer:
     is a *decision state*: the teacher arms or resets there. The buffer keeps their slots in a second
     ring, so ``indices`` can draw a share of a minibatch from them (a slot overwritten since by a
     transition that is not a decision state is replaced by a uniform draw).
+
+    With ``views`` > 1 each observation is stored in that many versions (``obs_views`` and
+    ``next_obs_views``, (views, capacity, n_obs); ``add`` takes them as (views, k, n_obs)): a transition
+    and its symmetric copies, derived once when stored rather than on every draw (trainer/dqn.py).
+    ``obs`` and ``next_obs`` are version 0, the transition itself.
     """
 
-    def __init__(self, capacity: int, n_obs: int):
-        if capacity < 1 or n_obs < 1:
-            raise ValueError(f"capacity and n_obs must be >= 1, got {capacity}, {n_obs}")
-        self.capacity, self.n_obs = int(capacity), int(n_obs)
-        self.obs = np.zeros((self.capacity, self.n_obs), dtype=np.float32)
-        self.next_obs = np.zeros((self.capacity, self.n_obs), dtype=np.float32)
+    def __init__(self, capacity: int, n_obs: int, views: int = 1):
+        if capacity < 1 or n_obs < 1 or views < 1:
+            raise ValueError(f"capacity, n_obs and views must be >= 1, got {capacity}, {n_obs}, {views}")
+        self.capacity, self.n_obs, self.views = int(capacity), int(n_obs), int(views)
+        self.obs_views = np.zeros((self.views, self.capacity, self.n_obs), dtype=np.float32)
+        self.next_obs_views = np.zeros((self.views, self.capacity, self.n_obs), dtype=np.float32)
         self.actions = np.zeros(self.capacity, dtype=np.int64)
         self.rewards = np.zeros(self.capacity, dtype=np.float32)
         self.dones = np.zeros(self.capacity, dtype=np.float32)
@@ -52,6 +57,9 @@ class ReplayBuffer:
         self.n_written = 0  # transitions written so far (slot = write index % capacity)
         self.decision_slots = np.zeros(self.capacity, dtype=np.int64)  # ring of decision-state slots
         self.n_decisions = 0  # decision states written so far (the ring holds the last `capacity`)
+
+    obs = property(lambda self: self.obs_views[0], doc="The stored observations (version 0).")
+    next_obs = property(lambda self: self.next_obs_views[0], doc="The stored next observations (version 0).")
 
     @property
     def pos(self) -> int:
@@ -80,25 +88,26 @@ class ReplayBuffer:
         return ring[rng.integers(0, min(n_pushed, len(ring)), size=k)]
 
     def add(self, obs, act, rew, next_obs, done, steps=1, teacher_action=-1) -> None:
-        obs = np.asarray(obs, dtype=np.float32).reshape(-1, self.n_obs)
-        next_obs = np.asarray(next_obs, dtype=np.float32).reshape(-1, self.n_obs)
-        k = obs.shape[0]
+        """One transition or a batch of k; with ``views`` > 1, ``obs`` and ``next_obs`` (views, k, n_obs)."""
+        obs, next_obs = self._versions(obs, "obs"), self._versions(next_obs, "next_obs")
+        k = obs.shape[1]
         act = np.broadcast_to(np.asarray(act, dtype=np.int64).reshape(-1), (k,))
         rew = np.broadcast_to(np.asarray(rew, dtype=np.float32).reshape(-1), (k,))
         done = np.broadcast_to(np.asarray(done, dtype=np.float32).reshape(-1), (k,))
         steps = np.broadcast_to(np.asarray(steps, dtype=np.float32).reshape(-1), (k,))
         teacher_action = np.broadcast_to(np.asarray(teacher_action, dtype=np.int64).reshape(-1), (k,))
-        if next_obs.shape[0] != k:
-            raise ValueError(f"obs has {k} rows but next_obs has {next_obs.shape[0]}")
+        if next_obs.shape[1] != k:
+            raise ValueError(f"obs has {k} rows but next_obs has {next_obs.shape[1]}")
         if k > self.capacity:  # only the newest `capacity` survive
-            obs, act, rew, next_obs, done, steps, teacher_action = (
-                a[-self.capacity:] for a in (obs, act, rew, next_obs, done, steps, teacher_action))
+            obs, next_obs = obs[:, -self.capacity:], next_obs[:, -self.capacity:]
+            act, rew, done, steps, teacher_action = (
+                a[-self.capacity:] for a in (act, rew, done, steps, teacher_action))
             k = self.capacity
         idx = (self.pos + np.arange(k)) % self.capacity
-        self.obs[idx] = obs
+        self.obs_views[:, idx] = obs
         self.actions[idx] = act
         self.rewards[idx] = rew
-        self.next_obs[idx] = next_obs
+        self.next_obs_views[:, idx] = next_obs
         self.dones[idx] = done
         self.steps[idx] = steps
         self.teacher_actions[idx] = teacher_action
@@ -106,6 +115,17 @@ class ReplayBuffer:
         if len(slots):
             self.n_decisions = self._push(self.decision_slots, self.n_decisions, slots)
         self.n_written += k
+
+    def _versions(self, x, name: str) -> np.ndarray:
+        """``x`` as (views, k, n_obs) float32: one transition (n_obs,) or k of them (k, n_obs) with one
+        view, (views, k, n_obs) with several."""
+        x = np.asarray(x, dtype=np.float32)
+        if self.views == 1:
+            return x.reshape(1, -1, self.n_obs)
+        if x.ndim != 3 or x.shape[0] != self.views or x.shape[2] != self.n_obs:
+            raise ValueError(f"{name} must be ({self.views}, k, {self.n_obs}) for a buffer of {self.views} views, "
+                             f"got {x.shape}")
+        return x
 
     def indices(self, rng: np.random.Generator, batch: int, decision_share: float = 0.0,
                 steps: int | None = None) -> np.ndarray:

@@ -57,7 +57,8 @@ they are stored (the buffer holds normalized observations); the candidates share
 Symmetry augmentation (beyond the paper, ``symmetries``: feature permutations such as
 ``trainer.observation.phase_rotations``): every sampled transition is replaced, with equal probability, by
 itself or one of its permuted copies, the same permutation for ``s`` and ``s'`` (raw values permuted,
-then normalized and clipped again). A relay should answer a fault on phase a as it answers the same
+then normalized and clipped again; the replay buffer keeps every copy, derived once when the transition
+is stored, ``views``). A relay should answer a fault on phase a as it answers the same
 fault on phase b; without it a policy can be blind to one phase's faults. On an unbalanced feeder,
 though, the phases a fault involves also tell where it is (laterals carry different phases), and the
 rotation erases that cue.
@@ -250,7 +251,7 @@ class DQNAgent:
         self._amax_t = np.zeros((C, n_hidden), np.float32)   # ... and target
         self._grad = np.zeros((C, n_par), np.float32)   # the last step's gradient
         self._link()
-        self.buffers = [ReplayBuffer(cfg.buffer_size, self.n_obs) for _ in seeds]
+        self.buffers = [ReplayBuffer(cfg.buffer_size, self.n_obs, 1 + len(self.symmetries)) for _ in seeds]
         self.rngs = [np.random.default_rng(s) for s in seeds]
         self.transitions = np.zeros(C, np.int64)   # stored so far, per candidate
         self.updates = np.zeros(C, np.int64)       # gradient steps taken, per candidate
@@ -396,14 +397,19 @@ class DQNAgent:
         teacher's action in ``obs``, the large-margin loss's label, -1 for none)."""
         c = candidate
         o = self.normalizer.apply(obs).reshape(-1, self.n_obs)
-        self.buffers[c].add(o, act, rew, self.normalizer.apply(next_obs), done, steps, teacher_action)
+        self.buffers[c].add(self.views(o), act, rew, self.views(self.normalizer.apply(next_obs)), done, steps,
+                            teacher_action)
         self.transitions[c] += o.shape[0]
 
-    def augment(self, obs: np.ndarray, next_obs: np.ndarray, candidate: int = 0) -> None:
-        """Symmetry augmentation of a sampled batch of normalized observations, in place (see the
-        module docstring); draws one integer per row from ``candidate``'s generator."""
-        if self.symmetries:
-            self._permute(obs, next_obs, self._symmetry_pick(self.rngs[candidate], obs.shape[0]))
+    def views(self, x: np.ndarray) -> np.ndarray:
+        """Normalized observations (k, n_obs) and their permuted copies, (1 + len(symmetries), k, n_obs):
+        copy j > 0 is the raw values under the j-th permutation, normalized again (the module
+        docstring); the replay buffer stores them all, so a draw picks a copy instead of deriving it."""
+        x = np.asarray(x, np.float32).reshape(-1, self.n_obs)
+        if not self.symmetries:
+            return x[None]
+        raw = self.normalizer.invert(x)
+        return np.stack([x] + [self.normalizer.apply(raw[:, perm]) for perm in self.symmetries])
 
     def _symmetry_pick(self, rng: np.random.Generator, rows: int) -> np.ndarray:
         """Each row's symmetry, 0 (none) or k (the k-th permutation), uniformly: one draw per row from
@@ -411,17 +417,6 @@ class DQNAgent:
         if not self.symmetries:
             return np.zeros(rows, np.int64)
         return rng.integers(0, len(self.symmetries) + 1, size=rows)
-
-    def _permute(self, obs: np.ndarray, next_obs: np.ndarray, pick: np.ndarray) -> None:
-        """Replace the rows (any leading shape) whose ``pick`` is k > 0 by their k-th permuted copy, obs
-        and next_obs alike (raw values permuted, normalized again)."""
-        norm = self.normalizer
-        for k, perm in enumerate(self.symmetries, start=1):
-            rows = pick == k
-            n = int(np.count_nonzero(rows))
-            if n:   # obs and next_obs in one pass
-                both = norm.apply(norm.invert(np.concatenate([obs[rows], next_obs[rows]]))[:, perm])
-                obs[rows], next_obs[rows] = both[:n], both[n:]
 
     def train_step(self, batch: ReplayBatch) -> float:
         """One gradient step of a one-candidate agent on ``batch`` and a soft target update; returns the
@@ -438,7 +433,7 @@ class DQNAgent:
 
         The minibatches of all the steps due are drawn first, per candidate from its generator: every
         step's slots (``ReplayBuffer.indices`` with ``steps``), then every step's rows' symmetries;
-        the gather and the augmentation run on all of them at once and the kernel takes the steps."""
+        one gather of the drawn copies serves all of them and the kernel takes the steps."""
         c = self.cfg
         calls = np.broadcast_to(np.asarray(calls, np.int64), (self.n_cand,))
         due = (self._calls + calls) // c.train_every - self._calls // c.train_every   # calls due to train
@@ -462,11 +457,9 @@ class DQNAgent:
         for cand in np.flatnonzero(n_steps):
             n, buf, rng = int(n_steps[cand]), self.buffers[cand], self.rngs[cand]
             idx = buf.indices(rng, b, self.cfg.decision_share, steps=n)
-            pick = self._symmetry_pick(rng, n * b).reshape(n, b)
-            obs, next_obs = x[:n, cand, :b], x[:n, cand, b:]
-            np.take(buf.obs, idx, axis=0, out=obs, mode="clip")   # idx is in range: no bounds pass
-            np.take(buf.next_obs, idx, axis=0, out=next_obs, mode="clip")
-            self._permute(obs, next_obs, pick)
+            row = self._symmetry_pick(rng, n * b).reshape(n, b) * buf.capacity + idx   # the copy drawn, its slot
+            for views, out in ((buf.obs_views, x[:n, cand, :b]), (buf.next_obs_views, x[:n, cand, b:])):
+                np.take(views.reshape(-1, self.n_obs), row, axis=0, out=out, mode="clip")   # in range: no bounds pass
             for name in cols:
                 np.take(getattr(buf, name), idx, axis=0, out=cols[name][:n, cand], mode="clip")
         return x, cols
