@@ -291,23 +291,6 @@ def test_stacked_candidates_validate_in_one_simulation_as_alone(quick_plant):
     together = validation_failure(quick_plant, {"R5": stacked}, scen, 5, others, ["R5"])
     alone = [validation_failure(quick_plant, {"R5": stacked.candidate(c)}, scen, 5, others)[0] for c in range(3)]
     assert together.tolist() == alone and len(set(alone)) > 1
-    # split into runs, all but the first in forked processes: the same scores
-    assert validation_failure(quick_plant, {"R5": stacked}, scen, 5, others, ["R5"], parts=3).tolist() == alone
-
-
-def test_forked_run_returns_its_result_and_reports_its_failure():
-    import numpy as np
-
-    from trainer.nested import forked
-
-    rows = np.arange(6)
-    assert forked(lambda: rows * 2)().tolist() == [0, 2, 4, 6, 8, 10]
-
-    def broken():
-        raise ValueError("no episodes")
-
-    with pytest.raises(RuntimeError, match="forked validation run failed: ValueError: no episodes"):
-        forked(broken)()
 
 
 def test_train_noise_range_is_checked():

@@ -506,12 +506,6 @@ def kernel_threads(n: int):
         _THREADS[0] = prev
 
 
-def thread_budget() -> int:
-    """The threads the trainer may use (``kernel_threads``): the kernel's, and the validation's
-    processes (trainer/nested.py)."""
-    return _THREADS[0]
-
-
 def _ndq():
     """The compiled kernel (``trainer._ndq``: trainer/kernel/ndq.c), built in place on first use when
     missing or stale (trainer/build_kernel.py). There is no other implementation of the step: a

@@ -52,8 +52,6 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-import functools
-import multiprocessing
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
@@ -65,7 +63,7 @@ from tqdm.auto import tqdm
 from emulator.blas import one_blas_thread
 from emulator.plant.scenarios import EvalClass, Scenarios
 from trainer.buffers import NStepAccumulator
-from trainer.dqn import DQNAgent, DQNConfig, kernel_threads, thread_budget
+from trainer.dqn import DQNAgent, DQNConfig, kernel_threads
 from trainer.evaluate import episode_noise
 from trainer.failures import classify, episode_failed
 from trainer.networks import ObsNormalizer
@@ -309,8 +307,7 @@ def validation_scenarios(plant: Setup, rng: np.random.Generator, stage: list[str
 
 
 def validation_failure(plant: Setup, agents: dict[str, DQNAgent], scen: Scenarios, noise_seed: int,
-                       untrained: dict[int, Callable] | None = None, learners: Sequence[str] = (),
-                       parts: int = 1) -> np.ndarray:
+                       untrained: dict[int, Callable] | None = None, learners: Sequence[str] = ()) -> np.ndarray:
     """Fraction of the validation episodes ``scen`` that fail (any relay failing, as the evaluation
     counts them), per candidate of the ``learners`` (C,), every trained relay acting greedily, untrained
     ones by ``untrained`` (relay index: policy; the teacher) or else the null action, over the training
@@ -319,30 +316,16 @@ def validation_failure(plant: Setup, agents: dict[str, DQNAgent], scen: Scenario
     The C candidates run in one simulation of C copies of the episodes, copy c with each learner's
     candidate c; episode e's noise is stream e of ``noise_seed`` in every copy (the evaluation's
     per-episode streams), so the candidates meet the same episodes and noise and compete on equal
-    terms. The relays that are not learners are one-candidate agents acting on every copy. With
-    ``parts`` > 1 the episodes are split into that many runs, all but the first in forked processes
-    beside this one; an episode's outcome does not depend on the others in its run, so neither does
-    the result.
+    terms. The relays that are not learners are one-candidate agents acting on every copy.
 
     Every relay counts, not only the stage's learners: a learner too slow for a fault in its own zone
     is not blamed by the failure rules when an upstream teacher backs it up before the primary
     deadline (the teacher's FP_EARLY_BACKUP). Counting learners only, a learner that never trips
     validated at 0 there and was kept."""
-    E = len(scen)
-    split = [ids for ids in np.array_split(np.arange(E), max(1, min(parts, E))) if len(ids)]
-    run = functools.partial(_failed_episodes, plant, agents, scen, noise_seed, untrained or {}, learners)
-    waits = [forked(functools.partial(run, ids)) for ids in split[1:]]
-    failed = run(split[0]) + sum(wait() for wait in waits)
-    return failed / E
-
-
-def _failed_episodes(plant: Setup, agents: dict[str, DQNAgent], scen: Scenarios, noise_seed: int,
-                     untrained: dict[int, Callable], learners: Sequence[str], ids: np.ndarray) -> np.ndarray:
-    """``validation_failure``'s count of failed episodes per candidate (C,) among episodes ``ids``."""
     names = plant.section.names
-    E = len(ids)
+    E = len(scen)
     C = agents[learners[0]].n_cand if learners else 1
-    copies = np.tile(ids, C)
+    copies = np.tile(np.arange(E), C)
     sim = FeederSim(plant, plant.episode_steps, np.random.default_rng(noise_seed))
     obs = sim.reset(scen.subset(copies), episode_noise(plant, noise_seed, copies))
     acting = [names.index(r) for r in agents]
@@ -352,42 +335,10 @@ def _failed_episodes(plant: Setup, agents: dict[str, DQNAgent], scen: Scenarios,
             by_candidate = C > 1 and names[r] in learners   # candidate c acts on copy c
             x = obs[:, r].reshape(C, E, -1) if by_candidate else obs[:, r]
             actions[:, r] = agents[names[r]].greedy(x).reshape(-1)
-        for r, policy in untrained.items():
+        for r, policy in (untrained or {}).items():
             actions[:, r] = policy(obs[:, r])
         obs = sim.step(actions).obs
-    return episode_failed(classify(sim.record())).reshape(C, E).sum(axis=1)
-
-
-def forked(fn: Callable[[], np.ndarray]) -> Callable[[], np.ndarray]:
-    """``fn()`` started in a forked child process (it sees this process's memory as it is now, copy on
-    write); returns the function that waits for it and returns its result. A child that fails or dies
-    is a RuntimeError there."""
-    ctx = multiprocessing.get_context("fork")
-    recv, send = ctx.Pipe(duplex=False)
-
-    def child() -> None:
-        try:
-            send.send((True, fn()))
-        except BaseException as e:   # the parent reports it
-            send.send((False, f"{type(e).__name__}: {e}"))
-
-    proc = ctx.Process(target=child, daemon=True)
-    proc.start()
-    send.close()
-
-    def wait() -> np.ndarray:
-        try:
-            ok, value = recv.recv()
-        except EOFError:
-            ok, value = False, f"the child process ended with status {proc.exitcode}"
-        finally:
-            proc.join()
-            recv.close()
-        if not ok:
-            raise RuntimeError(f"a forked validation run failed: {value}")
-        return value
-
-    return wait
+    return episode_failed(classify(sim.record())).reshape(C, E).mean(axis=1)
 
 
 def check_plant(plant: Setup, cfg: NestedConfig) -> None:
@@ -511,8 +462,7 @@ def _train_stage(plant: Setup, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
         if val_scen is None:
             return
         # the candidates on the same episodes and noise (they compete on equal terms), in one simulation
-        scores = validation_failure(plant, agents, val_scen, val_seed, untrained, [names[r] for r in learners],
-                                    parts=thread_budget())
+        scores = validation_failure(plant, agents, val_scen, val_seed, untrained, [names[r] for r in learners])
         for c, score in enumerate(scores):
             checks.append((c, done_eps, float(score)))
             if score <= best_score[c]:   # on a tie the later, longer-trained network
