@@ -6,7 +6,7 @@ import pytest
 from emulator.plant.scenarios import EvalClass
 from emulator.plant.stepper import PlantStepper
 from emulator.plant.types import PlantError
-from emulator.plant.waveforms import EpisodeNoise
+from emulator.plant.waveforms import EpisodeNoise, RecordedNoise
 
 
 def _stepper(plant):
@@ -26,6 +26,17 @@ def test_episode_noise_does_not_depend_on_blocks_or_batch():
     assert np.array_equal(whole[:, 1], parts[:, 0])
     with pytest.raises(PlantError, match="requested"):
         b.block(10, 20)          # behind the stream
+
+
+def test_recorded_noise_replays_the_streams_in_any_column_order():
+    whole = EpisodeNoise(5, [3, 9, 4], 6, first_sample=-16, chunk=7).block(-16, 100)
+    rec = RecordedNoise(whole[:, [1, 1, 0]], first_sample=-16)   # streams 9, 9, 3
+    parts = np.concatenate([rec.block(-16, 1), rec.block(1, 60), rec.block(60, 100)])
+    assert np.array_equal(parts, whole[:, [1, 1, 0]]) and len(rec) == 3 and rec.channels == 6
+    with pytest.raises(PlantError, match="the recording ends at 99"):
+        rec.block(100, 101)
+    with pytest.raises(PlantError, match=r"must be \(K, B, C\)"):
+        RecordedNoise(whole[:, 0])
 
 
 def test_blocks_equal_samples_one_by_one_through_inception_and_an_opening(quick_plant):

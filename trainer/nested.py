@@ -62,6 +62,7 @@ from tqdm.auto import tqdm
 
 from emulator.blas import one_blas_thread
 from emulator.plant.scenarios import EvalClass, Scenarios
+from emulator.plant.waveforms import RecordedNoise
 from trainer.buffers import NStepAccumulator
 from trainer.dqn import DQNAgent, DQNConfig, kernel_threads
 from trainer.evaluate import episode_noise
@@ -306,7 +307,15 @@ def validation_scenarios(plant: Setup, rng: np.random.Generator, stage: list[str
     return training_scenarios(plant, rng, cfg.select_episodes, stage, cfg)
 
 
-def validation_failure(plant: Setup, agents: dict[str, DQNAgent], scen: Scenarios, noise_seed: int,
+def validation_noise(plant: Setup, noise_seed: int, episodes: int) -> np.ndarray:
+    """The waveform noise of validation episodes 0 .. ``episodes`` - 1 of noise seed ``noise_seed`` over a
+    training episode, (K, E, C) (the evaluation's per-episode streams, ``episode_noise``): drawn once
+    per stage and replayed at each of its checks."""
+    return episode_noise(plant, noise_seed, np.arange(episodes)).block(-plant.samples_per_cycle,
+                                                                        plant.episode_steps + 1)
+
+
+def validation_failure(plant: Setup, agents: dict[str, DQNAgent], scen: Scenarios, noise_seed: int | np.ndarray,
                        untrained: dict[int, Callable] | None = None, learners: Sequence[str] = ()) -> np.ndarray:
     """Fraction of the validation episodes ``scen`` that fail (any relay failing, as the evaluation
     counts them), per candidate of the ``learners`` (C,), every trained relay acting greedily, untrained
@@ -315,8 +324,9 @@ def validation_failure(plant: Setup, agents: dict[str, DQNAgent], scen: Scenario
 
     The C candidates run in one simulation of C copies of the episodes, copy c with each learner's
     candidate c; episode e's noise is stream e of ``noise_seed`` in every copy (the evaluation's
-    per-episode streams), so the candidates meet the same episodes and noise and compete on equal
-    terms. The relays that are not learners are one-candidate agents acting on every copy.
+    per-episode streams; ``noise_seed`` may be their recording, ``validation_noise``), so the candidates
+    meet the same episodes and noise and compete on equal terms. The relays that are not learners are
+    one-candidate agents acting on every copy.
 
     Every relay counts, not only the stage's learners: a learner too slow for a fault in its own zone
     is not blamed by the failure rules when an upstream teacher backs it up before the primary
@@ -326,8 +336,9 @@ def validation_failure(plant: Setup, agents: dict[str, DQNAgent], scen: Scenario
     E = len(scen)
     C = agents[learners[0]].n_cand if learners else 1
     copies = np.tile(np.arange(E), C)
-    sim = FeederSim(plant, plant.episode_steps, np.random.default_rng(noise_seed))
-    obs = sim.reset(scen.subset(copies), episode_noise(plant, noise_seed, copies))
+    noise = validation_noise(plant, noise_seed, E) if np.ndim(noise_seed) == 0 else noise_seed
+    sim = FeederSim(plant, plant.episode_steps, np.random.default_rng(0))   # (its generator unused: the noise is given)
+    obs = sim.reset(scen.subset(copies), RecordedNoise(noise[:, copies], -plant.samples_per_cycle))
     acting = [names.index(r) for r in agents]
     for _n in range(plant.episode_steps):
         actions = np.zeros((C * E, len(names)), dtype=np.int64)
@@ -387,11 +398,11 @@ def train_nested(plant: Setup, dqn: DQNConfig, cfg: NestedConfig, seed: int,
                          if plant.teacher.learner_pickup_mult_relay else teachers)
 
     for stage in stages:
-        val_scen, val_seed = None, 0
+        val_scen, val_noise = None, None
         if cfg.select_every:
             val_scen = validation_scenarios(plant, rng, stage, cfg)
-            val_seed = int(rng.integers(2**31))
-        trained, stage_curves, score, checks = _train_stage(plant, dqn, cfg, rng, stage, agents, val_scen, val_seed,
+            val_noise = validation_noise(plant, int(rng.integers(2**31)), len(val_scen))
+        trained, stage_curves, score, checks = _train_stage(plant, dqn, cfg, rng, stage, agents, val_scen, val_noise,
                                                             progress, "+".join(stage), teachers, for_untrained)
         agents.update(trained)
         curves.update(stage_curves)
@@ -407,7 +418,7 @@ def blocks(x: np.ndarray, n: int) -> np.ndarray:
 
 
 def _train_stage(plant: Setup, dqn: DQNConfig, cfg: NestedConfig, rng: np.random.Generator, stage: list[str],
-                 trained: dict[str, DQNAgent], val_scen: Scenarios | None, val_seed: int, progress: bool,
+                 trained: dict[str, DQNAgent], val_scen: Scenarios | None, val_noise: np.ndarray | None, progress: bool,
                  label: str, teachers: dict[str, Callable],
                  for_untrained: dict[str, Callable]) -> tuple[dict, dict, float, list]:
     """Train the ``candidates`` candidates of a stage's learners together, with the relays of earlier
@@ -462,7 +473,7 @@ def _train_stage(plant: Setup, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
         if val_scen is None:
             return
         # the candidates on the same episodes and noise (they compete on equal terms), in one simulation
-        scores = validation_failure(plant, agents, val_scen, val_seed, untrained, [names[r] for r in learners])
+        scores = validation_failure(plant, agents, val_scen, val_noise, untrained, [names[r] for r in learners])
         for c, score in enumerate(scores):
             checks.append((c, done_eps, float(score)))
             if score <= best_score[c]:   # on a tie the later, longer-trained network

@@ -31,8 +31,8 @@ import numpy as np
 
 from .types import PlantError
 
-__all__ = ["DcOffset", "EpisodeNoise", "StepSynth", "WaveformConfig", "adc_codes", "current_full_scale",
-           "sine_samples", "voltage_full_scale"]
+__all__ = ["DcOffset", "EpisodeNoise", "RecordedNoise", "StepSynth", "WaveformConfig", "adc_codes",
+           "current_full_scale", "sine_samples", "voltage_full_scale"]
 
 SQRT2 = math.sqrt(2.0)
 
@@ -280,6 +280,29 @@ class EpisodeNoise:
                 else np.empty((0, k, self.channels))
             self._buf = np.concatenate([self._buf, new], axis=1)
         return self._buf[:, : n1 - n0].transpose(1, 0, 2)
+
+
+class RecordedNoise(EpisodeNoise):
+    """An ``EpisodeNoise``'s numbers drawn once and replayed: ``samples`` (K, B, C) are samples
+    ``first_sample .. first_sample + K - 1`` of B streams (an ``EpisodeNoise.block``, columns in any
+    order or repeated); ``block`` gives them as the streams would, and samples past the recording are
+    an error. Runs of the same episodes (a validation repeated on the same draw) share one recording
+    instead of drawing their streams again."""
+
+    def __init__(self, samples: np.ndarray, first_sample: int = 0):
+        x = np.asarray(samples, dtype=np.float64)
+        if x.ndim != 3:
+            raise PlantError(f"RecordedNoise: samples must be (K, B, C), got shape {x.shape}")
+        self.seed, self.ids, self.channels, self.chunk = -1, np.arange(x.shape[1]), x.shape[2], 1
+        self._gens = []
+        self._start = int(first_sample)
+        self._buf = x.transpose(1, 0, 2)
+
+    def block(self, n0: int, n1: int) -> np.ndarray:
+        end = self._start + self._buf.shape[1]
+        if int(n1) > end:
+            raise PlantError(f"RecordedNoise: samples up to {int(n1) - 1} requested, the recording ends at {end - 1}")
+        return super().block(n0, n1)
 
 
 def _noise_block(rng, n0: int, n1: int, shape: tuple[int, int]) -> np.ndarray:
