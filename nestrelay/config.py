@@ -28,7 +28,7 @@ DEMO_CONFIG = CONFIG_DIR / "demo.toml"   # nestrelay demo's: the product relays,
 UNHASHED = ("report",)   # sections that change no result (the report's rows of other runs)
 # keys added after runs were recorded, at the value that reproduces the behaviour before them: they enter
 # the hash only when set otherwise, so a recorded run's hash still names its config
-HASH_NEUTRAL = {"nested.train_noise_pu": []}
+HASH_NEUTRAL = {"nested.train_noise_pu": [], "nested.select_start": 0}
 SCHEMA_FILE = Path(__file__).resolve().with_name("config_schema.toml")
 DEFAULTS = "defaults"     # the source named for a key no config file set
 EXTENDS = "extends"       # the top-level key naming the preset a config builds on

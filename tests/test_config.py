@@ -19,7 +19,7 @@ ADDED = {"calibration": {"normal_episodes": 200, "normal_seed": 5, "normal_sampl
          "evaluation": {"settle_cycles": 3.0, "batch": 1000, "drift_every_cycles": 30.0, "drift_step": 0.01,
                         "security_segment_s": 20.0},
          "report": {"compare": []},   # the report's rows of other runs
-         "nested": {"train_noise_pu": []},   # off: the waveform's noise
+         "nested": {"train_noise_pu": [], "select_start": 0},   # off: the waveform's noise; checks from select_every
          # the emulator's table (it trains nothing)
          "emulator": {"bitrate": 500000, "heartbeat_ms": 250.0, "status_period_ms": 1000.0,
                       "freshness_window_ms": 20.0, "trip_burst": 3, "trip_burst_gap_ms": 1.0, "trip_repeat_ms": 100.0,
@@ -244,7 +244,7 @@ def test_a_hash_neutral_key_enters_the_hash_only_off_its_neutral_value(tmp_path)
     from nestrelay.config import HASH_NEUTRAL
 
     base = load_config(CONFIG_DIR / "paper.toml")
-    assert HASH_NEUTRAL == {"nested.train_noise_pu": []}
+    assert HASH_NEUTRAL == {"nested.train_noise_pu": [], "nested.select_start": 0}
     neutral = base.with_overrides(nested={"train_noise_pu": []}, report={"compare": ["x.json"]})
     assert neutral.sha256 == base.sha256
     assert base.with_overrides(nested={"train_noise_pu": [0.002, 0.01]}).sha256 != base.sha256

@@ -274,6 +274,20 @@ def test_a_run_repeats_bit_for_bit(quick_plant):
     assert {c for c, _, _ in hist} == {0, 1} and stop < 48   # this seed stops early
 
 
+def test_checks_start_at_select_start(quick_plant):
+    from nestrelay.config import load_config
+
+    cfg = load_config()
+    dqn = DQNConfig.from_mapping({**cfg.section("dqn"), "learning_starts": 64})
+    ncfg = NestedConfig.from_dict({**cfg.section("nested"), "episodes_per_relay": 40, "parallel_envs": 8,
+                                   "candidates": 1, "select_every": 8, "select_episodes": 8, "select_patience": 0,
+                                   "select_start": 24})
+    run = train_nested(quick_plant, dqn, ncfg, seed=4, progress=False, only=["R5"])
+    assert sorted({e for _, e, _ in run.validation_history["R5"]}) == [24, 32, 40]
+    with pytest.raises(ValueError, match="nested.select_start must be >= 0"):
+        NestedConfig.from_dict({"select_start": -1})
+
+
 def test_stacked_candidates_validate_in_one_simulation_as_alone(quick_plant):
     """The candidates of a stage validate in one simulation of copies of the episodes, each on the
     episode noise it would meet alone: each candidate's score equals its split-off network's alone."""

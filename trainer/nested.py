@@ -16,12 +16,12 @@ Model selection (beyond the paper, ``candidates`` / ``select_every``): a stage t
 independent learners, stacked into one network per relay (trainer/dqn.py) over one simulation of
 ``candidates`` x ``parallel_envs`` episodes, each candidate on its own block of episodes (the relays of
 earlier stages, the teacher for the untrained ones and its labels computed once over all blocks); every
-``select_every`` episodes (and at the end) the learners act greedily on ``select_episodes`` fixed
-validation episodes of the stage's mix (the candidates in one simulation of copies of them, each on
-the same episodes and per-episode noise streams), and
-the network with the lowest failure rate of those episodes (any relay failing; the later network on a
-tie, the first candidate on a tie between candidates) is kept (``NestedResult.validation``). DQN's
-greedy policy swings from one check to the next; the kept network is the best one seen, not the last.
+``select_every`` episodes (from ``select_start`` on) and at the end the learners act greedily on
+``select_episodes`` fixed validation episodes of the stage's mix (the candidates in one simulation of
+copies of them, each on the same episodes and per-episode noise streams), and the network with the
+lowest failure rate of those episodes (any relay failing; the later network on a tie, the first
+candidate on a tie between candidates) is kept (``NestedResult.validation``). DQN's greedy policy
+swings from one check to the next; the kept network is the best one seen, not the last.
 With ``select_patience`` (early stopping, beyond the paper) a stage ends at a check where its best
 validation failure rate has stood for that many episodes without being bettered.
 With ``train_noise_pu`` (beyond the paper) each training episode's waveform noise is drawn in a range
@@ -110,6 +110,8 @@ class NestedConfig:
     candidates: int = 1
     select_every: int = 50
     select_episodes: int = 256
+    # the first check once this many episodes are done (0: at select_every), e.g. past the exploration's decay
+    select_start: int = 0
     # early stopping (beyond the paper; 0 = off, every episode of episodes_per_relay): a stage ends at a
     # check where its best validation failure rate (over its candidates) was first reached at least
     # this many episodes before and not bettered since
@@ -152,6 +154,8 @@ class NestedConfig:
             raise ValueError(f"nested.train_noise_pu must be [] or [lo, hi] with 0 <= lo <= hi < 1, got {band!r}")
         if not isinstance(cfg.phase_rotation, tuple) or not all(isinstance(r, str) for r in cfg.phase_rotation):
             raise ValueError(f"nested.phase_rotation must be a list of relay names, got {cfg.phase_rotation!r}")
+        if cfg.select_start < 0:
+            raise ValueError(f"nested.select_start must be >= 0, got {cfg.select_start}")
         for name in ("episodes_per_relay", "parallel_envs", "seeds", "normalizer_episodes", "candidates",
                      "select_episodes"):
             if getattr(cfg, name) < 1:
@@ -484,7 +488,7 @@ def _train_stage(plant: Setup, dqn: DQNConfig, cfg: NestedConfig, rng: np.random
     sim = FeederSim(plant, T, rng)
     bar = tqdm(total=cfg.episodes_per_relay, desc=f"train {label}", unit="ep", disable=not progress, leave=True)
     done_eps = 0
-    next_check = cfg.select_every
+    next_check = max(cfg.select_every, cfg.select_start)
     while done_eps < cfg.episodes_per_relay:
         b = min(P, cfg.episodes_per_relay - done_eps)
         E = C * b
