@@ -34,7 +34,7 @@ ADDED = {"calibration": {"normal_episodes": 200, "normal_seed": 5, "normal_sampl
 # training ends a stage once its best validation has stood select_patience episodes) and its
 # training noise range (a new key, docs/experiments.md)
 CHANGED = {"product.toml": {"scenario.fault_types": ["AG", "BG", "CG", "AB", "BC", "CA", "ABG", "BCG", "CAG", "ABC",
-                                                     "ABCG"], "nested.select_patience": 250,
+                                                     "ABCG"], "nested.select_patience": 150, "nested.select_start": 150,
                             "nested.train_noise_pu": [0.002, 0.01], "nested.parallel_envs": 32},
            "quick.toml": {"scenario.fault_types": ["AG", "BG", "CG", "AB", "BC", "CA", "ABG", "BCG", "CAG", "ABC",
                                                    "ABCG"], "nested.select_patience": 0,
