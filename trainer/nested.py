@@ -319,7 +319,7 @@ def validation_noise(plant: Setup, noise_seed: int, episodes: int) -> np.ndarray
                                                                         plant.episode_steps + 1)
 
 
-def validation_failure(plant: Setup, agents: dict[str, DQNAgent], scen: Scenarios, noise_seed: int | np.ndarray,
+def validation_failure(plant: Setup, agents: dict[str, DQNAgent], scen: Scenarios, noise: int | np.ndarray,
                        untrained: dict[int, Callable] | None = None, learners: Sequence[str] = ()) -> np.ndarray:
     """Fraction of the validation episodes ``scen`` that fail (any relay failing, as the evaluation
     counts them), per candidate of the ``learners`` (C,), every trained relay acting greedily, untrained
@@ -327,8 +327,8 @@ def validation_failure(plant: Setup, agents: dict[str, DQNAgent], scen: Scenario
     episode length.
 
     The C candidates run in one simulation of C copies of the episodes, copy c with each learner's
-    candidate c; episode e's noise is stream e of ``noise_seed`` in every copy (the evaluation's
-    per-episode streams; ``noise_seed`` may be their recording, ``validation_noise``), so the candidates
+    candidate c; episode e's noise is stream e of the noise seed ``noise`` in every copy (the evaluation's
+    per-episode streams; or ``noise`` is their recording, ``validation_noise``), so the candidates
     meet the same episodes and noise and compete on equal terms. The relays that are not learners are
     one-candidate agents acting on every copy.
 
@@ -340,7 +340,8 @@ def validation_failure(plant: Setup, agents: dict[str, DQNAgent], scen: Scenario
     E = len(scen)
     C = agents[learners[0]].n_cand if learners else 1
     copies = np.tile(np.arange(E), C)
-    noise = validation_noise(plant, noise_seed, E) if np.ndim(noise_seed) == 0 else noise_seed
+    if np.ndim(noise) == 0:
+        noise = validation_noise(plant, int(noise), E)
     sim = FeederSim(plant, plant.episode_steps, np.random.default_rng(0))   # (its generator unused: the noise is given)
     obs = sim.reset(scen.subset(copies), RecordedNoise(noise[:, copies], -plant.samples_per_cycle))
     acting = [names.index(r) for r in agents]
